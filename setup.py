@@ -1,0 +1,32 @@
+"""ament_python packaging for nac_ros: `colcon build` + `ros2 run nac_ros <exe>`, or `pip install -e .`."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "nac_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=["nac_ros", "nac_ros.*", "sim", "sim.*"]),
+    package_data={"sim": ["assets/*", "maps/*"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*")),
+    ],
+    # Runtime dependencies are pinned in requirements.txt (PyPI wheels, incl. ROS 2 Jazzy).
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="nac_ros developers",
+    maintainer_email="dev@nac-ros.invalid",
+    description="Normalized Actor-Critic from imperfect demonstrations, for a simulated car under ROS 2.",
+    license="Apache-2.0",
+    python_requires=">=3.11",
+    entry_points={
+        "console_scripts": [
+            "nac-sim-demo = sim.demo:main",
+            "nac-gridworld = nac_ros.cli.gridworld:main",
+        ],
+    },
+)

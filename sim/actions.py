@@ -1,0 +1,95 @@
+"""The 9 discrete actions and their Twist semantics — the one module that owns them.
+
+Index ``a = 3*steer + throttle`` with steer 0=left, 1=straight, 2=right and
+throttle 0=accelerate, 1=hold, 2=brake (shared/DESIGN.md).
+
+Twist semantics (REP-103): ``linear.x`` is the desired forward speed in m/s (a set-point),
+``angular.z`` the desired yaw rate in rad/s, positive = left. Accelerate/brake move the speed
+set-point by ``SPEED_STEP``; the sim's drive controller tracks it with bounded acceleration.
+
+No ROS types here (sim/ never imports rclpy): Twists are ``(linear_x, angular_z)`` floats and the
+ROS nodes copy them into ``geometry_msgs/Twist``.
+
+Inverse rule (for bags that carry only ``cmd_vel``, not the action index):
+  * steer from ``angular_z``: > +YAW_RATE/2 → left, < −YAW_RATE/2 → right, else straight;
+  * throttle from the change of the speed set-point against the previous command's ``linear_x``
+    (for the first command of an episode: against ``0.0``, the set-point at reset):
+    > +SPEED_STEP/2 → accelerate, < −SPEED_STEP/2 → brake, else hold. A command at the
+    set-point's clamp (0 or MAX_SPEED) cannot tell accelerate/brake from hold; it decodes as hold,
+    which is what the car then does.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+STEER_NAMES = ("left", "straight", "right")
+THROTTLE_NAMES = ("accelerate", "hold", "brake")
+NUM_ACTIONS = 9
+
+# Action table constants (the sim's drive controller tracks these set-points).
+SPEED_STEP = 0.5  # m/s added to / removed from the speed set-point per accelerate / brake step
+MAX_SPEED = 4.0  # m/s, clamp of the speed set-point
+YAW_RATE = 1.2  # rad/s commanded for left / right
+
+_STEER_SIGN = (+1.0, 0.0, -1.0)  # left is positive yaw rate (REP-103)
+_THROTTLE_DELTA = (+1.0, 0.0, -1.0)
+
+
+class Twist2D(NamedTuple):
+    """The two Twist fields this project uses."""
+
+    linear_x: float
+    angular_z: float
+
+
+def action_index(steer: int, throttle: int) -> int:
+    if not (0 <= steer < 3 and 0 <= throttle < 3):
+        raise ValueError(f"steer and throttle must be in 0..2, got steer={steer}, throttle={throttle}")
+    return 3 * steer + throttle
+
+
+def decompose(action: int) -> tuple[int, int]:
+    """``a`` → ``(steer, throttle)``."""
+    a = int(action)
+    if not 0 <= a < NUM_ACTIONS:
+        raise ValueError(f"action index must be in 0..{NUM_ACTIONS - 1}, got {action}")
+    return divmod(a, 3)
+
+
+def action_name(action: int) -> str:
+    steer, throttle = decompose(action)
+    return f"{STEER_NAMES[steer]}+{THROTTLE_NAMES[throttle]}"
+
+
+ACTION_NAMES = tuple(action_name(a) for a in range(NUM_ACTIONS))
+
+
+def next_speed_setpoint(action: int, speed_setpoint: float) -> float:
+    """The speed set-point after applying ``action`` to ``speed_setpoint``."""
+    _, throttle = decompose(action)
+    v = speed_setpoint + _THROTTLE_DELTA[throttle] * SPEED_STEP
+    return min(max(v, 0.0), MAX_SPEED)
+
+
+def action_to_twist(action: int, speed_setpoint: float) -> Twist2D:
+    """The Twist that commands ``action`` given the current speed set-point."""
+    steer, _ = decompose(action)
+    return Twist2D(next_speed_setpoint(action, speed_setpoint), _STEER_SIGN[steer] * YAW_RATE)
+
+
+def twist_to_action(linear_x: float, angular_z: float, previous_linear_x: float = 0.0) -> int:
+    """Inverse of :func:`action_to_twist` (rule in the module docstring)."""
+    if angular_z > YAW_RATE / 2:
+        steer = 0
+    elif angular_z < -YAW_RATE / 2:
+        steer = 2
+    else:
+        steer = 1
+    dv = linear_x - previous_linear_x
+    if dv > SPEED_STEP / 2:
+        throttle = 0
+    elif dv < -SPEED_STEP / 2:
+        throttle = 2
+    else:
+        throttle = 1
+    return action_index(steer, throttle)
