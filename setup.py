@@ -25,7 +25,7 @@ setup(
     python_requires=">=3.11",
     entry_points={
         "console_scripts": [
-            "nac-sim-demo = sim.demo:main",
+            "nac-sim-demo = nac_ros.cli.sim_demo:main",
             "nac-gridworld = nac_ros.cli.gridworld:main",
         ],
     },
