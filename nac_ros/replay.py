@@ -1,0 +1,489 @@
+"""Replay buffer: a ring of observations stored once, frame stacking and n-step returns by index.
+
+Layout. The buffer is a ring of ``capacity`` *slots*. A slot holds one observation (one 84×84 frame
+for pixels) plus the step taken from it: action, reward, ``terminated``, ``truncated`` and the
+behaviour probability μ(a|s). Step ``p`` goes from the observation in slot ``p`` to the one in slot
+``p + 1``; an episode of T steps therefore occupies T + 1 consecutive slots (its reset observation,
+then one slot per step), and its last slot carries no step. So ``capacity`` counts stored
+observations: a full buffer holds ``capacity`` minus (episodes in it) transitions, and ``len()``
+says exactly how many. Each slot also records the absolute position of its episode's first slot,
+which is all that frame stacking needs: the stack for slot ``p`` is the frames at
+``max(p - k + 1 + j, episode_start)`` for j = 0..k-1, i.e. the first frame is repeated at an
+episode's start and a stack never crosses an episode boundary.
+
+Ring semantics. Positions are absolute (monotonic) counters; slot = position % capacity. When full,
+the oldest slot is overwritten. A transition is sampled only if every frame it needs is still
+stored: an episode that lost its start keeps its transitions whose k-frame stacks are intact and
+drops the (at most k - 1) others.
+
+Terminated vs truncated are separate flags (terminated: no future value; truncated: bootstrap from
+next_obs). n-step returns and PCL sequences stop at the first episode end, and at the newest stored
+step of a still-running episode (a shorter window, which ``nstep_discount = γ^m`` accounts for).
+
+Demonstrations live in their own ``ReplayBuffer(..., is_demo=True)`` instance that online data is
+never added to; every sample from it has ``is_demo = 1``, and it refuses to overwrite (adding more
+than ``capacity`` slots raises), so demonstrations are never lost.
+
+Hot paths (``sample``, ``sample_sequences``) are vectorised numpy index arithmetic: no Python loop
+per sampled element.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nac_ros.batch import Batch, SequenceBatch
+
+_FORMAT_VERSION = 1
+# Rejection sampling draws uniform slots and keeps sampleable ones; after this many rounds
+# (only reachable when most slots are unusable, e.g. tiny buffers of 1-step episodes) it falls back
+# to enumerating the sampleable positions, which is exact but O(capacity).
+_REJECTION_ROUNDS = 4
+
+
+class ReplayBuffer:
+    """Ring replay buffer with index-based frame stacking (module docstring has the layout)."""
+
+    def __init__(
+        self,
+        capacity: int,
+        obs_shape: tuple,
+        obs_dtype: np.dtype,
+        frame_stack: int = 1,
+        is_demo: bool = False,
+    ) -> None:
+        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 2:
+            raise ValueError(f"capacity must be an int >= 2 (slots), got {capacity!r}")
+        if isinstance(frame_stack, bool) or not isinstance(frame_stack, (int, np.integer)) or frame_stack < 1:
+            raise ValueError(f"frame_stack must be an int >= 1, got {frame_stack!r}")
+        try:
+            shape = tuple(int(d) for d in obs_shape)
+        except TypeError:
+            raise ValueError(f"obs_shape must be a tuple of ints, got {obs_shape!r}") from None
+        if any(d <= 0 for d in shape):
+            raise ValueError(f"obs_shape must have positive dimensions, got {obs_shape!r}")
+        try:
+            dtype = np.dtype(obs_dtype)
+        except TypeError:
+            raise ValueError(f"obs_dtype must be a numpy dtype, got {obs_dtype!r}") from None
+        if dtype.kind not in "biuf":
+            raise ValueError(f"obs_dtype must be a bool/int/uint/float dtype, got {dtype}")
+
+        self.capacity = int(capacity)
+        self.obs_shape = shape
+        self.obs_dtype = dtype
+        self.frame_stack = int(frame_stack)
+        self.is_demo = bool(is_demo)
+
+        n = self.capacity
+        # np.zeros is lazily backed by the OS: untouched slots cost no physical memory.
+        self._obs = np.zeros((n, *shape), dtype=dtype)
+        self._action = np.zeros(n, dtype=np.int32)
+        self._reward = np.zeros(n, dtype=np.float32)
+        self._behaviour_prob = np.full(n, np.nan, dtype=np.float32)
+        self._terminated = np.zeros(n, dtype=bool)
+        self._truncated = np.zeros(n, dtype=bool)
+        self._has_step = np.zeros(n, dtype=bool)  # slot p carries a step to slot p + 1
+        self._episode_start = np.zeros(n, dtype=np.int64)  # absolute position of the episode's first slot
+
+        self._next_pos = 0  # absolute position of the next slot to write
+        self._episode_open = False  # the newest slot is the current observation of a running episode
+        self._num_steps = 0  # slots with _has_step set (all of them are still stored)
+
+    # ------------------------------------------------------------------ writing
+
+    def start_episode(self, obs) -> None:
+        """Begin an episode at its reset observation.
+
+        If the previous episode is still open it is closed as truncated (it stopped without a
+        terminal, so its last step bootstraps); an open episode with no step yet is replaced.
+        """
+        frame = self._check_obs(obs, "obs")
+        if self._open_without_step():  # no step yet: reuse its slot
+            self._next_pos -= 1
+        else:
+            self._check_demo_room(1)
+            if self._episode_open:
+                self._truncated[(self._next_pos - 2) % self.capacity] = True
+        start = self._next_pos
+        self._write_slot(frame, start)
+        self._episode_open = True
+
+    def add(
+        self,
+        action: int,
+        reward: float,
+        next_obs,
+        terminated: bool,
+        truncated: bool,
+        behaviour_prob: float = float("nan"),
+    ) -> None:
+        """Record one step from the last observation; after an episode end call ``start_episode``."""
+        if not self._episode_open:
+            raise ValueError("add() needs an open episode: call start_episode(obs) first "
+                             "(also after a step with terminated or truncated)")
+        a = self._check_action(action, "action")
+        r = float(reward)
+        if not np.isfinite(r):
+            raise ValueError(f"reward must be finite, got {reward!r}")
+        mu = self._check_prob(behaviour_prob, "behaviour_prob")
+        frame = self._check_obs(next_obs, "next_obs")
+        self._check_demo_room(1)
+        p = self._next_pos - 1
+        s = p % self.capacity
+        self._action[s] = a
+        self._reward[s] = r
+        self._behaviour_prob[s] = mu
+        self._terminated[s] = bool(terminated)
+        self._truncated[s] = bool(truncated)
+        self._has_step[s] = True
+        self._num_steps += 1
+        self._write_slot(frame, self._episode_start[s])
+        if terminated or truncated:
+            self._episode_open = False
+
+    def add_episode(self, observations, actions, rewards, terminated: bool, truncated: bool,
+                    behaviour_probs=None) -> None:
+        """Record a whole episode (``len(observations) == len(actions) + 1``) in one vectorised write.
+
+        ``terminated``/``truncated`` describe how it ended; with both False it is stored as a
+        finished-but-open-ended episode (its last step bootstraps like a truncation, but is not
+        flagged as one). Any open episode is closed first, as in ``start_episode``.
+        """
+        obs = np.asarray(observations)
+        if obs.shape[1:] != self.obs_shape:
+            raise ValueError(f"observations must have shape (T+1, {', '.join(map(str, self.obs_shape))}) "
+                             f"for obs_shape {self.obs_shape}, got {obs.shape}")
+        obs = self._cast_obs(obs, "observations")
+        act = np.asarray(actions)
+        if act.ndim != 1 or act.shape[0] + 1 != obs.shape[0]:
+            raise ValueError(f"actions must be 1-D with len(observations) - 1 = {obs.shape[0] - 1} "
+                             f"entries, got shape {act.shape}")
+        if act.shape[0] == 0:
+            raise ValueError("an episode needs at least one step (got 1 observation, 0 actions)")
+        if act.dtype.kind == "f":
+            if not np.all(np.isfinite(act)) or np.any(act != np.round(act)):
+                raise ValueError("actions must be integers")
+        elif act.dtype.kind not in "iub":
+            raise ValueError(f"actions must be integers, got dtype {act.dtype}")
+        if np.any(act < 0):
+            raise ValueError(f"actions must be >= 0, got min {act.min()}")
+        rew = np.asarray(rewards, dtype=np.float64)
+        if rew.shape != act.shape:
+            raise ValueError(f"rewards must have shape {act.shape} like actions, got {rew.shape}")
+        if not np.all(np.isfinite(rew)):
+            raise ValueError("rewards must be finite")
+        if behaviour_probs is None:
+            mu = np.full(act.shape, np.nan, dtype=np.float32)
+        else:
+            mu = np.asarray(behaviour_probs, dtype=np.float64)
+            if mu.shape != act.shape:
+                raise ValueError(f"behaviour_probs must have shape {act.shape} like actions, got {mu.shape}")
+            ok = np.isnan(mu) | ((mu > 0) & (mu <= 1))
+            if not np.all(ok):
+                raise ValueError("behaviour_probs must be in (0, 1] or NaN")
+        num_slots = obs.shape[0]
+        self._check_demo_room(num_slots - int(self._open_without_step()))
+        self.start_episode(obs[0])  # closes an open episode, writes the reset observation
+        start = self._next_pos - 1
+        t = act.shape[0]
+        # Only the newest `capacity` slots survive an episode longer than the ring.
+        first_kept = max(0, num_slots - self.capacity)
+        pos = start + np.arange(first_kept, num_slots)
+        slots = pos % self.capacity
+        self._num_steps -= int(self._has_step[slots].sum())
+        self._obs[slots] = obs[first_kept:]
+        self._episode_start[slots] = start
+        step_idx = np.arange(first_kept, t)
+        step_slots = slots[:-1]
+        self._action[step_slots] = act[step_idx]
+        self._reward[step_slots] = rew[step_idx]
+        self._behaviour_prob[step_slots] = mu[step_idx]
+        self._terminated[step_slots] = False
+        self._truncated[step_slots] = False
+        self._has_step[step_slots] = True
+        last = slots[-1]
+        self._has_step[last] = False
+        self._behaviour_prob[last] = np.nan
+        self._terminated[last] = self._truncated[last] = False
+        self._terminated[step_slots[-1]] = bool(terminated)
+        self._truncated[step_slots[-1]] = bool(truncated)
+        self._num_steps += len(step_slots)
+        self._next_pos = start + num_slots
+        self._episode_open = False
+
+    def _open_without_step(self) -> bool:
+        last = self._next_pos - 1
+        return self._episode_open and int(self._episode_start[last % self.capacity]) == last
+
+    def _check_demo_room(self, new_slots: int) -> None:
+        if self.is_demo and self._next_pos + new_slots > self.capacity:
+            raise ValueError(f"demo buffer is full (capacity {self.capacity} slots, {self._next_pos} used, "
+                             f"{new_slots} more needed): demonstrations are never overwritten; "
+                             f"construct it with a larger capacity")
+
+    def _write_slot(self, frame: np.ndarray, episode_start: int) -> None:
+        s = self._next_pos % self.capacity
+        if self._has_step[s]:  # evict the oldest step
+            self._num_steps -= 1
+        self._obs[s] = frame
+        self._episode_start[s] = episode_start
+        self._has_step[s] = False
+        self._terminated[s] = self._truncated[s] = False
+        self._behaviour_prob[s] = np.nan
+        self._next_pos += 1
+
+    # ------------------------------------------------------------------ validation
+
+    def _cast_obs(self, arr: np.ndarray, name: str) -> np.ndarray:
+        if not np.can_cast(arr.dtype, self.obs_dtype, casting="same_kind"):
+            raise ValueError(f"{name} has dtype {arr.dtype}, which does not convert safely to the "
+                             f"buffer's obs_dtype {self.obs_dtype}")
+        if arr.dtype != self.obs_dtype:
+            if self.obs_dtype.kind in "iu" and arr.size:
+                info = np.iinfo(self.obs_dtype)
+                if arr.min() < info.min or arr.max() > info.max:
+                    raise ValueError(f"{name} has values outside the range of obs_dtype {self.obs_dtype}")
+            arr = arr.astype(self.obs_dtype)
+        return arr
+
+    def _check_obs(self, obs, name: str) -> np.ndarray:
+        arr = np.asarray(obs)
+        if arr.shape != self.obs_shape:
+            raise ValueError(f"{name} must have shape {self.obs_shape}, got {arr.shape}")
+        return self._cast_obs(arr, name)
+
+    @staticmethod
+    def _check_action(action, name: str) -> int:
+        try:
+            a = int(action)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be an int >= 0, got {action!r}") from None
+        if a != action or a < 0:
+            raise ValueError(f"{name} must be an int >= 0, got {action!r}")
+        return a
+
+    @staticmethod
+    def _check_prob(p, name: str) -> float:
+        mu = float(p)
+        if not (np.isnan(mu) or 0.0 < mu <= 1.0):
+            raise ValueError(f"{name} must be in (0, 1] or NaN (unknown), got {p!r}")
+        return mu
+
+    # ------------------------------------------------------------------ indexing
+
+    @property
+    def _oldest(self) -> int:
+        """Absolute position of the oldest stored slot."""
+        return max(0, self._next_pos - self.capacity)
+
+    def _sampleable(self, pos: np.ndarray) -> np.ndarray:
+        """Which absolute positions start a transition whose every frame is still stored."""
+        oldest = self._oldest
+        s = pos % self.capacity
+        stack_start = np.maximum(pos - (self.frame_stack - 1), self._episode_start[s])
+        return (pos >= oldest) & (pos <= self._next_pos - 2) & self._has_step[s] & (stack_start >= oldest)
+
+    def _sampleable_positions(self) -> np.ndarray:
+        pos = np.arange(self._oldest, self._next_pos, dtype=np.int64)
+        return pos[self._sampleable(pos)]
+
+    def __len__(self) -> int:
+        """Number of sampleable transitions."""
+        # Every slot with a step is stored; only the first k - 1 stored slots can have lost part of
+        # their frame stack (their episode started before the oldest stored slot).
+        oldest = self._oldest
+        head = np.arange(oldest, min(oldest + self.frame_stack - 1, self._next_pos), dtype=np.int64)
+        s = head % self.capacity
+        lost = self._has_step[s] & (np.maximum(head - (self.frame_stack - 1), self._episode_start[s]) < oldest)
+        return self._num_steps - int(lost.sum())
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the buffer's arrays (allocated size; the OS backs untouched pages lazily)."""
+        return sum(a.nbytes for a in self._arrays().values())
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        return {"obs": self._obs, "action": self._action, "reward": self._reward,
+                "behaviour_prob": self._behaviour_prob, "terminated": self._terminated,
+                "truncated": self._truncated, "has_step": self._has_step,
+                "episode_start": self._episode_start}
+
+    def _draw_positions(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        if self._num_steps == 0 or len(self) == 0:
+            raise ValueError("cannot sample from an empty replay buffer (no complete transition stored)")
+        lo, hi = self._oldest, self._next_pos - 1  # candidate step positions lo..hi-1
+        out = np.empty(0, dtype=np.int64)
+        for _ in range(_REJECTION_ROUNDS):
+            cand = rng.integers(lo, hi, size=2 * batch_size, dtype=np.int64)
+            out = np.concatenate([out, cand[self._sampleable(cand)]])
+            if out.shape[0] >= batch_size:
+                return out[:batch_size]
+        valid = self._sampleable_positions()
+        return valid[rng.integers(0, valid.shape[0], size=batch_size)]
+
+    def _stacked(self, pos: np.ndarray) -> np.ndarray:
+        """Observations at absolute positions ``pos`` (any shape), frame-stacked when k > 1."""
+        k = self.frame_stack
+        if k == 1:
+            return self._obs[pos % self.capacity]
+        start = self._episode_start[pos % self.capacity]
+        idx = np.maximum(pos[..., None] + np.arange(1 - k, 1), start[..., None])  # (..., k)
+        return self._obs[idx % self.capacity]
+
+    def _window(self, pos: np.ndarray, length: int):
+        """Steps pos..pos+length-1, cut at the first episode end or the newest stored step.
+
+        Returns (step positions (B, L), alive mask (B, L) bool, steps m (B,)).
+        """
+        steps = pos[:, None] + np.arange(length)
+        s = steps % self.capacity
+        written = (steps <= self._next_pos - 2) & self._has_step[s]
+        ended = self._terminated[s] | self._truncated[s]
+        cont = written.copy()
+        cont[:, 1:] &= ~ended[:, :-1]
+        alive = np.logical_and.accumulate(cont, axis=1)
+        return steps, alive, alive.sum(axis=1)
+
+    # ------------------------------------------------------------------ sampling
+
+    def _batch(self, pos: np.ndarray, n_step: int, gamma: float, is_demo: bool) -> Batch:
+        if isinstance(n_step, bool) or not isinstance(n_step, (int, np.integer)) or n_step < 1:
+            raise ValueError(f"n_step must be an int >= 1, got {n_step!r}")
+        if not 0.0 <= float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}")
+        g = float(gamma)
+        s = pos % self.capacity
+        obs = torch.from_numpy(self._stacked(pos))
+        next_obs = torch.from_numpy(self._stacked(pos + 1))
+        terminated = self._terminated[s].astype(np.float32)
+        reward = self._reward[s]
+        if n_step == 1:
+            nstep_return = torch.from_numpy(reward.copy())
+            nstep_next_obs = next_obs
+            nstep_discount = g * (1.0 - terminated)
+        else:
+            steps, alive, m = self._window(pos, n_step)
+            ss = steps % self.capacity
+            discounts = g ** np.arange(n_step, dtype=np.float64)
+            nstep_return = torch.from_numpy(
+                (np.where(alive, self._reward[ss], 0.0) * discounts).sum(axis=1).astype(np.float32))
+            nstep_next_obs = torch.from_numpy(self._stacked(pos + m))
+            term_within = (alive & self._terminated[ss]).any(axis=1)
+            nstep_discount = np.where(term_within, 0.0, g ** m.astype(np.float64))
+        demo = float(self.is_demo or is_demo)
+        b = pos.shape[0]
+        return Batch(
+            obs=obs,
+            action=torch.from_numpy(self._action[s].astype(np.int64)),
+            reward=torch.from_numpy(reward.copy()),
+            next_obs=next_obs,
+            terminated=torch.from_numpy(terminated),
+            truncated=torch.from_numpy(self._truncated[s].astype(np.float32)),
+            behaviour_prob=torch.from_numpy(self._behaviour_prob[s].copy()),
+            is_demo=torch.full((b,), demo, dtype=torch.float32),
+            nstep_return=nstep_return,
+            nstep_next_obs=nstep_next_obs,
+            nstep_discount=torch.from_numpy(np.asarray(nstep_discount, dtype=np.float32)),
+        )
+
+    def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.99,
+               is_demo: bool = False) -> Batch:
+        """Uniform sample of transitions. ``is_demo`` (or a demo buffer) sets ``Batch.is_demo = 1``."""
+        return self._batch(self._draw_positions(batch_size, rng), n_step, gamma, is_demo)
+
+    def all_transitions(self, n_step: int = 1, gamma: float = 0.99, is_demo: bool = False) -> Batch:
+        """Every sampleable transition, oldest first (for small buffers / full-batch training)."""
+        pos = self._sampleable_positions()
+        if pos.shape[0] == 0:
+            raise ValueError("the replay buffer holds no complete transition")
+        return self._batch(pos, n_step, gamma, is_demo)
+
+    def sample_sequences(self, batch_size: int, length: int, rng: np.random.Generator,
+                         is_demo: bool = False) -> SequenceBatch:
+        """Sub-trajectories of up to ``length`` steps from uniform start transitions (for PCL).
+
+        A window stops at its episode's end (or the newest stored step); after the last real step
+        actions/rewards are 0, mask 0, and observations repeat the one after the last real step.
+        """
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
+            raise ValueError(f"length must be an int >= 1, got {length!r}")
+        pos = self._draw_positions(batch_size, rng)
+        steps, alive, m = self._window(pos, int(length))
+        ss = steps % self.capacity
+        obs_pos = pos[:, None] + np.minimum(np.arange(length + 1), m[:, None])
+        term = (alive & self._terminated[ss]).any(axis=1)
+        demo = float(self.is_demo or is_demo)
+        return SequenceBatch(
+            obs=torch.from_numpy(self._stacked(obs_pos)),
+            action=torch.from_numpy(np.where(alive, self._action[ss], 0).astype(np.int64)),
+            reward=torch.from_numpy(np.where(alive, self._reward[ss], 0.0).astype(np.float32)),
+            mask=torch.from_numpy(alive.astype(np.float32)),
+            terminated=torch.from_numpy(term.astype(np.float32)),
+            last_index=torch.from_numpy(m.astype(np.int64)),
+            is_demo=torch.full((pos.shape[0],), demo, dtype=torch.float32),
+        )
+
+    # ------------------------------------------------------------------ persistence
+
+    def save(self, path) -> None:
+        """Write the buffer to ``path`` (an .npz, no pickle), atomically (tmp file + rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = np.array([_FORMAT_VERSION, self.capacity, self.frame_stack, int(self.is_demo),
+                         self._next_pos, int(self._episode_open), self._num_steps], dtype=np.int64)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, meta=meta, obs_shape=np.array(self.obs_shape, dtype=np.int64),
+                         obs_dtype=np.array(self.obs_dtype.str), **self._arrays())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path) -> "ReplayBuffer":
+        """Read a buffer written by :meth:`save`."""
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"replay file {path} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except Exception as e:  # truncated zip, bad header, pickled content ...
+            raise ValueError(f"replay file {path} is not a readable replay buffer: {e}") from e
+        required = {"meta", "obs_shape", "obs_dtype", "obs", "action", "reward", "behaviour_prob",
+                    "terminated", "truncated", "has_step", "episode_start"}
+        missing = required - set(arrays)
+        if missing:
+            raise ValueError(f"replay file {path} lacks arrays {sorted(missing)}")
+        meta = arrays["meta"]
+        if meta.shape != (7,) or int(meta[0]) != _FORMAT_VERSION:
+            raise ValueError(f"replay file {path} has an unknown format (meta {meta.tolist()})")
+        _, capacity, frame_stack, is_demo, next_pos, episode_open, num_steps = (int(x) for x in meta)
+        buf = cls(capacity, tuple(arrays["obs_shape"].tolist()), np.dtype(str(arrays["obs_dtype"])),
+                  frame_stack, is_demo=bool(is_demo))
+        for name, arr in buf._arrays().items():
+            if arrays[name].shape != arr.shape or arrays[name].dtype != arr.dtype:
+                raise ValueError(f"replay file {path}: array {name} has shape {arrays[name].shape} "
+                                 f"dtype {arrays[name].dtype}, expected {arr.shape} {arr.dtype}")
+            arr[...] = arrays[name]
+        buf._next_pos, buf._episode_open, buf._num_steps = next_pos, bool(episode_open), num_steps
+        return buf
+
+    def __repr__(self) -> str:
+        return (f"ReplayBuffer(capacity={self.capacity}, obs_shape={self.obs_shape}, "
+                f"obs_dtype={self.obs_dtype}, frame_stack={self.frame_stack}, is_demo={self.is_demo}, "
+                f"len={len(self)})")

@@ -1,0 +1,324 @@
+"""Replay buffer: hand-checked stacking, wraparound, n-step, sequences, demo flag, persistence.
+
+Observations in most tests are int64 scalars named after their episode and step (e.g. 203 = episode 2,
+step 3), so every expected stack can be read off by hand.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nac_ros.batch import Batch, SequenceBatch
+from nac_ros.replay import ReplayBuffer
+
+
+def scalar_buffer(capacity=20, frame_stack=1, **kw) -> ReplayBuffer:
+    return ReplayBuffer(capacity, (), np.int64, frame_stack=frame_stack, **kw)
+
+
+def add_steps(buf: ReplayBuffer, episode: int, steps: int, terminated=False, truncated=False, reward0=1.0):
+    """Episode `episode` with observations 100*episode + t, action t, reward reward0 + t."""
+    buf.start_episode(100 * episode)
+    for t in range(steps):
+        last = t == steps - 1
+        buf.add(t, reward0 + t, 100 * episode + t + 1, terminated=terminated and last,
+                truncated=truncated and last)
+
+
+# ---------------------------------------------------------------- stacking
+
+
+def test_stacking_repeats_first_frame_and_never_crosses_episodes():
+    buf = scalar_buffer(frame_stack=3)
+    add_steps(buf, 1, 3, terminated=True)
+    add_steps(buf, 2, 2, truncated=True)
+    b = buf.all_transitions()
+    assert len(buf) == 5
+    assert b.obs.tolist() == [[100, 100, 100], [100, 100, 101], [100, 101, 102],
+                              [200, 200, 200], [200, 200, 201]]
+    assert b.next_obs.tolist() == [[100, 100, 101], [100, 101, 102], [101, 102, 103],
+                                   [200, 200, 201], [200, 201, 202]]
+    assert b.obs.dtype == torch.int64 and b.obs.shape == (5, 3)
+
+
+def test_pixel_frames_keep_uint8_and_stack_shape():
+    buf = ReplayBuffer(50, (84, 84), np.uint8, frame_stack=4)
+    frames = [np.full((84, 84), v, dtype=np.uint8) for v in range(6)]
+    buf.add_episode(frames, [0, 1, 2, 3, 4], [0.0] * 5, terminated=True, truncated=False)
+    b = buf.sample(8, np.random.default_rng(0))
+    assert b.obs.dtype == torch.uint8 and b.obs.shape == (8, 4, 84, 84)
+    assert b.next_obs.shape == (8, 4, 84, 84)
+    # each frame is constant; the stack of step a is frames max(a-3..a, 0)
+    for a, obs, nxt in zip(b.action.tolist(), b.obs, b.next_obs):
+        assert obs[:, 0, 0].tolist() == [max(a + j, 0) for j in range(-3, 1)]
+        assert nxt[:, 0, 0].tolist() == [max(a + 1 + j, 0) for j in range(-3, 1)]
+
+
+def test_frames_stored_once():
+    buf = ReplayBuffer(1000, (84, 84), np.uint8, frame_stack=4)
+    frame_bytes = 84 * 84 * 1000
+    assert frame_bytes <= buf.nbytes < frame_bytes + 1000 * 40  # per slot: 1 frame + < 40 bytes
+
+
+# ---------------------------------------------------------------- ring / wraparound
+
+
+def test_wraparound_drops_transitions_whose_stack_was_overwritten():
+    # capacity 8 slots, k = 3. Episode 1: 4 steps (slots 0..4), episode 2: 5 steps (positions 5..10).
+    buf = scalar_buffer(capacity=8, frame_stack=3)
+    add_steps(buf, 1, 4, terminated=True)
+    add_steps(buf, 2, 5, terminated=True)
+    # positions 0..10 written, oldest stored = 3: obs 103, 104 | 200..205.
+    # Step at position 3 (obs 103) needs frames 101, 102 (gone) -> dropped. Position 4 has no step.
+    b = buf.all_transitions()
+    assert len(buf) == 5
+    assert b.obs.tolist() == [[200, 200, 200], [200, 200, 201], [200, 201, 202], [201, 202, 203],
+                              [202, 203, 204]]
+    assert b.action.tolist() == [0, 1, 2, 3, 4]
+    # One more episode overwrites the start of episode 2: its first step keeps needing 200.
+    add_steps(buf, 3, 2, terminated=True)  # positions 11..13, oldest stored = 6 (obs 201)
+    b = buf.all_transitions()
+    # episode 2 steps at positions 6..9 (obs 201..204); stacks of 201 and 202 need 200 (overwritten)
+    assert b.obs.tolist() == [[201, 202, 203], [202, 203, 204], [300, 300, 300], [300, 300, 301]]
+    assert len(buf) == 4
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        s = buf.sample(16, rng)
+        assert set(s.obs[:, 0].tolist()) <= {201, 202, 300}
+
+
+def test_episode_longer_than_capacity_keeps_newest_slots():
+    buf = scalar_buffer(capacity=5, frame_stack=2)
+    buf.add_episode(np.arange(10), np.arange(9), np.zeros(9), terminated=True, truncated=False)
+    # newest 5 slots: observations 5..9; steps at 5..8; step 5 needs frame 4 (gone).
+    b = buf.all_transitions()
+    assert b.obs.tolist() == [[5, 6], [6, 7], [7, 8]]
+    assert b.terminated.tolist() == [0.0, 0.0, 1.0]
+    assert len(buf) == 3
+
+
+def test_len_counts_transitions_not_slots():
+    buf = scalar_buffer(capacity=100)
+    assert len(buf) == 0
+    buf.start_episode(0)
+    assert len(buf) == 0
+    add_steps(buf, 1, 3)  # closes the open step-less episode by reusing its slot
+    assert len(buf) == 3
+
+
+# ---------------------------------------------------------------- n-step
+
+
+def test_nstep_stops_at_terminal_and_bootstraps_at_truncation():
+    gamma = 0.5
+    buf = scalar_buffer(frame_stack=1)
+    add_steps(buf, 1, 3, terminated=True)  # rewards 1, 2, 3
+    add_steps(buf, 2, 4, truncated=True)  # rewards 1, 2, 3, 4
+    b = buf.all_transitions(n_step=3, gamma=gamma)
+    # episode 1: 1 + .5*2 + .25*3 = 2.75 (terminal in window), 2 + .5*3 = 3.5, 3
+    # episode 2: 1 + 1 + .75 = 2.75 (full window, γ^3), 2 + 1.5 + 1 = 4.5 (full), 3 + 2 = 5 (trunc), 4
+    assert b.nstep_return.tolist() == [2.75, 3.5, 3.0, 2.75, 4.5, 5.0, 4.0]
+    assert b.nstep_discount.tolist() == [0.0, 0.0, 0.0, 0.125, 0.125, 0.25, 0.5]
+    assert b.nstep_next_obs.tolist() == [103, 103, 103, 203, 204, 204, 204]
+    assert b.terminated.tolist() == [0, 0, 1, 0, 0, 0, 0]
+    assert b.truncated.tolist() == [0, 0, 0, 0, 0, 0, 1]
+    # 1-step fields and n_step=1 defaults
+    one = buf.all_transitions(n_step=1, gamma=gamma)
+    assert torch.equal(one.nstep_return, one.reward)
+    assert torch.equal(one.nstep_next_obs, one.next_obs)
+    assert one.nstep_discount.tolist() == [0.5, 0.5, 0.0, 0.5, 0.5, 0.5, 0.5]
+
+
+def test_nstep_window_of_running_episode_stops_at_newest_step():
+    buf = scalar_buffer()
+    add_steps(buf, 1, 2)  # still open: rewards 1, 2; newest obs 102
+    b = buf.all_transitions(n_step=5, gamma=0.5)
+    assert b.nstep_return.tolist() == [2.0, 2.0]
+    assert b.nstep_discount.tolist() == [0.25, 0.5]
+    assert b.nstep_next_obs.tolist() == [102, 102]
+
+
+def test_nstep_with_frame_stack_stacks_within_episode():
+    buf = scalar_buffer(frame_stack=2)
+    add_steps(buf, 1, 2, terminated=True)
+    b = buf.all_transitions(n_step=10, gamma=0.9)
+    assert b.nstep_next_obs.tolist() == [[101, 102], [101, 102]]
+    assert b.nstep_return.tolist() == pytest.approx([1 + 0.9 * 2, 2.0])
+
+
+# ---------------------------------------------------------------- sequences
+
+
+def test_sequences_pad_after_episode_end():
+    buf = scalar_buffer(frame_stack=2)
+    add_steps(buf, 1, 2, terminated=True)  # two steps, rewards 1, 2
+    seq = buf.sample_sequences(32, 3, np.random.default_rng(0))
+    assert isinstance(seq, SequenceBatch)
+    assert seq.obs.shape == (32, 4, 2)
+    starts = seq.action[:, 0].tolist()
+    assert set(starts) == {0, 1}
+    for i, a0 in enumerate(starts):
+        if a0 == 0:
+            assert seq.obs[i].tolist() == [[100, 100], [100, 101], [101, 102], [101, 102]]
+            assert seq.action[i].tolist() == [0, 1, 0]
+            assert seq.reward[i].tolist() == [1.0, 2.0, 0.0]
+            assert seq.mask[i].tolist() == [1.0, 1.0, 0.0]
+            assert seq.last_index[i].item() == 2
+        else:
+            assert seq.obs[i].tolist() == [[100, 101], [101, 102], [101, 102], [101, 102]]
+            assert seq.reward[i].tolist() == [2.0, 0.0, 0.0]
+            assert seq.mask[i].tolist() == [1.0, 0.0, 0.0]
+            assert seq.last_index[i].item() == 1
+        assert seq.terminated[i].item() == 1.0
+
+
+def test_sequences_full_window_not_terminated():
+    buf = scalar_buffer()
+    add_steps(buf, 1, 5, truncated=True)
+    seq = buf.sample_sequences(16, 2, np.random.default_rng(3))
+    for i in range(16):
+        a0 = seq.action[i, 0].item()
+        if a0 <= 3:  # both steps real, no end inside
+            assert seq.mask[i].tolist() == [1.0, 1.0]
+            assert seq.obs[i].tolist() == [100 + a0, 101 + a0, 102 + a0]
+        assert seq.terminated[i].item() == 0.0  # truncated, never terminated
+
+
+# ---------------------------------------------------------------- demo flag and sampling
+
+
+def test_demo_flag_on_every_sample_of_a_demo_buffer():
+    demo = scalar_buffer(is_demo=True)
+    online = scalar_buffer()
+    add_steps(demo, 1, 3, terminated=True)
+    add_steps(online, 2, 3, terminated=True)
+    rng = np.random.default_rng(0)
+    assert demo.sample(8, rng).is_demo.tolist() == [1.0] * 8
+    assert demo.sample_sequences(4, 2, rng).is_demo.tolist() == [1.0] * 4
+    assert demo.all_transitions().is_demo.tolist() == [1.0] * 3
+    assert online.sample(8, rng).is_demo.tolist() == [0.0] * 8
+    assert online.sample(8, rng, is_demo=True).is_demo.tolist() == [1.0] * 8
+    mixed = Batch.cat([demo.sample(2, rng), online.sample(3, rng)])
+    assert mixed.is_demo.tolist() == [1, 1, 0, 0, 0]
+
+
+def test_demo_buffer_never_overwrites():
+    demo = scalar_buffer(capacity=6, is_demo=True)
+    add_steps(demo, 1, 3, terminated=True)  # 4 slots
+    with pytest.raises(ValueError, match="demo buffer is full"):
+        demo.add_episode([200, 201, 202], [0, 1], [0.0, 0.0], True, False)  # would need 3 more
+    assert demo.all_transitions().obs.tolist() == [100, 101, 102]
+    demo.start_episode(200)
+    demo.add(0, 0.0, 201, True, False)  # exactly fills 6 slots
+    with pytest.raises(ValueError, match="demo buffer is full"):
+        demo.start_episode(300)
+    assert len(demo) == 4
+
+
+def test_sampling_is_seeded_and_uniform():
+    buf = scalar_buffer(capacity=1000)
+    for e in range(10):
+        add_steps(buf, e, 10, terminated=True)
+    a = buf.sample(64, np.random.default_rng(7))
+    b = buf.sample(64, np.random.default_rng(7))
+    assert torch.equal(a.obs, b.obs) and torch.equal(a.action, b.action)
+    counts = np.bincount(buf.sample(20000, np.random.default_rng(0)).action.numpy(), minlength=10)
+    assert counts.min() > 1700 and counts.max() < 2300  # 2000 expected per step index
+
+
+def test_behaviour_prob_round_trip_and_default_nan():
+    buf = scalar_buffer()
+    buf.start_episode(0)
+    buf.add(1, 0.0, 1, False, False, behaviour_prob=0.25)
+    buf.add(2, 0.0, 2, True, False)
+    mu = buf.all_transitions().behaviour_prob
+    assert mu[0].item() == 0.25 and torch.isnan(mu[1])
+
+
+def test_start_episode_on_open_episode_truncates_it():
+    buf = scalar_buffer()
+    add_steps(buf, 1, 2)  # left open
+    add_steps(buf, 2, 1, terminated=True)
+    b = buf.all_transitions(n_step=3, gamma=1.0)
+    assert b.truncated.tolist() == [0.0, 1.0, 0.0]
+    assert b.nstep_next_obs.tolist() == [102, 102, 201]
+
+
+# ---------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(capacity=1, obs_shape=(), obs_dtype=np.int64), "capacity"),
+    (dict(capacity=10, obs_shape=(), obs_dtype=np.int64, frame_stack=0), "frame_stack"),
+    (dict(capacity=10, obs_shape=(0, 3), obs_dtype=np.uint8), "obs_shape"),
+    (dict(capacity=10, obs_shape=(3,), obs_dtype=object), "obs_dtype"),
+])
+def test_bad_constructor_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ReplayBuffer(**kwargs)
+
+
+def test_bad_inputs_name_the_parameter():
+    buf = ReplayBuffer(10, (84, 84), np.uint8, frame_stack=4)
+    with pytest.raises(ValueError, match="start_episode"):
+        buf.add(0, 0.0, np.zeros((84, 84), np.uint8), False, False)
+    with pytest.raises(ValueError, match="obs must have shape"):
+        buf.start_episode(np.zeros((84, 85), np.uint8))
+    with pytest.raises(ValueError, match="obs has dtype float"):
+        buf.start_episode(np.zeros((84, 84), np.float32))
+    buf.start_episode(np.zeros((84, 84), np.uint8))
+    frame = np.zeros((84, 84), np.uint8)
+    with pytest.raises(ValueError, match="action"):
+        buf.add(-1, 0.0, frame, False, False)
+    with pytest.raises(ValueError, match="reward"):
+        buf.add(0, float("nan"), frame, False, False)
+    with pytest.raises(ValueError, match="behaviour_prob"):
+        buf.add(0, 0.0, frame, False, False, behaviour_prob=1.5)
+    with pytest.raises(ValueError, match="empty"):
+        buf.sample(4, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="actions must be 1-D"):
+        buf.add_episode(np.zeros((3, 84, 84), np.uint8), [0, 1, 2], [0.0] * 3, True, False)
+    buf.add(0, 0.0, frame, False, False)
+    with pytest.raises(ValueError, match="n_step"):
+        buf.sample(4, np.random.default_rng(0), n_step=0)
+    with pytest.raises(ValueError, match="batch_size"):
+        buf.sample(0, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="rng"):
+        buf.sample(4, 0)
+
+
+# ---------------------------------------------------------------- persistence
+
+
+def test_save_load_round_trip(tmp_path):
+    buf = ReplayBuffer(12, (2, 2), np.uint8, frame_stack=2, is_demo=True)
+    for e in range(2):
+        obs = np.arange(5 * 4, dtype=np.uint8).reshape(5, 2, 2) + 40 * e
+        buf.add_episode(obs, [1, 2, 3, 4], [0.5, 1.0, 1.5, 2.0], terminated=e == 0, truncated=e == 1,
+                        behaviour_probs=[0.5] * 4)
+    path = tmp_path / "demo.npz"
+    buf.save(path)
+    loaded = ReplayBuffer.load(path)
+    assert (loaded.capacity, loaded.obs_shape, loaded.obs_dtype, loaded.frame_stack, loaded.is_demo) == \
+        (12, (2, 2), np.dtype(np.uint8), 2, True)
+    assert len(loaded) == len(buf) == 8
+    a, b = buf.all_transitions(n_step=3), loaded.all_transitions(n_step=3)
+    for name in Batch.__dataclass_fields__:
+        assert torch.equal(getattr(a, name), getattr(b, name)) or name == "behaviour_prob"
+    assert torch.equal(a.behaviour_prob, b.behaviour_prob)
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    assert torch.equal(buf.sample(16, r1).obs, loaded.sample(16, r2).obs)
+
+
+def test_load_errors_name_the_file(tmp_path):
+    with pytest.raises(ValueError, match="missing.npz"):
+        ReplayBuffer.load(tmp_path / "missing.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz"):
+        ReplayBuffer.load(bad)
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(3))
+    with pytest.raises(ValueError, match="lacks arrays"):
+        ReplayBuffer.load(other)
