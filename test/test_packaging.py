@@ -1,0 +1,63 @@
+"""colcon build of the package in the test venv, then start each executable the way `ros2 run` finds it."""
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rosgraph import ROOT, ros_env
+
+NODES = ["recorder_node", "teleop_node"]
+CLIS = ["nac-sim-demo", "nac-gridworld"]
+
+
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory):
+    base = tmp_path_factory.mktemp("colcon")
+    colcon = Path(sys.executable).with_name("colcon")
+    if not colcon.exists():
+        pytest.fail("colcon is not installed in the test venv (requirements.txt pins colcon-core)")
+    result = subprocess.run(
+        [str(colcon), "--log-base", str(base / "log"), "build", "--base-paths", str(ROOT),
+         "--build-base", str(base / "build"), "--install-base", str(base / "install")],
+        capture_output=True, text=True, timeout=300, cwd=base,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return base / "install"
+
+
+def ros2_run_path(install: Path, executable: str) -> Path:
+    """What `ros2 run nac_ros EXE` executes: <prefix from the ament index>/lib/nac_ros/EXE, after
+    `source install/setup.bash`."""
+    script = (
+        f"source {install}/setup.bash && {sys.executable} -c "
+        "\"from ament_index_python.packages import get_package_prefix; print(get_package_prefix('nac_ros'))\""
+    )
+    out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True)
+    return Path(out.stdout.strip()) / "lib" / "nac_ros" / executable
+
+
+def test_layout(colcon_install):
+    assert (colcon_install / "nac_ros/share/ament_index/resource_index/packages/nac_ros").exists()
+    assert (colcon_install / "nac_ros/share/nac_ros/package.xml").exists()
+    for exe in NODES + CLIS:
+        path = ros2_run_path(colcon_install, exe)
+        assert path.exists() and os.access(path, os.X_OK), path
+
+
+@pytest.mark.parametrize("exe", NODES)
+def test_node_executables_start(colcon_install, exe, tmp_path):
+    path = ros2_run_path(colcon_install, exe)
+    env = ros_env()
+    # Run from the installed tree, not the source checkout: bash sources setup.bash first.
+    script = f"source {colcon_install}/setup.bash && exec {path} --ros-args -p output:={tmp_path}/exists"
+    (tmp_path / "exists").mkdir()
+    out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path,
+                         stdin=subprocess.DEVNULL)
+    # Both refuse this start with their own one-line error (recorder: output exists; teleop: no terminal),
+    # which shows the installed entry point imports and runs the node.
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "error:" in out.stderr and "Traceback" not in out.stderr
+    assert exe in out.stderr

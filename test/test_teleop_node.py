@@ -1,0 +1,68 @@
+"""teleop_node through a real terminal (tmux send-keys), its commands recorded by recorder_node."""
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+from sim import actions
+
+pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux not installed (.ci/run installs it)")
+
+
+def tmux(*args: str) -> str:
+    return subprocess.run(["tmux", *args], check=True, capture_output=True, text=True).stdout
+
+
+def test_keys_drive_actions_and_timeout_returns_to_hold(tmp_path):
+    env = ros_env()
+    bag = tmp_path / "cmds"
+    rec = start_node(
+        "recorder_node", f"output:={bag}", "topics:=[cmd_vel,cmd_action]", "use_sim_time:=false",
+        env=env, log=tmp_path / "rec.log",
+    )
+    session = f"teleop{env['ROS_DOMAIN_ID']}_{int(time.time())}"
+    exports = " ".join(f"{k}={shlex.quote(env[k])}" for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "PATH"))
+    cmd = f"env {exports} {shlex.quote(sys.executable)} -m nac_ros.nodes.teleop_node --ros-args -p key_timeout:=0.6"
+    tmux("new-session", "-d", "-s", session, "-x", "160", "-y", "10", "-c", str(ROOT), cmd)
+    try:
+        wait_for(lambda: "set-point" in tmux("capture-pane", "-p", "-t", session), 30, "teleop status line")
+        wait_for(lambda: b"subscribed /cmd_action" in (tmp_path / "rec.log").read_bytes(), 30, "recorder")
+        for _ in range(4):  # hold "w" for ~1.2 s: accelerate ticks
+            tmux("send-keys", "-t", session, "w")
+            time.sleep(0.3)
+        time.sleep(1.2)  # key timeout -> straight+hold
+        for _ in range(3):  # hold left arrow
+            tmux("send-keys", "-t", session, "Left")
+            time.sleep(0.3)
+        screen = tmux("capture-pane", "-p", "-t", session)
+        assert "left+hold" in screen or "straight+hold" in screen, screen
+        time.sleep(1.2)
+        tmux("send-keys", "-t", session, "q")
+        wait_for(lambda: session not in subprocess.run(["tmux", "ls"], capture_output=True, text=True).stdout, 15, "teleop exit")
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+        stop(rec, signal.SIGINT)
+
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        msgs = [(c.topic, reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
+    seq = [m.data for topic, m in msgs if topic == "/cmd_action"]
+    twists = [m for topic, m in msgs if topic == "/cmd_vel"]
+    accel, hold, left = actions.action_index(1, 0), actions.action_index(1, 1), actions.action_index(0, 1)
+    assert accel in seq and left in seq and hold in seq
+    # order: accelerate block, then hold (timeout), then left, then hold again
+    first_accel, first_left = seq.index(accel), seq.index(left)
+    assert first_accel < first_left
+    assert hold in seq[first_accel:first_left] and seq[-1] == hold
+    # 5 Hz: several accelerate ticks raised the set-point by SPEED_STEP each, then it holds
+    speeds = [t.linear.x for t in twists]
+    n_accel = seq.count(accel)
+    assert n_accel >= 3
+    assert max(speeds) == pytest.approx(min(n_accel * actions.SPEED_STEP, actions.MAX_SPEED))
+    assert any(t.angular.z == pytest.approx(actions.YAW_RATE) for t in twists)
