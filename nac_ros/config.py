@@ -1,0 +1,147 @@
+"""One config dataclass per run, with the paper's defaults (appendix "Experiment Details"), plus presets.
+
+The config is saved as ``config.json`` next to a run's results; :func:`config_from_dict` reads it back.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+# nac: the paper's method; nac_is: with truncated importance weights; soft_q / dqn: Q-learning with a soft /
+# hard target; dqfd: Hester et al. 2018; bc: behaviour cloning, then its logits as the initial Q for DQN;
+# pcl / pcl_r: path consistency learning with / without a target network.
+METHODS = ("nac", "nac_is", "soft_q", "dqn", "dqfd", "bc", "pcl", "pcl_r")
+NETWORKS = ("cnn", "mlp", "table")
+OPTIMIZERS = ("adam", "sgd")
+
+
+@dataclass
+class LearnerConfig:
+    method: str = "nac"
+    seed: int = 0
+    # --- soft optimality (paper: alpha = 0.1 for every method with an entropy term, gamma = 0.99)
+    alpha: float = 0.1
+    gamma: float = 0.99
+    # --- network
+    network: str = "cnn"  # Nature CNN on 4 stacked 84x84 frames; "mlp" for state vectors; "table" for grids
+    mlp_hidden: tuple[int, ...] = (256, 256)
+    frame_stack: int = 4
+    # --- optimisation (paper appendix): lr 1e-4 annealed linearly to 5e-5 over the first tenth, clip 10
+    optimizer: str = "adam"  # the paper does not name one; "sgd" for tables (DESIGN.md, Adam-on-a-table pitfall)
+    lr_start: float = 1e-4
+    lr_end: float = 5e-5
+    lr_anneal_fraction: float = 0.1  # of all updates (pretraining + finetuning)
+    grad_clip: float = 10.0  # max global gradient norm
+    batch_size: int = 32
+    target_update_interval: int = 10_000  # T, in updates
+    # --- data
+    replay_capacity: int = 1_000_000
+    # --- phases (paper Alg. 1): k updates on demonstrations, then one update per environment step
+    pretrain_updates: int = 100_000  # k
+    online_steps: int = 1_000_000
+    train_freq: int = 1  # environment steps per update while finetuning
+    learning_starts: int = 1_000  # online transitions collected before finetuning updates start
+    demo_fraction_online: float | None = None  # share of each finetuning batch from the demos; None = method default
+    epsilon: float = 0.01  # epsilon-greedy for Q methods while finetuning (paper: constant 0.01)
+    # --- method-specific
+    is_clip: float = 10.0  # c in beta = min(pi_Q/mu, c) (NAC+IS)
+    dqfd_margin: float = 0.8
+    dqfd_n_step: int = 10
+    dqfd_nstep_weight: float = 1.0  # lambda_1 (Hester et al.)
+    dqfd_supervised_weight: float = 1.0  # lambda_2
+    dqfd_l2: float = 1e-5  # lambda_3
+    pcl_rollout: int = 10  # sub-trajectory length d
+    # --- evaluation, logging, checkpoints
+    eval_interval: int = 10_000  # updates (pretraining) / environment steps (finetuning); 0 = off
+    eval_episodes: int = 10
+    eval_max_steps: int | None = None  # cap on an evaluation episode's length (None: the env's own limit)
+    log_interval: int = 100  # updates between loss log rows
+    checkpoint_interval: int = 10_000  # updates (pretraining) / env steps, at an episode end (finetuning); 0 = off
+    device: str = "cpu"
+    progress: bool = True  # tqdm progress bar
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        self.mlp_hidden = tuple(int(h) for h in self.mlp_hidden)
+        self.validate()
+
+    def validate(self) -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"LearnerConfig.{name} {what}, got {getattr(self, name)!r}")
+
+        need(self.method in METHODS, "method", f"must be one of {METHODS}")
+        need(self.network in NETWORKS, "network", f"must be one of {NETWORKS}")
+        need(self.optimizer in OPTIMIZERS, "optimizer", f"must be one of {OPTIMIZERS}")
+        need(self.alpha > 0, "alpha", "must be > 0")
+        need(0 <= self.gamma <= 1, "gamma", "must be in [0, 1]")
+        need(self.lr_start > 0 and self.lr_end > 0, "lr_start", "and lr_end must be > 0")
+        need(0 <= self.lr_anneal_fraction <= 1, "lr_anneal_fraction", "must be in [0, 1]")
+        need(self.grad_clip > 0, "grad_clip", "must be > 0")
+        for name in ("batch_size", "target_update_interval", "replay_capacity", "frame_stack", "train_freq",
+                     "dqfd_n_step", "pcl_rollout", "eval_episodes", "log_interval"):
+            need(getattr(self, name) >= 1, name, "must be >= 1")
+        for name in ("pretrain_updates", "online_steps", "learning_starts", "eval_interval", "checkpoint_interval"):
+            need(getattr(self, name) >= 0, name, "must be >= 0")
+        need(self.demo_fraction_online is None or 0 <= self.demo_fraction_online <= 1,
+             "demo_fraction_online", "must be None or in [0, 1]")
+        need(0 <= self.epsilon <= 1, "epsilon", "must be in [0, 1]")
+        need(self.is_clip > 0, "is_clip", "must be > 0")
+        need(self.dqfd_margin >= 0 and self.dqfd_l2 >= 0, "dqfd_margin", "and dqfd_l2 must be >= 0")
+        need(self.eval_max_steps is None or self.eval_max_steps >= 1, "eval_max_steps", "must be None or >= 1")
+
+    @property
+    def total_updates(self) -> int:
+        """Updates over both phases (the lr schedule's horizon)."""
+        return self.pretrain_updates + max(0, self.online_steps - self.learning_starts) // self.train_freq
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save_json(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+
+def config_from_dict(d: dict) -> LearnerConfig:
+    known = {f.name for f in fields(LearnerConfig)}
+    unknown = set(d) - known
+    if unknown:
+        raise ValueError(f"unknown LearnerConfig fields {sorted(unknown)}")
+    return LearnerConfig(**d)
+
+
+def load_config_json(path: str | Path) -> LearnerConfig:
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"config file {str(p)!r} is not readable JSON: {e}") from e
+    return config_from_dict(d)
+
+
+# ---------------------------------------------------------------- presets
+
+
+def paper_config(method: str = "nac", **overrides) -> LearnerConfig:
+    """The paper's TORCS settings (Nature CNN, 1M replay, T = 10k): for a GPU, not these 2 CPU cores."""
+    return replace(LearnerConfig(method=method), **overrides)
+
+
+def track_state_config(method: str = "nac", **overrides) -> LearnerConfig:
+    """A CPU-sized preset for the track with state observations (MLP): minutes, not days."""
+    base = LearnerConfig(method=method, network="mlp", mlp_hidden=(128, 128), frame_stack=1, lr_start=1e-3,
+                         lr_end=5e-4, replay_capacity=100_000, target_update_interval=500, pretrain_updates=3_000,
+                         online_steps=0, learning_starts=500, eval_interval=0, eval_episodes=3,
+                         checkpoint_interval=0)
+    return replace(base, **overrides)
+
+
+def gridworld_config(method: str = "nac", **overrides) -> LearnerConfig:
+    """Tabular Q with plain SGD for toy Minecraft; the choices are explained in docs/LEARNING.md."""
+    base = LearnerConfig(method=method, network="table", frame_stack=1, optimizer="sgd", alpha=0.01, gamma=0.99,
+                         lr_start=0.5, lr_end=0.5, batch_size=32, target_update_interval=50,
+                         replay_capacity=100_000, pretrain_updates=2_000, online_steps=3_000, learning_starts=32,
+                         eval_interval=0, eval_episodes=1, checkpoint_interval=0, dqfd_n_step=10, pcl_rollout=10,
+                         log_interval=50, progress=False, tensorboard=False)
+    return replace(base, **overrides)

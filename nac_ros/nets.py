@@ -1,0 +1,87 @@
+"""Q networks: observation tensor -> Q(s, .) of shape (B, n_actions). The same losses run on all three.
+
+* :class:`TableQ` — one entry per (cell, action), for the grid world; takes int64 cell indices (B,).
+* :class:`MLPQ` — state vectors (B, D) float32.
+* :class:`NatureCNNQ` — Mnih et al. 2015: stacked uint8 frames (B, k, 84, 84), divided by 255 here.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class TableQ(nn.Module):
+    def __init__(self, n_states: int, n_actions: int, init: float = 0.0):
+        super().__init__()
+        if n_states < 1 or n_actions < 1:
+            raise ValueError(f"TableQ needs n_states >= 1 and n_actions >= 1, got {n_states}, {n_actions}")
+        self.n_states, self.n_actions = n_states, n_actions
+        self.table = nn.Parameter(torch.full((n_states, n_actions), float(init)))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.dtype not in (torch.int64, torch.int32):
+            raise ValueError(f"TableQ takes integer cell indices, got dtype {obs.dtype}")
+        idx = obs.reshape(-1).long()
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= self.n_states):
+            raise ValueError(f"TableQ cell index out of range 0..{self.n_states - 1}")
+        return self.table[idx]
+
+
+class MLPQ(nn.Module):
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        if obs_dim < 1 or n_actions < 1:
+            raise ValueError(f"MLPQ needs obs_dim >= 1 and n_actions >= 1, got {obs_dim}, {n_actions}")
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, n_actions))
+        self.obs_dim, self.n_actions = obs_dim, n_actions
+        self.body = nn.Sequential(*layers)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"MLPQ takes (B, {self.obs_dim}) observations, got shape {tuple(obs.shape)}")
+        return self.body(obs.float())
+
+
+class NatureCNNQ(nn.Module):
+    def __init__(self, n_frames: int = 4, n_actions: int = 9, size: int = 84):
+        super().__init__()
+        self.n_frames, self.n_actions, self.size = n_frames, n_actions, size
+        self.conv = nn.Sequential(
+            nn.Conv2d(n_frames, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n_flat = self.conv(torch.zeros(1, n_frames, size, size)).shape[1]
+        self.head = nn.Sequential(nn.Linear(n_flat, 512), nn.ReLU(), nn.Linear(512, n_actions))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.ndim != 4 or tuple(obs.shape[1:]) != (self.n_frames, self.size, self.size):
+            raise ValueError(f"NatureCNNQ takes (B, {self.n_frames}, {self.size}, {self.size}) frames, "
+                             f"got shape {tuple(obs.shape)}")
+        x = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs.float()
+        return self.head(self.conv(x))
+
+
+def make_q_network(network: str, obs_shape: tuple, n_actions: int, *, n_states: int | None = None,
+                   frame_stack: int = 4, mlp_hidden: tuple[int, ...] = (256, 256)) -> nn.Module:
+    """The network a config names, for one env observation of shape ``obs_shape``."""
+    if network == "table":
+        if n_states is None:
+            raise ValueError("network 'table' needs n_states (a Discrete observation space)")
+        return TableQ(n_states, n_actions)
+    if network == "mlp":
+        if len(obs_shape) != 1:
+            raise ValueError(f"network 'mlp' needs (D,) observations, got obs_shape {obs_shape}")
+        return MLPQ(int(obs_shape[0]), n_actions, mlp_hidden)
+    if network == "cnn":
+        if len(obs_shape) != 2 or obs_shape[0] != obs_shape[1]:
+            raise ValueError(f"network 'cnn' needs square (H, W) frames, got obs_shape {obs_shape}")
+        return NatureCNNQ(frame_stack, n_actions, int(obs_shape[0]))
+    raise ValueError(f"network must be 'cnn', 'mlp' or 'table', got {network!r}")

@@ -1,0 +1,266 @@
+"""Toy Minecraft (paper sec. 5.1, Fig. 2): a deterministic FrozenLake-style grid world.
+
+Map text, one row per line (blank lines and lines starting with ``#`` are ignored):
+
+  ``S`` start (exactly one)      ``G`` goal (exactly one, reward ``goal_reward``, ends the episode)
+  ``.`` or ``F`` grass           ``W`` or ``H`` water (ends the episode, reward 0)
+  ``+`` grass on the demonstrator's path (the learner sees it as plain grass)
+
+Actions (``Discrete(4)``): 0 = up, 1 = down, 2 = left, 3 = right. A move off the map leaves the agent
+where it is (as in FrozenLake). Observations (``Discrete(rows*cols)``): the cell index
+``row * cols + col`` as a Python int. Episodes end with ``terminated`` at the goal or in water and with
+``truncated`` after ``max_steps`` steps.
+
+The default map (``sim/maps/minecraft.txt``) has a short optimal path along the bottom edge and a long
+sub-optimal one around a lake, marked with ``+``; :class:`PathDemonstrator` walks the marked path (or,
+on a map without ``+``, the shortest path). A map whose goal cannot be reached is a ``ValueError``.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
+ACTION_NAMES = ("up", "down", "left", "right")
+_MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))  # (d_row, d_col) per action index
+
+MAPS_DIR = Path(__file__).resolve().parent / "maps"
+DEFAULT_MAP_PATH = MAPS_DIR / "minecraft.txt"
+
+_GRASS, _WATER, _DEMO = set(".F"), set("WH"), "+"
+_ALLOWED = _GRASS | _WATER | {_DEMO, "S", "G"}
+
+
+@dataclass(frozen=True)
+class GridMap:
+    """A parsed map. Cells are ``(row, col)``; ``index(cell) = row * cols + col``."""
+
+    rows: int
+    cols: int
+    start: tuple[int, int]
+    goal: tuple[int, int]
+    water: frozenset[tuple[int, int]]
+    demo_path_cells: frozenset[tuple[int, int]]  # cells marked '+'
+    text: str
+
+    @property
+    def n_cells(self) -> int:
+        return self.rows * self.cols
+
+    def index(self, cell: tuple[int, int]) -> int:
+        return cell[0] * self.cols + cell[1]
+
+    def cell(self, index: int) -> tuple[int, int]:
+        if not 0 <= int(index) < self.n_cells:
+            raise ValueError(f"cell index must be in 0..{self.n_cells - 1}, got {index}")
+        return divmod(int(index), self.cols)
+
+    def move(self, cell: tuple[int, int], action: int) -> tuple[int, int]:
+        """The cell after ``action`` (staying put at the map's edge)."""
+        if not 0 <= int(action) < 4:
+            raise ValueError(f"grid-world action must be in 0..3 (up, down, left, right), got {action}")
+        dr, dc = _MOVES[int(action)]
+        r, c = cell[0] + dr, cell[1] + dc
+        return (r, c) if 0 <= r < self.rows and 0 <= c < self.cols else cell
+
+
+def parse_map(text: str, source: str = "map text") -> GridMap:
+    """Parse and validate a map; ``source`` names it in error messages."""
+    lines = [ln.strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln and not ln.startswith("#")]
+    if not lines:
+        raise ValueError(f"{source}: the map is empty")
+    cols = len(lines[0])
+    for i, ln in enumerate(lines):
+        if len(ln) != cols:
+            raise ValueError(f"{source}: row {i} has {len(ln)} cells, row 0 has {cols}; the map must be rectangular")
+        bad = set(ln) - _ALLOWED
+        if bad:
+            raise ValueError(f"{source}: row {i} has unknown cell characters {sorted(bad)}; allowed are S G . F W H +")
+    cells = {(r, c): ch for r, ln in enumerate(lines) for c, ch in enumerate(ln)}
+    starts = [p for p, ch in cells.items() if ch == "S"]
+    goals = [p for p, ch in cells.items() if ch == "G"]
+    if len(starts) != 1 or len(goals) != 1:
+        raise ValueError(f"{source}: need exactly one start S and one goal G, found {len(starts)} S and {len(goals)} G")
+    grid = GridMap(
+        rows=len(lines),
+        cols=cols,
+        start=starts[0],
+        goal=goals[0],
+        water=frozenset(p for p, ch in cells.items() if ch in _WATER),
+        demo_path_cells=frozenset(p for p, ch in cells.items() if ch == _DEMO),
+        text="\n".join(lines),
+    )
+    if shortest_path(grid) is None:
+        raise ValueError(f"{source}: there is no path from the start S to the goal G that avoids water")
+    if grid.demo_path_cells and shortest_path(grid, grid.demo_path_cells) is None:
+        raise ValueError(f"{source}: the '+' cells do not form a path from S to G")
+    return grid
+
+
+def load_map(path: str | Path) -> GridMap:
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"map file {str(p)!r} does not exist")
+    return parse_map(p.read_text(), source=f"map file {str(p)!r}")
+
+
+def default_map() -> GridMap:
+    return load_map(DEFAULT_MAP_PATH)
+
+
+def shortest_path(grid: GridMap, only_cells: frozenset | None = None,
+                  start: tuple[int, int] | None = None) -> list[tuple[int, int]] | None:
+    """Breadth-first shortest cell path start → goal avoiding water (through ``only_cells`` if given)."""
+    src = grid.start if start is None else start
+    allowed = None if only_cells is None else set(only_cells) | {src, grid.goal}
+    parent: dict = {src: None}
+    queue = deque([src])
+    while queue:
+        cell = queue.popleft()
+        if cell == grid.goal:
+            path = [cell]
+            while parent[path[-1]] is not None:
+                path.append(parent[path[-1]])
+            return path[::-1]
+        for a in range(4):
+            nxt = grid.move(cell, a)
+            if nxt in parent or nxt in grid.water or (allowed is not None and nxt not in allowed):
+                continue
+            parent[nxt] = cell
+            queue.append(nxt)
+    return None
+
+
+def path_actions(grid: GridMap, path: list[tuple[int, int]]) -> list[int]:
+    """The actions that walk ``path`` (consecutive cells must be neighbours)."""
+    actions = []
+    for here, there in zip(path[:-1], path[1:]):
+        matches = [a for a in range(4) if grid.move(here, a) == there and here != there]
+        if not matches:
+            raise ValueError(f"cells {here} and {there} of the path are not neighbours")
+        actions.append(matches[0])
+    return actions
+
+
+class GridWorldEnv(gym.Env):
+    """The grid world as a Gymnasium env (see the module docstring for map, actions and episode ends)."""
+
+    metadata = {"render_modes": ["ansi"]}
+
+    def __init__(self, grid: GridMap | str | None = None, goal_reward: float = 1.0, max_steps: int = 50,
+                 render_mode: str | None = None):
+        if grid is None:
+            grid = default_map()
+        elif isinstance(grid, str):
+            grid = parse_map(grid)
+        if not isinstance(grid, GridMap):
+            raise ValueError(f"grid must be a GridMap, map text or None, got {type(grid).__name__}")
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if not np.isfinite(goal_reward):
+            raise ValueError(f"goal_reward must be finite, got {goal_reward}")
+        if render_mode not in (None, "ansi"):
+            raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
+        self.grid = grid
+        self.goal_reward = float(goal_reward)
+        self.max_steps = int(max_steps)
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Discrete(grid.n_cells)
+        self.action_space = gym.spaces.Discrete(4)
+        self._cell = grid.start
+        self._steps = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)  # the world is deterministic; the seed only seeds action_space sampling
+        if seed is not None:
+            self.action_space.seed(seed)
+        self._cell = self.grid.start
+        self._steps = 0
+        return self.grid.index(self._cell), {"cell": self._cell}
+
+    def step(self, action):
+        if not self.action_space.contains(int(action)):
+            raise ValueError(f"grid-world action must be in 0..3 (up, down, left, right), got {action}")
+        self._cell = self.grid.move(self._cell, int(action))
+        self._steps += 1
+        at_goal = self._cell == self.grid.goal
+        terminated = at_goal or self._cell in self.grid.water
+        truncated = not terminated and self._steps >= self.max_steps
+        reward = self.goal_reward if at_goal else 0.0
+        info = {"cell": self._cell, "success": at_goal}
+        return self.grid.index(self._cell), reward, terminated, truncated, info
+
+    def render(self):
+        rows = [list(ln) for ln in self.grid.text.splitlines()]
+        r, c = self._cell
+        rows[r][c] = "A"
+        return "\n".join("".join(row) for row in rows)
+
+
+class PathDemonstrator:
+    """Walks the '+'-marked path (the default map's long path), or the shortest path on an unmarked map.
+
+    From a cell off that path it walks the shortest path to the goal. Deterministic: ``μ(a|s)`` is 1 for
+    the chosen action.
+    """
+
+    def __init__(self, grid: GridMap):
+        self.grid = grid
+        only = grid.demo_path_cells or None
+        path = shortest_path(grid, only)
+        self.path = path
+        self._action_at = dict(zip((grid.index(p) for p in path[:-1]), path_actions(grid, path)))
+
+    def act(self, obs: int) -> int:
+        obs = int(obs)
+        if obs not in self._action_at:
+            path = shortest_path(self.grid, start=self.grid.cell(obs))
+            if path is None or len(path) < 2:
+                raise ValueError(f"no path to the goal from cell index {obs}")
+            self._action_at[obs] = path_actions(self.grid, path)[0]
+        return self._action_at[obs]
+
+    def action_probs(self, obs: int) -> np.ndarray:
+        probs = np.zeros(4)
+        probs[self.act(obs)] = 1.0
+        return probs
+
+
+@dataclass
+class Episode:
+    """One recorded episode in the shape ``ReplayBuffer.add_episode`` takes."""
+
+    observations: np.ndarray  # (T+1,) int64
+    actions: np.ndarray  # (T,) int64
+    rewards: np.ndarray  # (T,) float32
+    terminated: bool
+    truncated: bool
+    behaviour_probs: np.ndarray  # (T,) float32 μ(a_t|s_t)
+
+
+def record_demonstrations(env: GridWorldEnv, demonstrator: PathDemonstrator, n_episodes: int,
+                          seed: int = 0) -> list[Episode]:
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    episodes = []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=seed + i)
+        observations, actions, rewards, probs = [obs], [], [], []
+        while True:
+            a = demonstrator.act(obs)
+            probs.append(demonstrator.action_probs(obs)[a])
+            obs, r, terminated, truncated, _ = env.step(a)
+            observations.append(obs)
+            actions.append(a)
+            rewards.append(r)
+            if terminated or truncated:
+                break
+        episodes.append(Episode(np.asarray(observations, np.int64), np.asarray(actions, np.int64),
+                                np.asarray(rewards, np.float32), bool(terminated), bool(truncated),
+                                np.asarray(probs, np.float32)))
+    return episodes

@@ -1,0 +1,90 @@
+"""Toy Minecraft grid world: map parsing and errors, dynamics, paths, demonstrator."""
+import numpy as np
+import pytest
+
+from sim import gridworld as G
+
+
+def test_default_map_paths():
+    g = G.default_map()
+    assert (g.rows, g.cols, g.start, g.goal) == (4, 7, (3, 0), (3, 6))
+    short = G.shortest_path(g)
+    assert len(short) - 1 == 6 and all(r == 3 for r, _ in short)  # straight along the bottom row
+    demo = G.PathDemonstrator(g)
+    assert len(demo.path) - 1 == 12  # the long way round the lake
+    assert G.path_actions(g, demo.path) == [G.UP] * 3 + [G.RIGHT] * 6 + [G.DOWN] * 3
+
+
+def test_dynamics_edges_water_goal_and_time_limit():
+    env = G.GridWorldEnv(max_steps=5)
+    obs, info = env.reset(seed=0)
+    assert obs == 21 and info["cell"] == (3, 0)
+    obs, r, term, trunc, _ = env.step(G.DOWN)  # off the map: stay
+    assert (obs, r, term, trunc) == (21, 0.0, False, False)
+    obs, r, term, trunc, _ = env.step(G.LEFT)
+    assert obs == 21
+    env.step(G.RIGHT)  # (3, 1)
+    obs, r, term, trunc, info = env.step(G.UP)  # (2, 1) is water
+    assert (obs, r, term, trunc, info["success"]) == (15, 0.0, True, False, False)
+    env.reset()
+    for _ in range(4):
+        env.step(G.LEFT)
+    *_, term, trunc, _ = env.step(G.LEFT)
+    assert (term, trunc) == (False, True)  # 5 steps without an end: truncated, not terminated
+    env = G.GridWorldEnv(goal_reward=2.5)
+    env.reset()
+    for a in [G.RIGHT] * 6:
+        obs, r, term, trunc, info = env.step(a)
+    assert (obs, r, term, info["success"]) == (27, 2.5, True, True)
+
+
+def test_demonstrations_walk_the_long_path():
+    env = G.GridWorldEnv()
+    eps = G.record_demonstrations(env, G.PathDemonstrator(env.grid), 3)
+    assert len(eps) == 3
+    e = eps[0]
+    assert len(e.observations) == len(e.actions) + 1 == 13
+    assert e.terminated and not e.truncated
+    assert e.rewards.sum() == 1.0 and e.rewards[-1] == 1.0
+    np.testing.assert_array_equal(e.behaviour_probs, np.ones(12))
+    assert e.observations.tolist() == [21, 14, 7, 0, 1, 2, 3, 4, 5, 6, 13, 20, 27]
+
+
+def test_unmarked_map_demonstrator_takes_shortest_path_and_custom_map_text():
+    env = G.GridWorldEnv("S.W\n..G\n")
+    assert env.observation_space.n == 6 and env.action_space.n == 4
+    demo = G.PathDemonstrator(env.grid)
+    assert len(demo.path) - 1 == 3
+    assert G.parse_map("SFH\nFFG").water == frozenset({(0, 2)})  # FrozenLake letters work too
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("S.W\nWWG", "no path"),
+    ("S..\n..", "rectangular"),
+    ("S.X\n..G", "unknown cell"),
+    ("S..\n.SG", "exactly one start"),
+    ("S..\n...", "exactly one start S and one goal"),
+    ("", "empty"),
+    ("S+.\n.WG\n++W", "'\\+' cells do not form a path"),
+])
+def test_bad_maps_are_clear_errors(text, msg):
+    with pytest.raises(ValueError, match=msg):
+        G.parse_map(text)
+
+
+def test_map_file_errors(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        G.load_map(tmp_path / "nope.txt")
+    p = tmp_path / "m.txt"
+    p.write_text("# comment\nSWG\n")
+    with pytest.raises(ValueError, match=r"m\.txt.*no path"):
+        G.load_map(p)
+
+
+def test_bad_actions_and_arguments():
+    env = G.GridWorldEnv()
+    env.reset()
+    with pytest.raises(ValueError, match="action"):
+        env.step(4)
+    with pytest.raises(ValueError, match="max_steps"):
+        G.GridWorldEnv(max_steps=0)
