@@ -94,6 +94,24 @@ class ReplayBuffer:
         self._episode_open = False  # the newest slot is the current observation of a running episode
         self._num_steps = 0  # slots with _has_step set (all of them are still stored)
 
+    @classmethod
+    def from_episodes(cls, episodes, obs_shape: tuple, obs_dtype: np.dtype, frame_stack: int = 1,
+                      is_demo: bool = True) -> "ReplayBuffer":
+        """A buffer sized exactly for ``episodes`` (one slot per observation) holding all of them.
+
+        Each episode needs ``observations, actions, rewards, terminated, truncated`` and optionally
+        ``behaviour_probs`` attributes (e.g. ``sim.gridworld.Episode``). Default: a demo buffer.
+        """
+        episodes = list(episodes)
+        if not episodes:
+            raise ValueError("episodes is empty: a buffer needs at least one episode")
+        capacity = sum(len(ep.observations) for ep in episodes)
+        buf = cls(max(capacity, 2), obs_shape, obs_dtype, frame_stack, is_demo=is_demo)
+        for ep in episodes:
+            buf.add_episode(ep.observations, ep.actions, ep.rewards, bool(ep.terminated), bool(ep.truncated),
+                            getattr(ep, "behaviour_probs", None))
+        return buf
+
     # ------------------------------------------------------------------ writing
 
     def start_episode(self, obs) -> None:

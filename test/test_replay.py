@@ -216,6 +216,23 @@ def test_demo_buffer_never_overwrites():
     assert len(demo) == 4
 
 
+def test_from_episodes_sizes_a_demo_buffer_exactly():
+    from types import SimpleNamespace as Ep
+
+    eps = [Ep(observations=[10, 11, 12], actions=[0, 1], rewards=[1.0, 2.0], terminated=True, truncated=False,
+              behaviour_probs=[0.5, 0.25]),
+           Ep(observations=[20, 21], actions=[3], rewards=[5.0], terminated=False, truncated=True)]
+    demo = ReplayBuffer.from_episodes(eps, (), np.int64)
+    assert demo.is_demo and demo.capacity == 5 and len(demo) == 3
+    b = demo.all_transitions()
+    assert b.obs.tolist() == [10, 11, 20] and b.next_obs.tolist() == [11, 12, 21]
+    assert b.terminated.tolist() == [0, 1, 0] and b.truncated.tolist() == [0, 0, 1]
+    assert b.behaviour_prob[:2].tolist() == [0.5, 0.25] and torch.isnan(b.behaviour_prob[2])
+    assert b.is_demo.tolist() == [1, 1, 1]
+    with pytest.raises(ValueError, match="episodes is empty"):
+        ReplayBuffer.from_episodes([], (), np.int64)
+
+
 def test_sampling_is_seeded_and_uniform():
     buf = scalar_buffer(capacity=1000)
     for e in range(10):
@@ -322,3 +339,73 @@ def test_load_errors_name_the_file(tmp_path):
     np.savez(other, x=np.zeros(3))
     with pytest.raises(ValueError, match="lacks arrays"):
         ReplayBuffer.load(other)
+
+
+# ---------------------------------------------------------------- cross-check against a loop reference
+
+
+def reference_transitions(slots, capacity, k, n, gamma):
+    """Per-transition Python loops over the slot history (independent of the vectorised code)."""
+    oldest = max(0, len(slots) - capacity)
+    out = []
+    for p in range(oldest, len(slots) - 1):
+        s = slots[p]
+        if not s["has_step"]:
+            continue
+        frames = [max(p - k + 1 + j, s["start"]) for j in range(k)]
+        if min(frames) < oldest:
+            continue
+        ret, m, terminal = 0.0, 0, False
+        for j in range(n):
+            q = p + j
+            if q >= len(slots) - 1 or not slots[q]["has_step"]:
+                break
+            ret += gamma ** j * slots[q]["reward"]
+            m += 1
+            if slots[q]["term"]:
+                terminal = True
+                break
+            if slots[q]["trunc"]:
+                break
+        stack = lambda at: [slots[max(at - k + 1 + j, s["start"])]["obs"] for j in range(k)]
+        out.append((stack(p), s["action"], stack(p + 1), ret, 0.0 if terminal else gamma ** m, stack(p + m)))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_loop_reference_under_random_episodes_and_wraparound(seed):
+    rng = np.random.default_rng(seed)
+    capacity, k, n, gamma = 23, 3, 4, 0.9
+    buf = scalar_buffer(capacity=capacity, frame_stack=k)
+    slots = []  # the reference history: one dict per written slot
+    obs_id = 0
+    for episode in range(12):
+        length = int(rng.integers(1, 9))
+        end = rng.choice(["term", "trunc", "open"])
+        obs_id += 1
+        buf.start_episode(obs_id)
+        if slots and slots[-1]["open"] and slots[-1]["start"] != len(slots) - 1:
+            slots[-2]["trunc"] = True  # start_episode closes an open episode as truncated
+        if slots and slots[-1]["open"] and slots[-1]["start"] == len(slots) - 1:
+            slots.pop()  # an open episode without a step is replaced
+        start = len(slots)
+        slots.append(dict(obs=obs_id, start=start, has_step=False, term=False, trunc=False, open=True))
+        for t in range(length):
+            a, r = int(rng.integers(9)), float(rng.integers(-3, 4))
+            term, trunc = t == length - 1 and end == "term", t == length - 1 and end == "trunc"
+            obs_id += 1
+            buf.add(a, r, obs_id, term, trunc)
+            slots[-1].update(has_step=True, action=a, reward=r, term=term, trunc=trunc, open=False)
+            slots.append(dict(obs=obs_id, start=start, has_step=False, term=False, trunc=False,
+                              open=not (term or trunc)))
+        expected = reference_transitions(slots, capacity, k, n, gamma)
+        assert len(buf) == len(expected)
+        if not expected:
+            continue
+        b = buf.all_transitions(n_step=n, gamma=gamma)
+        assert b.obs.tolist() == [e[0] for e in expected]
+        assert b.action.tolist() == [e[1] for e in expected]
+        assert b.next_obs.tolist() == [e[2] for e in expected]
+        assert b.nstep_return.tolist() == pytest.approx([e[3] for e in expected])
+        assert b.nstep_discount.tolist() == pytest.approx([e[4] for e in expected])
+        assert b.nstep_next_obs.tolist() == [e[5] for e in expected]
