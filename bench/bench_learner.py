@@ -1,8 +1,8 @@
 """Learner benchmark: Nature-CNN updates/s at batch 32 on 4 stacked 84×84 frames, side by side.
 
-* project: the real update path — a Batch sampled from nac_ros.replay (frame-stacked by index), the
-  method's loss from nac_ros.losses on nac_ros.nets.NatureCNNQ, zero_grad, backward, gradient clip
-  (cfg.grad_clip), Adam step.
+* project: the real update path — a Batch sampled from nac_ros.replay (frame-stacked by index), then
+  nac_ros.learner.Learner.update: lr schedule, the method's loss from nac_ros.losses on
+  nac_ros.nets.NatureCNNQ, zero_grad, backward, gradient clip (cfg.grad_clip), Adam step.
 * bare: a plain torch loop on a local copy of the Nature CNN doing the same forward/backward passes
   on a batch already in memory (no replay, no clip): DQN = online forward on s + target forward on s';
   NAC additionally a target forward on s (the entropy in V̂).
@@ -105,18 +105,29 @@ def bare_update(passes: str, lr: float, gamma: float, alpha: float, b: dict) -> 
     return step
 
 
-def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) -> Callable[[], None]:
-    """The project's update: replay sample → nac_ros.losses → backward → clip → Adam."""
+def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) -> tuple[Callable[[], None], str]:
+    """The project's update: replay sample → Learner.update (lr schedule, loss, backward, clip, Adam,
+    target sync) when nac_ros.learner is importable, else the same steps composed from nac_ros.losses."""
     from nac_ros.config import LearnerConfig
     from nac_ros.losses import method_spec
     from nac_ros.nets import NatureCNNQ
 
-    cfg = LearnerConfig(method=method)
+    cfg = LearnerConfig(method=method, progress=False, tensorboard=False)
     spec = method_spec(method)
+    n_step = cfg.dqfd_n_step if spec.n_step == -1 else spec.n_step
+    try:
+        import gymnasium as gym
+
+        from nac_ros.learner import Learner
+    except ImportError:
+        Learner = None
+    if Learner is not None:
+        learner = Learner(cfg, gym.spaces.Box(0, 255, (SIZE, SIZE), np.uint8), N_ACTIONS)
+        return (lambda: learner.update(replay.sample(cfg.batch_size, rng, n_step=n_step, gamma=cfg.gamma),
+                                       online=True)), "Learner.update"
     net = NatureCNNQ(K, N_ACTIONS, SIZE)
     target = copy.deepcopy(net)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr_start)
-    n_step = cfg.dqfd_n_step if spec.n_step == -1 else spec.n_step
 
     def step() -> None:
         batch = replay.sample(cfg.batch_size, rng, n_step=n_step, gamma=cfg.gamma)
@@ -126,7 +137,7 @@ def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) 
         nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
 
-    return step
+    return step, "losses + Adam (nac_ros.learner not importable)"
 
 
 def fallback_update(replay: ReplayBuffer, rng: np.random.Generator) -> Callable[[], None]:
@@ -232,7 +243,8 @@ def main() -> None:
         bare = f"bare torch ({passes} passes)"
         variants.setdefault(bare, bare_update(passes, 1e-4, 0.99, 0.1, b))
         if have_losses:
-            variants[f"project {method}"] = project_update(method, replay, rng)
+            variants[f"project {method}"], how = project_update(method, replay, rng)
+            print(f"project {method}: replay.sample + {how}")
             pairs.append((f"project {method}", bare))
         elif "project dqn (fallback)" not in variants:
             variants["project dqn (fallback)"] = fallback_update(replay, rng)
