@@ -490,15 +490,23 @@ class ReplayBuffer:
         meta = arrays["meta"]
         if meta.shape != (7,) or int(meta[0]) != _FORMAT_VERSION:
             raise ValueError(f"replay file {path} has an unknown format (meta {meta.tolist()})")
-        _, capacity, frame_stack, is_demo, next_pos, episode_open, num_steps = (int(x) for x in meta)
-        buf = cls(capacity, tuple(arrays["obs_shape"].tolist()), np.dtype(str(arrays["obs_dtype"])),
-                  frame_stack, is_demo=bool(is_demo))
+        _, capacity, frame_stack, is_demo, next_pos, episode_open, _ = (int(x) for x in meta)
+        try:
+            buf = cls(capacity, tuple(arrays["obs_shape"].tolist()), np.dtype(str(arrays["obs_dtype"])),
+                      frame_stack, is_demo=bool(is_demo))
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"replay file {path} has invalid buffer settings: {e}") from e
         for name, arr in buf._arrays().items():
             if arrays[name].shape != arr.shape or arrays[name].dtype != arr.dtype:
                 raise ValueError(f"replay file {path}: array {name} has shape {arrays[name].shape} "
                                  f"dtype {arrays[name].dtype}, expected {arr.shape} {arr.dtype}")
-            arr[...] = arrays[name]
-        buf._next_pos, buf._episode_open, buf._num_steps = next_pos, bool(episode_open), num_steps
+            # Adopt the loaded array instead of copying it: no second multi-GB frame array in memory
+            # (the constructor's np.zeros pages were never touched).
+            setattr(buf, f"_{name}", arrays[name])
+        if next_pos < 0:
+            raise ValueError(f"replay file {path} has a negative write position {next_pos}")
+        buf._next_pos, buf._episode_open = next_pos, bool(episode_open)
+        buf._num_steps = int(buf._has_step.sum())
         return buf
 
     def __repr__(self) -> str:

@@ -409,3 +409,21 @@ def test_matches_loop_reference_under_random_episodes_and_wraparound(seed):
         assert b.nstep_return.tolist() == pytest.approx([e[3] for e in expected])
         assert b.nstep_discount.tolist() == pytest.approx([e[4] for e in expected])
         assert b.nstep_next_obs.tolist() == [e[5] for e in expected]
+
+
+def test_loaded_buffer_keeps_recording_like_the_original(tmp_path):
+    buf = scalar_buffer(capacity=9, frame_stack=2)
+    add_steps(buf, 1, 4, terminated=True)
+    add_steps(buf, 2, 2)  # left open: the loaded buffer continues it
+    buf.save(tmp_path / "r.npz")
+    loaded = ReplayBuffer.load(tmp_path / "r.npz")
+    for b in (buf, loaded):
+        b.add(7, 1.0, 203, terminated=True, truncated=False)
+        add_steps(b, 3, 3, truncated=True)  # wraps the ring
+    x, y = buf.all_transitions(n_step=2), loaded.all_transitions(n_step=2)
+    # positions 0..12 written, oldest stored = 4 (obs 104): episode 2 keeps its start slot (200)
+    assert len(buf) == len(loaded) == 6
+    for name in ("obs", "action", "next_obs", "nstep_return", "nstep_discount", "terminated", "truncated"):
+        assert torch.equal(getattr(x, name), getattr(y, name)), name
+    assert y.obs.tolist() == [[200, 200], [200, 201], [201, 202], [300, 300], [300, 301], [301, 302]]
+    assert y.action.tolist() == [0, 1, 7, 0, 1, 2]
