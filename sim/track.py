@@ -1,0 +1,428 @@
+"""The oval two-lane track: geometry, obstacles, analytic range rays and the ground texture.
+
+One module owns the track. Every query is a pure function of the track description and a pose, so
+rewards and ``state`` observations can be recomputed from recorded odometry.
+
+Frame and units (metres, radians, REP-103): the world origin is the centre of the oval; the track is
+a "stadium" — two straights of length ``straight_length`` parallel to x, joined by half circles of
+radius ``radius`` (measured to the road centreline). Cars drive counter-clockwise (left turns). The
+start line is the middle of the lower straight, ``(0, -radius)``, heading +x; arc length ``s`` runs
+from there in the driving direction.
+
+Lateral offset ``d`` is measured from the road centreline (the dashed lane divider), positive to the
+left of the driving direction (towards the inside of the oval). Lane 0 is the inner lane
+(centre ``d = +lane_width/2``), lane 1 the outer lane (``d = -lane_width/2``). The road edge lies at
+``|d| = lane_width``, the walls at ``|d| = lane_width + shoulder``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import struct
+import tempfile
+import zlib
+from dataclasses import asdict, dataclass, fields
+from typing import Any, NamedTuple
+
+import numpy as np
+
+DESCRIPTION_FORMAT = "nac_ros.track/1"
+INNER_LANE, OUTER_LANE = 0, 1
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Everything that defines a track. Same config → identical track."""
+
+    seed: int = 0  # obstacle placement
+    n_obstacles: int = 5  # in alternating lanes: the default forces 5 lane changes a lap
+    straight_length: float = 15.0  # m, each of the two straights
+    radius: float = 5.0  # m, of the road centreline in the turns
+    lane_width: float = 0.8  # m (the car is the 1/10-scale pybullet racecar, 0.46 m × 0.29 m)
+    shoulder: float = 0.3  # m of run-off between road edge and wall
+    wall_height: float = 0.25  # m
+    wall_thickness: float = 0.1  # m
+    obstacle_length: float = 0.4  # m along the road
+    obstacle_width: float = 0.4  # m across the road (< lane_width: the other lane stays free)
+    obstacle_height: float = 0.3  # m
+    obstacle_free_start: float = 6.0  # m of road after the start line kept free of obstacles
+    obstacle_free_end: float = 2.0  # m of road before the start line kept free of obstacles
+    obstacle_jitter: float = 0.2  # fraction of the spacing by which each obstacle moves at random
+    min_obstacle_gap: float = 4.0  # m between consecutive obstacles (room for a lane change)
+
+    def __post_init__(self) -> None:
+        for name in ("straight_length", "radius", "lane_width", "wall_height", "wall_thickness",
+                     "obstacle_length", "obstacle_width", "obstacle_height", "min_obstacle_gap"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"TrackConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("shoulder", "obstacle_free_start", "obstacle_free_end"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"TrackConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.obstacle_jitter < 0.5:
+            raise ValueError(f"TrackConfig.obstacle_jitter must be in [0, 0.5), got {self.obstacle_jitter!r}")
+        if int(self.n_obstacles) != self.n_obstacles or self.n_obstacles < 0:
+            raise ValueError(f"TrackConfig.n_obstacles must be an integer >= 0, got {self.n_obstacles!r}")
+        if self.radius - self.lane_width - self.shoulder - self.wall_thickness <= 0:
+            raise ValueError(
+                f"TrackConfig.radius={self.radius} is too small for two lanes of lane_width={self.lane_width}"
+                f", shoulder={self.shoulder} and wall_thickness={self.wall_thickness} on the inside")
+        if self.obstacle_width >= self.lane_width:
+            raise ValueError(f"TrackConfig.obstacle_width={self.obstacle_width} must be < lane_width="
+                             f"{self.lane_width} so that the other lane stays passable")
+        free = self.length - self.obstacle_free_start - self.obstacle_free_end
+        if self.n_obstacles and free / self.n_obstacles * (1 - 2 * self.obstacle_jitter) < self.min_obstacle_gap:
+            raise ValueError(
+                f"TrackConfig.n_obstacles={self.n_obstacles} does not fit: {free:.1f} m of free road leaves "
+                f"less than min_obstacle_gap={self.min_obstacle_gap} m between obstacles")
+
+    @property
+    def length(self) -> float:
+        """Lap length along the road centreline (m)."""
+        return 2 * self.straight_length + 2 * math.pi * self.radius
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static box standing in a lane, aligned with the road at arc length ``s``."""
+
+    s: float
+    lane: int  # INNER_LANE or OUTER_LANE
+    x: float
+    y: float
+    yaw: float
+    length: float
+    width: float
+    height: float
+
+    def corners(self) -> np.ndarray:
+        """(4, 2) footprint corners, counter-clockwise."""
+        c, s_ = math.cos(self.yaw), math.sin(self.yaw)
+        hl, hw = self.length / 2, self.width / 2
+        local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+        return np.array([self.x, self.y]) + local @ np.array([[c, s_], [-s_, c]])
+
+
+class TrackFrame(NamedTuple):
+    """Road-aligned coordinates of a point (scalars, or arrays for array input)."""
+
+    s: Any  # arc length along the centreline in [0, length)
+    offset: Any  # signed lateral offset d from the centreline, + = left of driving direction
+    road_yaw: Any  # direction of travel of the road at s (rad)
+    curvature: Any  # signed curvature of the centreline at s (1/m, + = turning left)
+
+
+class TrackPose(NamedTuple):
+    """Everything the reward and the termination rules need to know about a pose."""
+
+    progress_s: float  # arc length of the nearest centreline point, [0, length)
+    offset: float  # signed lateral offset from the centreline (m)
+    lane: int  # nearest lane: INNER_LANE or OUTER_LANE
+    lane_distance: float  # distance to the nearest lane centre (m)
+    lane_ratio: float  # lane_distance / lane_width
+    road_yaw: float  # road direction (rad)
+    heading_error: float  # θ = yaw − road_yaw wrapped to (−π, π], + = car points left of the road
+    on_road: bool  # |offset| <= lane_width (between the two road edge lines)
+
+
+def wrap_angle(a):
+    """Wrap an angle (or array of angles) to (−π, π]."""
+    if np.ndim(a):
+        return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
+    return math.pi - (math.pi - float(a)) % (2 * math.pi)
+
+
+class Track:
+    """An oval track built deterministically from a :class:`TrackConfig`."""
+
+    def __init__(self, config: TrackConfig | None = None, obstacles: list[Obstacle] | None = None):
+        self.config = config if config is not None else TrackConfig()
+        if not isinstance(self.config, TrackConfig):
+            raise ValueError(f"config must be a TrackConfig, got {type(self.config).__name__}")
+        self.length = self.config.length
+        self.obstacles: tuple[Obstacle, ...] = tuple(obstacles) if obstacles is not None else self._place_obstacles()
+        self._obstacle_edges = self._edges_of_obstacles()
+
+    # ----- construction -------------------------------------------------------------------------
+    def _place_obstacles(self) -> tuple[Obstacle, ...]:
+        """Evenly spaced over the free stretch with jitter, lanes alternating from a random first lane."""
+        cfg = self.config
+        rng = np.random.default_rng(cfg.seed)
+        n = cfg.n_obstacles
+        if n == 0:
+            return ()
+        start = cfg.obstacle_free_start
+        spacing = (self.length - cfg.obstacle_free_start - cfg.obstacle_free_end) / n
+        first_lane = int(rng.integers(2))
+        jitter = rng.uniform(-cfg.obstacle_jitter, cfg.obstacle_jitter, size=n)
+        out = []
+        for i in range(n):
+            s = start + spacing * (i + 0.5 + jitter[i])
+            lane = (first_lane + i) % 2
+            out.append(self.obstacle_at(float(s), lane))
+        return tuple(out)
+
+    def obstacle_at(self, s: float, lane: int) -> Obstacle:
+        """The obstacle box of this config centred in ``lane`` at arc length ``s``."""
+        if lane not in (INNER_LANE, OUTER_LANE):
+            raise ValueError(f"lane must be {INNER_LANE} (inner) or {OUTER_LANE} (outer), got {lane!r}")
+        cfg = self.config
+        d = self.lane_offset(lane)
+        x, y, yaw = self.pose_at(s, d)
+        return Obstacle(float(s) % self.length, lane, x, y, yaw, cfg.obstacle_length, cfg.obstacle_width,
+                        cfg.obstacle_height)
+
+    def lane_offset(self, lane: int) -> float:
+        """Lateral offset of a lane centre."""
+        return self.config.lane_width / 2 if lane == INNER_LANE else -self.config.lane_width / 2
+
+    def _edges_of_obstacles(self) -> np.ndarray:
+        """(4·n, 4) segments (x0, y0, x1, y1) of all obstacle footprints."""
+        segs = []
+        for ob in self.obstacles:
+            c = ob.corners()
+            for i in range(4):
+                segs.append([*c[i], *c[(i + 1) % 4]])
+        return np.array(segs, dtype=float).reshape(-1, 4)
+
+    # ----- description (what the ROS sim publishes, latched) ------------------------------------
+    def description(self) -> dict:
+        """JSON-serialisable description from which :meth:`from_description` rebuilds this track."""
+        return {
+            "format": DESCRIPTION_FORMAT,
+            "config": asdict(self.config),
+            "length": self.length,
+            "obstacles": [asdict(ob) for ob in self.obstacles],
+        }
+
+    @classmethod
+    def from_description(cls, d: dict) -> "Track":
+        if not isinstance(d, dict):
+            raise ValueError(f"track description must be a dict, got {type(d).__name__}")
+        if d.get("format") != DESCRIPTION_FORMAT:
+            raise ValueError(f"track description format must be {DESCRIPTION_FORMAT!r}, got {d.get('format')!r}")
+        try:
+            known = {f.name for f in fields(TrackConfig)}
+            unknown = set(d["config"]) - known
+            if unknown:
+                raise ValueError(f"track description config has unknown keys {sorted(unknown)}")
+            config = TrackConfig(**d["config"])
+            obstacles = [Obstacle(**ob) for ob in d["obstacles"]]
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"track description is malformed: {e!r}") from e
+        return cls(config, obstacles)
+
+    def digest(self) -> str:
+        """Short content hash of the description (cache key for the ground texture)."""
+        return hashlib.sha256(json.dumps(self.description(), sort_keys=True).encode()).hexdigest()[:16]
+
+    # ----- geometry -------------------------------------------------------------------------------
+    def frame(self, x, y) -> TrackFrame:
+        """Nearest-centreline coordinates of point(s) ``(x, y)``; vectorised over arrays."""
+        cfg = self.config
+        L2, R = cfg.straight_length / 2, cfg.radius
+        scalar = np.ndim(x) == 0 and np.ndim(y) == 0
+        x, y = np.broadcast_arrays(np.atleast_1d(np.asarray(x, dtype=float)),
+                                   np.atleast_1d(np.asarray(y, dtype=float)))
+        right = x > L2
+        left = x < -L2
+        bottom = ~(right | left) & (y < 0)
+        top = ~(right | left) & (y >= 0)
+        # lower straight (start line at x = 0): heading +x, left = +y
+        s = np.where(bottom, x, 0.0)
+        d = np.where(bottom, y + R, 0.0)
+        yaw = np.zeros_like(x)
+        # upper straight: heading −x, left = −y
+        s = np.where(top, L2 + np.pi * R + (L2 - x), s)
+        d = np.where(top, R - y, d)
+        yaw = np.where(top, np.pi, yaw)
+        # half circles, driven counter-clockwise: left = towards the centre
+        phi_r = np.arctan2(y, x - L2)  # in (−π/2, π/2) on the right half
+        s = np.where(right, L2 + R * (phi_r + np.pi / 2), s)
+        d = np.where(right, R - np.hypot(x - L2, y), d)
+        yaw = np.where(right, phi_r + np.pi / 2, yaw)
+        phi_l = np.mod(np.arctan2(y, x + L2), 2 * np.pi)  # in (π/2, 3π/2) on the left half
+        s = np.where(left, 2 * L2 + np.pi * R + L2 + R * (phi_l - np.pi / 2), s)
+        d = np.where(left, R - np.hypot(x + L2, y), d)
+        yaw = np.where(left, phi_l + np.pi / 2, yaw)
+        curv = np.where(right | left, 1.0 / R, 0.0)
+        s = np.mod(s, self.length)
+        yaw = wrap_angle(yaw)
+        if scalar:
+            return TrackFrame(float(s[0]), float(d[0]), float(yaw[0]), float(curv[0]))
+        return TrackFrame(s, d, yaw, curv)
+
+    def pose_at(self, s: float, offset: float = 0.0) -> tuple[float, float, float]:
+        """World pose ``(x, y, yaw)`` of the point at arc length ``s`` and lateral ``offset``."""
+        cfg = self.config
+        L2, R = cfg.straight_length / 2, cfg.radius
+        s = float(s) % self.length
+        a1, a2, a3, a4 = L2, L2 + math.pi * R, L2 + math.pi * R + 2 * L2, L2 + 2 * math.pi * R + 2 * L2
+        if s < a1:  # lower straight, first half
+            return s, -R + offset, 0.0
+        if s < a2:
+            phi = (s - a1) / R - math.pi / 2
+            r = R - offset
+            return L2 + r * math.cos(phi), r * math.sin(phi), float(wrap_angle(phi + math.pi / 2))
+        if s < a3:
+            return L2 - (s - a2), R - offset, math.pi
+        if s < a4:
+            phi = (s - a3) / R + math.pi / 2
+            r = R - offset
+            return -L2 + r * math.cos(phi), r * math.sin(phi), float(wrap_angle(phi + math.pi / 2))
+        return -L2 + (s - a4), -R + offset, 0.0
+
+    def query(self, x: float, y: float, yaw: float) -> TrackPose:
+        """All geometric quantities of a car pose (the reward's and termination rules' inputs)."""
+        f = self.frame(float(x), float(y))
+        w = self.config.lane_width
+        d_inner = abs(f.offset - w / 2)
+        d_outer = abs(f.offset + w / 2)
+        lane = INNER_LANE if d_inner <= d_outer else OUTER_LANE
+        lane_distance = min(d_inner, d_outer)
+        theta = float(wrap_angle(float(yaw) - f.road_yaw))
+        return TrackPose(f.s, f.offset, lane, lane_distance, lane_distance / w, f.road_yaw, theta,
+                         abs(f.offset) <= w)
+
+    def lane_distance(self, x: float, y: float) -> float:
+        return self.query(x, y, 0.0).lane_distance
+
+    def lane_ratio(self, x: float, y: float) -> float:
+        return self.query(x, y, 0.0).lane_ratio
+
+    def road_direction(self, x: float, y: float) -> float:
+        return self.frame(float(x), float(y)).road_yaw
+
+    def heading_error(self, x: float, y: float, yaw: float) -> float:
+        return self.query(x, y, yaw).heading_error
+
+    def progress(self, x: float, y: float) -> float:
+        """Arc length of the nearest centreline point in [0, length)."""
+        return self.frame(float(x), float(y)).s
+
+    def on_road(self, x: float, y: float) -> bool:
+        return self.query(x, y, 0.0).on_road
+
+    def arc_delta(self, s_from: float, s_to: float) -> float:
+        """Signed arc-length change from ``s_from`` to ``s_to``, wrapped to (−length/2, length/2]."""
+        ds = (s_to - s_from) % self.length
+        return ds - self.length if ds > self.length / 2 else ds
+
+    # ----- walls and range rays ---------------------------------------------------------------
+    @property
+    def wall_offset(self) -> float:
+        """|d| of the wall faces that look at the road."""
+        return self.config.lane_width + self.config.shoulder
+
+    def _wall_primitives(self) -> tuple[np.ndarray, np.ndarray]:
+        """Road-facing wall faces: straight segments (n, 4) and half-circle arcs (m, 4: cx, cy, r, side)."""
+        cfg = self.config
+        L2, R, dw = cfg.straight_length / 2, cfg.radius, self.wall_offset
+        segs = []
+        arcs = []
+        for r in (R - dw, R + dw):  # inner wall, outer wall
+            segs.append([-L2, -r, L2, -r])
+            segs.append([-L2, r, L2, r])
+            arcs.append([L2, 0.0, r, +1.0])  # right half (x >= L2)
+            arcs.append([-L2, 0.0, r, -1.0])  # left half (x <= -L2)
+        return np.array(segs), np.array(arcs)
+
+    def ray_distances(self, x: float, y: float, yaw: float, angles: np.ndarray, max_range: float,
+                      include_obstacles: bool = True) -> np.ndarray:
+        """Distance along each ray (car yaw + angle) to the first wall face or obstacle edge.
+
+        Analytic (ray vs. segments and circles), so it is a pure function of the description and
+        the pose. Rays that hit nothing within ``max_range`` return ``max_range``.
+        """
+        angles = np.asarray(angles, dtype=float)
+        dirs = np.stack([np.cos(yaw + angles), np.sin(yaw + angles)], axis=1)  # (K, 2)
+        o = np.array([x, y], dtype=float)
+        best = np.full(len(angles), float(max_range))
+        segs, arcs = self._wall_primitives()
+        if include_obstacles and len(self._obstacle_edges):
+            segs = np.concatenate([segs, self._obstacle_edges])
+        # ray o + t·dir vs segment a + u·(b − a): solve with 2-D cross products
+        a = segs[:, :2]
+        e = segs[:, 2:] - a  # (M, 2)
+        denom = dirs[:, None, 0] * e[None, :, 1] - dirs[:, None, 1] * e[None, :, 0]  # (K, M)
+        ao = a - o  # (M, 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (ao[None, :, 0] * e[None, :, 1] - ao[None, :, 1] * e[None, :, 0]) / denom
+            u = (ao[None, :, 0] * dirs[:, None, 1] - ao[None, :, 1] * dirs[:, None, 0]) / denom
+        ok = (np.abs(denom) > 1e-12) & (t >= 0) & (u >= 0) & (u <= 1)
+        t_seg = np.where(ok, t, np.inf).min(axis=1)
+        best = np.minimum(best, t_seg)
+        # ray vs half circles: |o + t·dir − c|² = r², keep hits on the arc's half plane
+        c = arcs[:, :2]
+        r = arcs[:, 2]
+        side = arcs[:, 3]
+        oc = o - c  # (m, 2)
+        b = dirs @ oc.T  # (K, m)
+        cc = (oc ** 2).sum(axis=1) - r ** 2  # (m,)
+        disc = b ** 2 - cc[None, :]
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        for t_c in (-b - sq, -b + sq):
+            hit_x = x + t_c * dirs[:, None, 0]
+            on_half = (hit_x - c[None, :, 0]) * side[None, :] >= 0
+            okc = (disc >= 0) & (t_c >= 0) & on_half
+            best = np.minimum(best, np.where(okc, t_c, np.inf).min(axis=1))
+        return best
+
+    # ----- ground texture -------------------------------------------------------------------------
+    def ground_extent(self) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) of the textured ground quad: the outer wall plus a margin."""
+        cfg = self.config
+        half_y = cfg.radius + self.wall_offset + cfg.wall_thickness + 1.0
+        half_x = cfg.straight_length / 2 + half_y
+        return -half_x, -half_y, half_x, half_y
+
+    def ground_texture(self, metres_per_pixel: float = 0.025) -> np.ndarray:
+        """(H, W, 3) uint8 top-down image of road, markings and shoulders; row 0 = y_max."""
+        x0, y0, x1, y1 = self.ground_extent()
+        w_px = int(round((x1 - x0) / metres_per_pixel))
+        h_px = int(round((y1 - y0) / metres_per_pixel))
+        xs = x0 + (np.arange(w_px) + 0.5) * (x1 - x0) / w_px
+        ys = y1 - (np.arange(h_px) + 0.5) * (y1 - y0) / h_px
+        X, Y = np.meshgrid(xs, ys)
+        f = self.frame(X, Y)
+        lw = self.config.lane_width
+        ad = np.abs(f.offset)
+        line = 0.06  # m, marking width
+        img = np.empty(X.shape + (3,), dtype=np.uint8)
+        img[:] = (96, 128, 80)  # grass outside the walls / inside the oval
+        img[ad <= self.wall_offset] = (150, 140, 120)  # shoulder (gravel)
+        img[ad <= lw] = (60, 60, 64)  # asphalt
+        edge = (ad <= lw) & (ad >= lw - line)  # solid edge lines
+        dash = (ad <= line / 2) & (np.mod(f.s, 1.0) < 0.5)  # dashed divider: 0.5 m dash, 0.5 m gap
+        img[edge | dash] = (245, 245, 245)
+        start = (ad <= lw) & ((f.s < 0.15) | (f.s > self.length - 0.15)) & (Y < 0)  # start/finish line
+        img[start] = (200, 40, 40)
+        return img
+
+    def ground_texture_file(self, metres_per_pixel: float = 0.025) -> str:
+        """Path of a cached PNG of :meth:`ground_texture` (written once per track digest)."""
+        cache = os.path.join(tempfile.gettempdir(), "nac_ros_sim")
+        os.makedirs(cache, exist_ok=True)
+        path = os.path.join(cache, f"ground_{self.digest()}_{metres_per_pixel:g}.png")
+        if not os.path.exists(path):
+            tmp = f"{path}.{os.getpid()}.tmp"
+            write_png(tmp, self.ground_texture(metres_per_pixel))
+            os.replace(tmp, path)  # atomic: parallel processes never read a half-written file
+        return path
+
+
+def write_png(path: str, rgb: np.ndarray) -> None:
+    """Minimal PNG writer (8-bit RGB), so sim/ needs no imaging library."""
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"write_png needs an (H, W, 3) uint8 array, got {rgb.dtype} {rgb.shape}")
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + rgb[i].tobytes() for i in range(h))
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) \
+        + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    with open(path, "wb") as fh:
+        fh.write(png)
