@@ -215,8 +215,8 @@ def updates_per_s(step: Callable[[], None], n: int) -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (fixed for every variant)")
-    p.add_argument("--updates", type=int, default=15, help="timed updates per variant per round")
-    p.add_argument("--repeats", type=int, default=3, help="interleaved rounds (median reported)")
+    p.add_argument("--updates", type=int, default=10, help="timed updates per variant per round")
+    p.add_argument("--repeats", type=int, default=5, help="interleaved rounds (median reported)")
     p.add_argument("--methods", default="dqn,nac", help="project losses to time (comma list)")
     p.add_argument("--replay-transitions", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
@@ -272,11 +272,16 @@ def main() -> None:
     for name, v in med.items():
         spread = ", ".join(f"{x:.1f}" for x in runs[name])
         print(f"  {name:34s} {v:7.2f}   [{spread}]")
-    print("\nratios")
+    # Ratios are paired per round (both sides ran back to back, under the same machine load), then
+    # the median over rounds is reported with the range: robust to load drift on a shared machine.
+    print("\nratios (median of per-round ratios [min, max])")
     for ours, ref in pairs:
+        per_round = np.array(runs[ours]) / np.array(runs[ref])
         target = "  (target >= 0.9)" if ref.startswith("bare") and ours.startswith("project") else ""
-        print(f"  {ours} / {ref}: {med[ours] / med[ref]:.3f}{target}")
-
+        print(f"  {ours} / {ref}: {np.median(per_round):.3f} "
+              f"[{per_round.min():.3f}, {per_round.max():.3f}]{target}")
+    if any(k.startswith("d3rlpy") for k in variants):
+        print("  (DiscreteCQL does 4 network passes per update, 2 with gradient; DQN does 2, 1 with gradient)")
 
 if __name__ == "__main__":
     main()
