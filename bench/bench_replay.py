@@ -131,7 +131,9 @@ def main() -> None:
     print(f"sample(n_step=1):           {r1:9,.0f} batches/s  ({r1 * bs:,.0f} transitions/s)")
     print(f"sample(n_step=10):          {r10:9,.0f} batches/s")
     print(f"sample_sequences(L=10):     {rseq:9,.0f} batches/s  (obs {tuple(buf.sample_sequences(bs, 10, rng).obs.shape)})")
-    print(f"naive stacked sample:       {rnaive:9,.0f} batches/s  -> ours n_step=1 at {r1 / rnaive:.2f}x")
+    paired = np.array(runs["n1"]) / np.array(runs["naive"])  # per round: same machine load
+    print(f"naive stacked sample:       {rnaive:9,.0f} batches/s  -> ours n_step=1 at {np.median(paired):.2f}x "
+          f"[{paired.min():.2f}, {paired.max():.2f}] (8x less memory)")
 
 
 if __name__ == "__main__":
