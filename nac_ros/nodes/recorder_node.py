@@ -2,7 +2,8 @@
 
 Serialized CDR is passed through untouched (raw subscriptions). Each topic is subscribed as soon as
 it appears in the graph, with a QoS compatible with all its publishers (like ``ros2 bag record``),
-and their offered QoS profiles are written to the bag. Messages are stamped with the node clock at
+and their offered QoS profiles are written to the bag. The project's own topics (nac_ros/topics.py)
+have fixed types and QoS, so they are subscribed at start-up, before any publisher appears. Messages are stamped with the node clock at
 receipt — sim time, since this node defaults to ``use_sim_time:=true`` (messages that arrive before
 the first ``/clock`` are stamped 0).
 
@@ -26,7 +27,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from nac_ros import topics
 from nac_ros.nodes.common import NodeConfigError, run_node
-from nac_ros.nodes.qos import subscription_profile, to_rosbag_qos
+from nac_ros.nodes.qos import profile, subscription_profile, to_rosbag_qos
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 
@@ -79,16 +80,26 @@ class RecorderNode(Node):
             f"recording {sorted(self.wanted)} to {self.path} ({storage}, use_sim_time={self.get_parameter('use_sim_time').value})"
         )
 
+    def _known_spec(self, topic: str) -> topics.TopicSpec | None:
+        for spec in topics.ALL_TOPICS:
+            if self.resolve_topic_name(spec.name) == topic:
+                return spec
+        return None
+
     def _discover(self) -> None:
-        graph = dict(self.get_topic_names_and_types())
+        graph = None
         for topic in sorted(set(self.wanted) - set(self.connections)):
-            if topic not in graph:
-                continue
-            msgtype = graph[topic][0]
-            publishers = self.get_publishers_info_by_topic(topic)
-            if not publishers:
-                continue
-            offered = [info.qos_profile for info in publishers]
+            spec = self._known_spec(topic)
+            if spec is not None:
+                # One of ours: type and QoS are fixed (nac_ros/topics.py), so subscribe at once and
+                # miss nothing a publisher sends after it matches.
+                msgtype, offered = spec.msgtype, [profile(spec)]
+            else:
+                graph = dict(self.get_topic_names_and_types()) if graph is None else graph
+                publishers = self.get_publishers_info_by_topic(topic) if topic in graph else []
+                if not publishers:
+                    continue
+                msgtype, offered = graph[topic][0], [info.qos_profile for info in publishers]
             try:
                 msg_class = _message_class(msgtype)
                 connection = self.writer.add_connection(
@@ -116,6 +127,8 @@ class RecorderNode(Node):
             return
         self.writer.write(connection, self.get_clock().now().nanoseconds, data)
         self.counts[topic] += 1
+        if self.counts[topic] == 1:
+            self.get_logger().info(f"first message on {topic}")
 
     def close(self) -> None:
         if self._closed:

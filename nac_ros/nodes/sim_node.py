@@ -2,7 +2,8 @@
 
 Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
 ``track/description`` (nac_ros/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
-``cmd_action``, whose index it records in ``episode/step`` when it matches the Twist). Offers the
+``cmd_action``: an index received before a Twist that it matches is recorded in ``episode/step``
+as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule). Offers the
 ``reset`` service (std_srvs/Trigger).
 
 Modes (parameter ``mode``):
@@ -96,8 +97,10 @@ class SimNode(Node):
         self.pub_reward = self.create_publisher(Float32, topics.REWARD.name, profile(topics.REWARD))
         self.pub_step = self.create_publisher(String, topics.EPISODE_STEP.name, profile(topics.EPISODE_STEP))
         self.pub_track = self.create_publisher(String, topics.TRACK_DESCRIPTION.name, profile(topics.TRACK_DESCRIPTION))
-        self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, profile(topics.CMD_VEL))
+        # cmd_action first: senders publish the index before the Twist, and when both wait the executor
+        # serves subscriptions in creation order, so the index is there when the Twist triggers a step.
         self.create_subscription(UInt8, topics.CMD_ACTION.name, self._on_cmd_action, profile(topics.CMD_ACTION))
+        self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, profile(topics.CMD_VEL))
         self.create_service(Trigger, "reset", self._on_reset)
 
         self.episode = -1
@@ -107,9 +110,7 @@ class SimNode(Node):
         self.pending_action: int | None = None
         self.last_observation = None
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
-        description = self.env.track.description()
-        description["reward"] = self.reward_kind
-        self.pub_track.publish(String(data=json.dumps(description, sort_keys=True)))
+        self.pub_track.publish(String(data=json.dumps(self.env.description(), sort_keys=True)))
         self._reset_episode()
         if self.mode == "realtime":
             self.create_timer(1.0 / float(p["rate_hz"]), self._on_realtime_tick, clock=self.steady)
@@ -148,16 +149,17 @@ class SimNode(Node):
         img.data = frame.tobytes()
         self.pub_image.publish(img)
 
-        x, y, yaw = self.env.pose
+        (px, py, pz), (qx, qy, qz, qw) = self.env.car_pose_3d()
+        forward, lateral, yaw_rate = self.env.car_velocity()
         odom = Odometry()
         _stamp(odom.header.stamp, t_ns)
         odom.header.frame_id = "odom"
         odom.child_frame_id = "base_link"
-        odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
-        odom.pose.pose.orientation.z = math.sin(yaw / 2.0)
-        odom.pose.pose.orientation.w = math.cos(yaw / 2.0)
-        odom.twist.twist.linear.x = float(self.env.speed)
-        odom.twist.twist.angular.z = float(self.env.yaw_rate)
+        pos, ori = odom.pose.pose.position, odom.pose.pose.orientation
+        pos.x, pos.y, pos.z = float(px), float(py), float(pz)
+        ori.x, ori.y, ori.z, ori.w = float(qx), float(qy), float(qz), float(qw)
+        odom.twist.twist.linear.x, odom.twist.twist.linear.y = float(forward), float(lateral)
+        odom.twist.twist.angular.z = float(yaw_rate)
         self.pub_odom.publish(odom)
         self.last_observation = (clock, img, odom)
         return t_ns
@@ -231,7 +233,7 @@ class SimNode(Node):
             "angular_z": angular_z,
             "reward": float(reward),
             "reward_kind": self.reward_kind,
-            "reward_terms": {k: float(v) for k, v in info["reward_terms"].items()},
+            "reward_terms": {k: (v if isinstance(v, str) else float(v)) for k, v in info["reward_terms"].items()},
             "damage": float(info["damage"]),
             "terminated": bool(terminated),
             "truncated": bool(truncated),

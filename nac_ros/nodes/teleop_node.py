@@ -9,7 +9,8 @@ Every control tick publishes ``cmd_vel`` (Twist: linear.x = speed set-point, ang
 see sim/actions.py) and ``cmd_action`` (UInt8 index), and redraws one status line with the action,
 the set-point and the measured speed from ``odom``.
 
-Parameters: rate_hz (double, 5.0), key_timeout (double, 0.5 s).
+Parameters: rate_hz (double, 5.0), key_timeout (double, 0.5 s), wait_for_subscribers (int, 1):
+commands start once ``cmd_vel`` has that many subscribers (the sim, a recorder), so none is lost.
 """
 from __future__ import annotations
 
@@ -60,8 +61,10 @@ class TeleopNode(Node):
         super().__init__("teleop_node")
         self.declare_parameter("rate_hz", 5.0)
         self.declare_parameter("key_timeout", 0.5)
+        self.declare_parameter("wait_for_subscribers", 1)
         rate = float(self.get_parameter("rate_hz").value)
         self.key_timeout = float(self.get_parameter("key_timeout").value)
+        self.wait_for_subscribers = int(self.get_parameter("wait_for_subscribers").value)
         if rate <= 0 or self.key_timeout <= 0:
             raise NodeConfigError("teleop_node: parameters 'rate_hz' and 'key_timeout' must be > 0")
         if not os.isatty(sys.stdin.fileno()):
@@ -113,14 +116,19 @@ class TeleopNode(Node):
         return actions.action_index(steer, throttle)
 
     def _tick(self) -> None:
+        waiting = self.cmd_vel.get_subscription_count()
+        if waiting < self.wait_for_subscribers:
+            sys.stdout.write(f"\r\x1b[Kwaiting for cmd_vel subscribers ({waiting}/{self.wait_for_subscribers})  ({HELP})")
+            sys.stdout.flush()
+            return
         action = self.current_action()
         twist = actions.action_to_twist(action, self.speed_setpoint)
         self.speed_setpoint = twist.linear_x
         msg = Twist()
         msg.linear.x = float(twist.linear_x)
         msg.angular.z = float(twist.angular_z)
+        self.cmd_action.publish(UInt8(data=action))  # the index first: it must not trail the Twist
         self.cmd_vel.publish(msg)
-        self.cmd_action.publish(UInt8(data=action))
         sys.stdout.write(
             f"\r\x1b[Kaction {action} {actions.ACTION_NAMES[action]:<18} set-point {self.speed_setpoint:4.1f} m/s"
             f"  speed {self.measured_speed:4.1f} m/s  ({HELP})"
