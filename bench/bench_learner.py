@@ -33,6 +33,9 @@ from torch import nn
 from nac_ros.replay import ReplayBuffer
 
 N_ACTIONS, K, SIZE, BATCH = 9, 4, 84, 32
+# Network passes of each method's online loss, mirrored by the bare loop: dqn/soft_q/bc (finetuned
+# with dqn): online s + target s'; nac/nac_is: + target s (entropy of V̂); dqfd: + target s_{t+n}.
+PASSES = {"dqn": "dqn", "soft_q": "dqn", "bc": "dqn", "nac": "nac", "nac_is": "nac", "dqfd": "dqfd"}
 
 
 class BareNatureCNN(nn.Module):
@@ -71,7 +74,7 @@ def fixed_batch(rng: np.random.Generator) -> dict[str, torch.Tensor]:
 
 
 def bare_update(passes: str, lr: float, gamma: float, alpha: float, b: dict) -> Callable[[], None]:
-    """A plain torch update with the passes of `passes` in {"dqn", "nac", "cql"}."""
+    """A plain torch update with the passes of `passes` in {"dqn", "nac", "dqfd", "cql"}."""
     net = BareNatureCNN()
     target = copy.deepcopy(net)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
@@ -89,6 +92,12 @@ def bare_update(passes: str, lr: float, gamma: float, alpha: float, b: dict) -> 
                 v2 = alpha * torch.logsumexp(q2 / alpha, 1) if passes == "nac" else q2.max(1).values
             y = r + gamma * (1 - done) * v2
         loss = 0.5 * ((q_sa - y) ** 2).mean()
+        if passes == "dqfd":  # n-step target: one more target forward (on s_{t+n}; s' stands in)
+            with torch.no_grad():
+                yn = r + gamma * (1 - done) * target(s2).max(1).values
+            margin = torch.full_like(q, 0.8).scatter(1, a[:, None], 0.0)
+            loss = loss + 0.5 * ((q_sa - yn) ** 2).mean() + ((q + margin).max(1).values - q_sa).mean()
+            loss = loss + 1e-5 * sum((p ** 2).sum() for p in net.parameters())  # DQfD's L2 term, as the loss does
         if passes == "nac":  # target forward on s for the entropy term of V̂
             with torch.no_grad():
                 logp = torch.log_softmax(target(s) / alpha, 1)
@@ -239,7 +248,10 @@ def main() -> None:
         have_losses = False
         print(f"nac_ros.losses / nets not importable ({e}): timing our replay + a plain DQN loss instead")
     for method in args.methods.split(","):
-        passes = "nac" if method in ("nac", "nac_is") else "dqn"
+        if method not in PASSES:
+            raise SystemExit(f"--methods: {method!r} is not timed here; choose from {sorted(PASSES)} "
+                             f"(pcl/pcl_r train on SequenceBatch, a different workload)")
+        passes = PASSES[method]
         bare = f"bare torch ({passes} passes)"
         variants.setdefault(bare, bare_update(passes, 1e-4, 0.99, 0.1, b))
         if have_losses:
