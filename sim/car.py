@@ -1,0 +1,248 @@
+"""The PyBullet world: textured ground, walls, obstacles and the racecar with its drive controller.
+
+Scale: the world is built around pybullet_data's ``racecar/racecar.urdf`` at its native size — a
+1/10-scale RC car (0.46 m long, 0.29 m wide, wheelbase 0.325 m, wheel radius 0.05 m) — so all track
+dimensions are real metres for that car (lanes 0.8 m wide) and no ``globalScaling`` is needed.
+
+Drive controller (tracks a Twist set-point, shared/DESIGN.md): the commanded wheel speed ramps
+towards ``linear_x`` with at most ``max_accel`` (speeding up) or ``max_brake`` (slowing down) m/s²
+and is applied to all four wheel joints as a velocity motor; the steering hinges get the bicycle-model
+angle ``δ = atan(ω'·wheelbase / max(v, v_min))`` with a PI correction on the measured yaw rate
+(``ω' = ω + kp·e + ki·∫e``; the tyres slip, so pure feed-forward understeers), clipped to
+``±max_steer``. The yaw-rate set-point is first capped at ``max_lateral_accel / v``: a real car cannot
+turn harder than its grip allows, so at speed the car must brake before a curve. Physics runs at ``physics_hz`` (≥ 100) with a fixed time step (deterministic in
+DIRECT mode); the world is rebuilt on every reset so no contact cache survives an episode.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+
+from sim.track import Track
+
+DRIVE_JOINTS = (2, 3)  # rear wheels (rear-wheel drive; the front wheels roll freely)
+FREE_WHEEL_JOINTS = (5, 7)
+STEER_JOINTS = (4, 6)
+CAR_URDF = "racecar/racecar.urdf"
+_MAX_COMPOUND_CHILDREN = 16  # PyBullet's limit per createCollisionShapeArray
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    physics_hz: int = 120  # physics steps per second (≥ 100)
+    max_accel: float = 3.0  # m/s², bound on speeding up
+    max_brake: float = 6.0  # m/s², bound on slowing down
+    max_steer: float = 0.6  # rad, steering hinge limit we use (the URDF allows 1.0)
+    min_steer_speed: float = 0.3  # m/s, speed floor in the bicycle-model steering law
+    wheelbase: float = 0.325  # m (URDF: front axle at x = 0.325)
+    wheel_radius: float = 0.05  # m
+    wheel_force: float = 20.0  # N·m, motor force limit per wheel
+    steer_force: float = 20.0  # N·m
+    max_lateral_accel: float = 2.0  # m/s², yaw-rate set-points are capped at this / speed (no spins)
+    yaw_kp: float = 0.5  # yaw-rate feedback on top of the bicycle-model feed-forward
+    yaw_ki: float = 2.0  # 1/s
+    yaw_i_limit: float = 0.5  # rad/s, clamp of the integral term
+    tyre_friction: float = 0.5  # lateral friction of the wheels (ground: 1.0; Bullet multiplies them)
+    wall_segments_per_turn: int = 36  # boxes per half-circle wall
+
+    def __post_init__(self) -> None:
+        if int(self.physics_hz) != self.physics_hz or self.physics_hz < 100:
+            raise ValueError(f"DriveConfig.physics_hz must be an integer >= 100, got {self.physics_hz!r}")
+        for name in ("max_accel", "max_brake", "max_steer", "min_steer_speed", "wheelbase", "wheel_radius",
+                     "wheel_force", "steer_force"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"DriveConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+class CarWorld:
+    """One PyBullet DIRECT client holding the track and the car."""
+
+    def __init__(self, track: Track, drive: DriveConfig | None = None):
+        self.track = track
+        self.drive = drive if drive is not None else DriveConfig()
+        self.client = p.connect(p.DIRECT)
+        self._texture_path = track.ground_texture_file()
+        self.car = -1
+        self.walls: list[int] = []  # body ids
+        self.obstacles: list[int] = []
+        self._barriers: frozenset[int] = frozenset()
+        self.wheel_speed_cmd = 0.0  # m/s, the ramped speed command the motors track
+        self.yaw_integral = 0.0  # rad/s, integral term of the yaw-rate feedback
+
+    def close(self) -> None:
+        if self.client >= 0:
+            p.disconnect(physicsClientId=self.client)
+            self.client = -1
+
+    # ----- building -------------------------------------------------------------------------------
+    def build(self, x: float, y: float, yaw: float, speed: float = 0.0) -> None:
+        """(Re)build the whole world with the car at ``(x, y, yaw)`` rolling at ``speed`` m/s."""
+        cid = self.client
+        p.resetSimulation(physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.drive.physics_hz, numSubSteps=0,
+                                    deterministicOverlappingPairs=1, physicsClientId=cid)
+        p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
+        self._build_ground()
+        self.walls = self._build_walls()
+        self.obstacles = self._build_obstacles()
+        self._barriers = frozenset(self.walls + self.obstacles)
+        orn = p.getQuaternionFromEuler((0, 0, yaw))
+        self.car = p.loadURDF(CAR_URDF, (x, y, 0.0), orn, physicsClientId=cid)
+        for j in range(-1, p.getNumJoints(self.car, physicsClientId=cid)):
+            p.changeDynamics(self.car, j, lateralFriction=self.drive.tyre_friction, physicsClientId=cid)
+        p.setJointMotorControlArray(self.car, FREE_WHEEL_JOINTS, p.VELOCITY_CONTROL, targetVelocities=[0, 0],
+                                    forces=[0, 0], physicsClientId=cid)  # disable the default joint motors
+        vx, vy = speed * math.cos(yaw), speed * math.sin(yaw)
+        p.resetBaseVelocity(self.car, (vx, vy, 0.0), (0, 0, 0), physicsClientId=cid)
+        for j in DRIVE_JOINTS + FREE_WHEEL_JOINTS:
+            p.resetJointState(self.car, j, 0.0, speed / self.drive.wheel_radius, physicsClientId=cid)
+        self.wheel_speed_cmd = float(speed)
+        self.yaw_integral = 0.0
+
+    def _build_ground(self) -> None:
+        cid = self.client
+        x0, y0, x1, y1 = self.track.ground_extent()
+        z = 0.0005  # just above the collision plane so the texture is never z-fighting
+        verts = [[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]
+        uvs = [[0, 0], [1, 0], [1, 1], [0, 1]]
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], uvs=uvs,
+                                  normals=[[0, 0, 1]] * 4, physicsClientId=cid)
+        col = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+        ground = p.createMultiBody(0, col, vis, physicsClientId=cid)
+        p.changeDynamics(ground, -1, lateralFriction=1.0, physicsClientId=cid)
+        tex = p.loadTexture(self._texture_path, physicsClientId=cid)
+        p.changeVisualShape(ground, -1, textureUniqueId=tex, physicsClientId=cid)
+
+    def _static_boxes(self, boxes: list[tuple[tuple[float, float, float], tuple[float, float, float], float]],
+                      rgba: tuple[float, float, float, float]) -> list[int]:
+        """Static bodies made of boxes ``(half_extents, centre, yaw)``; returns their ids.
+
+        PyBullet silently keeps only the first 16 children of a collision shape array (and crashes
+        on visual arrays beyond 16), so collision goes in chunks of 16 boxes per body and the look
+        of all boxes is one triangle mesh on the first body.
+        """
+        cid = self.client
+        verts, idx, normals = _box_mesh(boxes)
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, rgbaColor=rgba,
+                                  physicsClientId=cid)
+        bodies = []
+        for start in range(0, len(boxes), _MAX_COMPOUND_CHILDREN):
+            chunk = boxes[start:start + _MAX_COMPOUND_CHILDREN]
+            col = p.createCollisionShapeArray(
+                [p.GEOM_BOX] * len(chunk), halfExtents=[b[0] for b in chunk],
+                collisionFramePositions=[b[1] for b in chunk],
+                collisionFrameOrientations=[p.getQuaternionFromEuler((0, 0, b[2])) for b in chunk],
+                physicsClientId=cid)
+            bodies.append(p.createMultiBody(0, col, vis if start == 0 else -1, physicsClientId=cid))
+        return bodies
+
+    def _build_walls(self) -> list[int]:
+        cfg = self.track.config
+        L2, R, dw = cfg.straight_length / 2, cfg.radius, self.track.wall_offset
+        t, h = cfg.wall_thickness, cfg.wall_height
+        boxes = []
+        for side in (+1, -1):  # +1: inner wall (face at radius R − dw), −1: outer wall (R + dw)
+            r_face = R - side * dw
+            r_mid = r_face - side * t / 2  # the wall's body lies away from the road
+            for y_sign in (+1, -1):
+                boxes.append(((L2, t / 2, h / 2), (0.0, y_sign * r_mid, h / 2), 0.0))
+            n = self.drive.wall_segments_per_turn
+            dphi = math.pi / n
+            # chord of the face circle; length so that neighbouring boxes close the outer corner
+            seg_len = 2 * (r_face + t) * math.tan(dphi / 2) + 0.01
+            for cx, phi0 in ((L2, -math.pi / 2), (-L2, math.pi / 2)):
+                for i in range(n):
+                    phi = phi0 + (i + 0.5) * dphi
+                    rc = r_face * math.cos(dphi / 2) - side * t / 2
+                    boxes.append(((seg_len / 2, t / 2, h / 2),
+                                  (cx + rc * math.cos(phi), rc * math.sin(phi), h / 2), phi + math.pi / 2))
+        return self._static_boxes(boxes, (0.85, 0.85, 0.9, 1.0))
+
+    def _build_obstacles(self) -> list[int]:
+        if not self.track.obstacles:
+            return []
+        boxes = [((ob.length / 2, ob.width / 2, ob.height / 2), (ob.x, ob.y, ob.height / 2), ob.yaw)
+                 for ob in self.track.obstacles]
+        return self._static_boxes(boxes, (0.95, 0.45, 0.05, 1.0))
+
+    # ----- driving --------------------------------------------------------------------------------
+    def apply_command(self, linear_x: float, angular_z: float) -> None:
+        """One physics tick of the drive controller towards the Twist set-point."""
+        d = self.drive
+        dt = 1.0 / d.physics_hz
+        err = linear_x - self.wheel_speed_cmd
+        # forward driving only (the env clamps set-points to [0, MAX_SPEED]): up by max_accel, down by max_brake
+        limit = (d.max_accel if err > 0 else d.max_brake) * dt
+        self.wheel_speed_cmd += min(max(err, -limit), limit)
+        v, _, yaw_rate = self.velocity()
+        v_floor = max(abs(v), d.min_steer_speed)
+        cap = d.max_lateral_accel / v_floor
+        omega = min(max(angular_z, -cap), cap)
+        err_w = omega - yaw_rate
+        self.yaw_integral = min(max(self.yaw_integral + d.yaw_ki * err_w * dt, -d.yaw_i_limit), d.yaw_i_limit)
+        omega_eff = omega + d.yaw_kp * err_w + self.yaw_integral
+        steer = math.atan(omega_eff * d.wheelbase / v_floor)
+        steer = min(max(steer, -d.max_steer), d.max_steer)
+        w = self.wheel_speed_cmd / d.wheel_radius
+        p.setJointMotorControlArray(self.car, DRIVE_JOINTS, p.VELOCITY_CONTROL, targetVelocities=[w, w],
+                                    forces=[d.wheel_force] * 2, physicsClientId=self.client)
+        p.setJointMotorControlArray(self.car, STEER_JOINTS, p.POSITION_CONTROL, targetPositions=[steer] * 2,
+                                    forces=[d.steer_force] * 2, physicsClientId=self.client)
+
+    def step_physics(self) -> bool:
+        """One physics step; returns whether the car touches a wall or an obstacle afterwards."""
+        p.stepSimulation(physicsClientId=self.client)
+        contacts = p.getContactPoints(bodyA=self.car, physicsClientId=self.client)
+        return any(c[2] in self._barriers for c in contacts)
+
+    # ----- state ------------------------------------------------------------------------------------
+    def pose(self) -> tuple[float, float, float]:
+        """base_link ``(x, y, yaw)``."""
+        pos, orn = p.getBasePositionAndOrientation(self.car, physicsClientId=self.client)
+        x, y, z, w = orn
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return pos[0], pos[1], yaw
+
+    def velocity(self) -> tuple[float, float, float]:
+        """``(forward speed m/s, lateral speed m/s, yaw rate rad/s)`` in the base_link frame."""
+        lin, ang = p.getBaseVelocity(self.car, physicsClientId=self.client)
+        _, _, yaw = self.pose()
+        c, s = math.cos(yaw), math.sin(yaw)
+        return lin[0] * c + lin[1] * s, -lin[0] * s + lin[1] * c, ang[2]
+
+    def full_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """3-D position and orientation quaternion (x, y, z, w) of base_link, for odometry."""
+        pos, orn = p.getBasePositionAndOrientation(self.car, physicsClientId=self.client)
+        return tuple(pos), tuple(orn)
+
+
+
+# the 6 faces of a unit box: outward normal and 4 corners (counter-clockwise seen from outside)
+_FACES = (
+    ((1, 0, 0), ((1, -1, -1), (1, 1, -1), (1, 1, 1), (1, -1, 1))),
+    ((-1, 0, 0), ((-1, 1, -1), (-1, -1, -1), (-1, -1, 1), (-1, 1, 1))),
+    ((0, 1, 0), ((1, 1, -1), (-1, 1, -1), (-1, 1, 1), (1, 1, 1))),
+    ((0, -1, 0), ((-1, -1, -1), (1, -1, -1), (1, -1, 1), (-1, -1, 1))),
+    ((0, 0, 1), ((-1, -1, 1), (1, -1, 1), (1, 1, 1), (-1, 1, 1))),
+    ((0, 0, -1), ((-1, 1, -1), (1, 1, -1), (1, -1, -1), (-1, -1, -1))),
+)
+
+
+def _box_mesh(boxes) -> tuple[list, list, list]:
+    """Vertices, triangle indices and normals of yawed boxes ``(half_extents, centre, yaw)``."""
+    verts, idx, normals = [], [], []
+    for (hx, hy, hz), (cx, cy, cz), yaw in boxes:
+        c, s = math.cos(yaw), math.sin(yaw)
+        for (nx, ny, nz), corners in _FACES:
+            base = len(verts)
+            for ux, uy, uz in corners:
+                lx, ly = ux * hx, uy * hy
+                verts.append([cx + c * lx - s * ly, cy + s * lx + c * ly, cz + uz * hz])
+                normals.append([c * nx - s * ny, s * nx + c * ny, nz])
+            idx += [base, base + 1, base + 2, base, base + 2, base + 3]
+    return verts, idx, normals
