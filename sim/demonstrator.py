@@ -103,6 +103,7 @@ class ScriptedExpert:
 
     def scores(self, env) -> np.ndarray:
         """Own score of each of the 9 actions at the env's current state (higher = better)."""
+        env = env.unwrapped  # accessors live on the TrackEnv itself, under any wrapper
         track: Track = env.track
         x, y, yaw = env.car_pose()
         v = env.car_velocity()[0]
@@ -202,11 +203,13 @@ def _hits_obstacle(track: Track, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) 
 
 
 def rollout(env, policy: "ScriptedExpert | Callable[[np.ndarray], int]", n_episodes: int, seed: int = 0,
-            max_steps: int | None = None) -> list[dict]:
+            max_steps: int | None = None, record_poses: bool = False) -> list[dict]:
     """Run ``n_episodes`` episodes (env reset with ``seed + i``) and return per-episode stats.
 
     ``policy`` is a :class:`ScriptedExpert` (reset per episode with a seed derived from ``seed`` and
     the episode index, so the whole rollout is reproducible) or any callable ``obs -> action``.
+    Each stat: return, length, damage (steps with damage), progress (m), laps, termination_reason,
+    style; plus ``poses`` [(x, y, yaw), ...] with ``record_poses``.
     """
     if int(n_episodes) != n_episodes or n_episodes < 1:
         raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
@@ -219,18 +222,22 @@ def rollout(env, policy: "ScriptedExpert | Callable[[np.ndarray], int]", n_episo
         if is_expert:
             policy.reset(env, seed=int(np.random.SeedSequence([policy.seed, seed, i]).generate_state(1)[0]))
         ret, length, damage = 0.0, 0, 0
-        reason = None
+        poses = [info["pose"]]
         while True:
             a = policy.act(env) if is_expert else int(policy(obs))
             obs, r, terminated, truncated, info = env.step(a)
             ret += r
             length += 1
             damage += int(info["damage"] > 0)
+            if record_poses:
+                poses.append(info["pose"])
             if terminated or truncated or (max_steps is not None and length >= max_steps):
                 reason = info["termination_reason"]
                 break
-        stats.append({"episode": i, "return": ret, "length": length, "damage": damage,
-                      "progress": info["progress"], "laps": info["progress"] / env.track.length,
-                      "termination_reason": reason,
-                      "style": policy.episode_style.get("kind") if is_expert else None})
+        st = {"episode": i, "return": ret, "length": length, "damage": damage,
+              "progress": info["progress"], "laps": info["progress"] / env.unwrapped.track.length,
+              "termination_reason": reason, "style": policy.episode_style.get("kind") if is_expert else None}
+        if record_poses:
+            st["poses"] = poses
+        stats.append(st)
     return stats

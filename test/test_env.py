@@ -150,3 +150,20 @@ def test_step_twist_and_bad_input(state_env):
         TrackEnv(obs_mode="lidar")
     with pytest.raises(ValueError, match="reset options"):
         state_env.reset(options={"lanes": 0})
+
+
+def test_frame_stack_wrapper_and_expert_under_it():
+    from sim.demonstrator import ScriptedExpert, rollout
+    from sim.wrappers import stack_frames
+
+    env = stack_frames(TrackEnv(obs_mode="pixels", time_limit=4), k=4)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
+    assert all((obs[i] == obs[0]).all() for i in range(4))  # padded with the first frame
+    obs, *_ = env.step(STRAIGHT_ACCEL)
+    assert (obs[-1] != obs[0]).any()
+    stats = rollout(env, ScriptedExpert(seed=0), n_episodes=1, seed=0, record_poses=True)
+    assert stats[0]["length"] == 4 and len(stats[0]["poses"]) == 5
+    env.close()
+    with pytest.raises(ValueError, match="k must be"):
+        stack_frames(TrackEnv(), k=0)
