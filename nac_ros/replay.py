@@ -43,6 +43,9 @@ _FORMAT_VERSION = 1
 # (only reachable when most slots are unusable, e.g. tiny buffers of 1-step episodes) it falls back
 # to enumerating the sampleable positions, which is exact but O(capacity).
 _REJECTION_ROUNDS = 4
+# mu(a|s) is stored as float32: a positive probability below float32's range would become 0 and
+# break importance weights (pi/mu), so it is kept at the smallest normal float32 instead.
+_MIN_PROB = float(np.finfo(np.float32).tiny)
 
 
 class ReplayBuffer:
@@ -204,6 +207,7 @@ class ReplayBuffer:
             ok = np.isnan(mu) | ((mu > 0) & (mu <= 1))
             if not np.all(ok):
                 raise ValueError("behaviour_probs must be in (0, 1] or NaN")
+            mu = np.where(mu > 0, np.maximum(mu, _MIN_PROB), mu)
         num_slots = obs.shape[0]
         self._check_demo_room(num_slots - int(self._open_without_step()))
         self.start_episode(obs[0])  # closes an open episode, writes the reset observation
@@ -290,7 +294,7 @@ class ReplayBuffer:
         mu = float(p)
         if not (np.isnan(mu) or 0.0 < mu <= 1.0):
             raise ValueError(f"{name} must be in (0, 1] or NaN (unknown), got {p!r}")
-        return mu
+        return max(mu, _MIN_PROB) if mu > 0 else mu
 
     # ------------------------------------------------------------------ indexing
 

@@ -427,3 +427,12 @@ def test_loaded_buffer_keeps_recording_like_the_original(tmp_path):
         assert torch.equal(getattr(x, name), getattr(y, name)), name
     assert y.obs.tolist() == [[200, 200], [200, 201], [201, 202], [300, 300], [300, 301], [301, 302]]
     assert y.action.tolist() == [0, 1, 7, 0, 1, 2]
+
+
+def test_tiny_behaviour_prob_stays_positive_in_float32():
+    buf = scalar_buffer()
+    buf.start_episode(0)
+    buf.add(0, 0.0, 1, False, False, behaviour_prob=1e-300)  # float32 would round this to 0
+    buf.add_episode([5, 6], [1], [0.0], True, False, behaviour_probs=[1e-300])
+    mu = buf.all_transitions().behaviour_prob
+    assert mu.tolist() == [np.finfo(np.float32).tiny] * 2 and (mu > 0).all()
