@@ -436,3 +436,42 @@ def test_tiny_behaviour_prob_stays_positive_in_float32():
     buf.add_episode([5, 6], [1], [0.0], True, False, behaviour_probs=[1e-300])
     mu = buf.all_transitions().behaviour_prob
     assert mu.tolist() == [np.finfo(np.float32).tiny] * 2 and (mu > 0).all()
+
+
+def test_stacks_match_gymnasium_frame_stack_observation():
+    """The replay stacks exactly as Gymnasium's FrameStackObservation(padding_type="reset") acts."""
+    import gymnasium as gym
+    from gymnasium.wrappers import FrameStackObservation
+
+    class Counter(gym.Env):
+        observation_space = gym.spaces.Box(0, 255, (2, 2), np.uint8)
+        action_space = gym.spaces.Discrete(9)
+
+        def reset(self, seed=None, options=None):
+            super().reset(seed=seed)
+            self.t, self.length = 0, int(self.np_random.integers(1, 7))
+            self.base = int(self.np_random.integers(0, 200))
+            return np.full((2, 2), self.base, np.uint8), {}
+
+        def step(self, action):
+            self.t += 1
+            obs = np.full((2, 2), self.base + self.t, np.uint8)
+            return obs, 0.0, self.t == self.length, False, {}
+
+    inner = Counter()
+    env = FrameStackObservation(inner, 4, padding_type="reset")
+    buf = ReplayBuffer(200, (2, 2), np.uint8, frame_stack=4)
+    expected_obs, expected_next = [], []
+    for episode in range(8):
+        stacked, _ = env.reset(seed=episode)
+        buf.start_episode(stacked[-1])
+        done = False
+        while not done:
+            next_stacked, r, term, trunc, _ = env.step(0)
+            buf.add(0, r, next_stacked[-1], term, trunc)
+            expected_obs.append(stacked)
+            expected_next.append(next_stacked)
+            stacked, done = next_stacked, term or trunc
+    b = buf.all_transitions()
+    assert np.array_equal(b.obs.numpy(), np.stack(expected_obs))
+    assert np.array_equal(b.next_obs.numpy(), np.stack(expected_next))
