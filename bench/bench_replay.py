@@ -130,7 +130,8 @@ def main() -> None:
     r1, r10, rseq, rnaive = (float(np.median(runs[k])) for k in ("n1", "n10", "seq", "naive"))
     print(f"sample(n_step=1):           {r1:9,.0f} batches/s  ({r1 * bs:,.0f} transitions/s)")
     print(f"sample(n_step=10):          {r10:9,.0f} batches/s")
-    print(f"sample_sequences(L=10):     {rseq:9,.0f} batches/s  (obs {tuple(buf.sample_sequences(bs, 10, rng).obs.shape)})")
+    seq_shape = tuple(buf.sample_sequences(bs, 10, rng).obs.shape)
+    print(f"sample_sequences(L=10):     {rseq:9,.0f} batches/s  (obs {seq_shape})")
     paired = np.array(runs["n1"]) / np.array(runs["naive"])  # per round: same machine load
     print(f"naive stacked sample:       {rnaive:9,.0f} batches/s  -> ours n_step=1 at {np.median(paired):.2f}x "
           f"[{paired.min():.2f}, {paired.max():.2f}] (8x less memory)")
