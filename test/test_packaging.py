@@ -9,7 +9,13 @@ import pytest
 
 from rosgraph import ROOT, ros_env
 
-NODES = ["recorder_node", "teleop_node"]
+# Each node started with arguments it must refuse with its own one-line error (exit 2): that shows the
+# installed entry point imports the package from the install tree and runs the node's own code.
+NODES = {
+    "sim_node": "mode:=warp",
+    "recorder_node": "output:=exists",
+    "teleop_node": "rate_hz:=5.0",  # stdin is not a terminal here
+}
 CLIS = ["nac-sim-demo", "nac-gridworld"]
 
 
@@ -42,7 +48,7 @@ def ros2_run_path(install: Path, executable: str) -> Path:
 def test_layout(colcon_install):
     assert (colcon_install / "nac_ros/share/ament_index/resource_index/packages/nac_ros").exists()
     assert (colcon_install / "nac_ros/share/nac_ros/package.xml").exists()
-    for exe in NODES + CLIS:
+    for exe in [*NODES, *CLIS]:
         path = ros2_run_path(colcon_install, exe)
         assert path.exists() and os.access(path, os.X_OK), path
 
@@ -52,12 +58,10 @@ def test_node_executables_start(colcon_install, exe, tmp_path):
     path = ros2_run_path(colcon_install, exe)
     env = ros_env()
     # Run from the installed tree, not the source checkout: bash sources setup.bash first.
-    script = f"source {colcon_install}/setup.bash && exec {path} --ros-args -p output:={tmp_path}/exists"
+    script = f"source {colcon_install}/setup.bash && exec {path} --ros-args -p {NODES[exe]}"
     (tmp_path / "exists").mkdir()
     out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path,
                          stdin=subprocess.DEVNULL)
-    # Both refuse this start with their own one-line error (recorder: output exists; teleop: no terminal),
-    # which shows the installed entry point imports and runs the node.
     assert out.returncode == 2, out.stdout + out.stderr
     assert "error:" in out.stderr and "Traceback" not in out.stderr
     assert exe in out.stderr

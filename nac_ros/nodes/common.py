@@ -5,6 +5,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
@@ -37,7 +38,11 @@ def run_node(
     rclpy's own signal handlers turn SIGINT and SIGTERM into a context shutdown, which ends
     ``spin`` with ExternalShutdownException (or KeyboardInterrupt); either way we clean up.
     """
-    rclpy.init(args=ros_args_with_defaults(args, param_defaults or {}))
+    try:
+        rclpy.init(args=ros_args_with_defaults(args, param_defaults or {}))
+    except RCLError as exc:  # e.g. a malformed `--ros-args -p name:=value`
+        print(f"error: bad ROS arguments: {exc}", file=sys.stderr)
+        return 2
     node: Node | None = None
     try:
         try:

@@ -1,0 +1,117 @@
+"""sim_node with teleop_node and recorder_node as real processes on a private DDS domain."""
+import json
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+from sim import actions
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def read_bag(path):
+    with AnyReader([path], default_typestore=TYPESTORE) as reader:
+        return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+
+
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def log_has(path, text: str) -> bool:
+    return path.exists() and text.encode() in path.read_bytes()
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux not installed (.ci/run installs it)")
+def test_lockstep_sim_teleop_recorder_bag_holds_every_step(tmp_path):
+    env = ros_env()
+    bag = tmp_path / "bag"
+    rec_log, sim_log = tmp_path / "rec.log", tmp_path / "sim.log"
+    rec = start_node("recorder_node", f"output:={bag}", env=env, log=rec_log)
+    sim = None
+    session = f"simtel{env['ROS_DOMAIN_ID']}_{int(time.time())}"
+    try:
+        wait_for(lambda: log_has(rec_log, "recording"), 30, "recorder start")
+        sim = start_node("sim_node", "mode:=lockstep", "seed:=3", env=env, log=sim_log)
+        # the sim re-sends its first observation while idle, so the recorder gets it whenever it matched
+        wait_for(lambda: log_has(rec_log, "first message on /camera/image_raw"), 60, "first image in the recorder")
+        exports = " ".join(f"{k}={shlex.quote(env[k])}" for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "PATH"))
+        cmd = (f"env {exports} {shlex.quote(sys.executable)} -m nac_ros.nodes.teleop_node "
+               "--ros-args -p wait_for_subscribers:=2 -p key_timeout:=0.6")
+        subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "160", "-y", "10", "-c", str(ROOT), cmd], check=True)
+        wait_for(lambda: "set-point" in subprocess.run(["tmux", "capture-pane", "-p", "-t", session],
+                                                       capture_output=True, text=True).stdout, 60, "teleop driving")
+        for _ in range(8):  # ~2.4 s of "w": the car accelerates
+            subprocess.run(["tmux", "send-keys", "-t", session, "w"], check=True)
+            time.sleep(0.3)
+        time.sleep(1.0)
+        subprocess.run(["tmux", "send-keys", "-t", session, "q"], check=True)
+        wait_for(lambda: session not in subprocess.run(["tmux", "ls"], capture_output=True, text=True).stdout, 15, "teleop exit")
+        time.sleep(1.0)  # let the last step's messages arrive
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+        assert stop(rec, signal.SIGINT) == 0, rec_log.read_text()
+        if sim is not None:
+            assert stop(sim, signal.SIGINT) == 0, sim_log.read_text()
+
+    msgs = read_bag(bag)
+    steps = [json.loads(m.data) for topic, _, m in msgs if topic == "/episode/step"]
+    commands = [m for topic, _, m in msgs if topic == "/cmd_vel"]
+    indices = [m.data for topic, _, m in msgs if topic == "/cmd_action"]
+    rewards = [m.data for topic, _, m in msgs if topic == "/reward"]
+    image_stamps = sorted({stamp_ns(m) for topic, _, m in msgs if topic == "/camera/image_raw"})
+    n = len(steps)
+    assert n >= 10, f"only {n} steps recorded"
+    # every step: one command, one index, one reward, and an image before and after it
+    assert len(commands) == len(indices) == len(rewards) == n
+    assert len(image_stamps) == n + 1
+    assert [s["step"] for s in steps] == list(range(n)) and {s["episode"] for s in steps} == {0}
+    assert [s["obs_stamp_ns"] for s in steps] == image_stamps[:-1]
+    assert [s["next_obs_stamp_ns"] for s in steps] == image_stamps[1:]
+    assert image_stamps == [i * 200_000_000 for i in range(n + 1)]  # 5 Hz sim time
+    assert rewards == pytest.approx([s["reward"] for s in steps], rel=1e-6)  # Float32 vs JSON double
+    assert [s["action"] for s in steps] == indices  # the index the sender published, kept losslessly
+    accelerate = actions.action_index(1, 0)
+    assert indices.count(accelerate) >= 4 and accelerate in indices[:3]
+    assert max(c.linear.x for c in commands) >= 4 * actions.SPEED_STEP - 1e-9
+    description = [json.loads(m.data) for topic, _, m in msgs if topic == "/track/description"]
+    assert len(description) == 1 and description[0]["config"]["seed"] == 3
+    odom = [m for topic, _, m in msgs if topic == "/odom"]
+    assert odom[0].header.frame_id == "odom" and odom[0].child_frame_id == "base_link"
+    assert max(m.twist.twist.linear.x for m in odom) > 0.5  # it really drove
+
+
+def test_sigint_mid_recording_leaves_readable_bag(tmp_path):
+    env = ros_env()
+    bag = tmp_path / "bag"
+    rec_log = tmp_path / "rec.log"
+    sim = start_node("sim_node", "mode:=realtime", env=env, log=tmp_path / "sim.log")
+    rec = start_node("recorder_node", f"output:={bag}", "storage:=sqlite3", env=env, log=rec_log)
+    try:
+        wait_for(lambda: log_has(rec_log, "first message on /camera/image_raw"), 60, "images in the recorder")
+        time.sleep(2.0)
+        assert stop(rec, signal.SIGINT) == 0, rec_log.read_text()
+    finally:
+        stop(rec)
+        stop(sim)
+    msgs = read_bag(bag)
+    images = [m for topic, _, m in msgs if topic == "/camera/image_raw"]
+    assert len(images) >= 5
+    assert (images[0].height, images[0].width, images[0].encoding) == (84, 84, "mono8")
+    assert len(images[0].data) == 84 * 84
+    assert "closed" in rec_log.read_text()
+
+
+def test_bad_parameter_is_one_clear_line(tmp_path):
+    sim = start_node("sim_node", "mode:=fast", env=ros_env(), log=tmp_path / "sim.log")
+    assert sim.wait(60) == 2
+    log = (tmp_path / "sim.log").read_text()
+    assert "'mode'" in log and "fast" in log and "Traceback" not in log
