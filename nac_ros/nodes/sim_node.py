@@ -38,7 +38,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32, String, UInt8
 from std_srvs.srv import Trigger
 
-from nac_ros import topics
+from nac_ros import schema, topics
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions
@@ -46,11 +46,10 @@ from sim.env import TrackEnv
 from sim.track import TrackConfig
 
 MODES = ("realtime", "lockstep")
-CONTROL_PERIOD_NS = 200_000_000  # 5 Hz control step (DESIGN.md)
 
 
 def _stamp(msg_stamp, t_ns: int) -> None:
-    msg_stamp.sec, msg_stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
+    msg_stamp.sec, msg_stamp.nanosec = schema.split_ns(t_ns)
 
 
 class SimNode(Node):
@@ -59,7 +58,7 @@ class SimNode(Node):
         defaults = {
             "seed": 0, "mode": "realtime", "rate_hz": 5.0, "image_size": 84, "image_encoding": "mono8",
             "reward": "lane", "n_obstacles": -1, "time_limit": 0, "command_timeout": 1.0,
-            "camera_frame": "camera", "republish_period": 0.5,
+            "camera_frame": schema.CAMERA_FRAME, "republish_period": 0.5,
         }  # fmt: skip
         for name, default in defaults.items():
             self.declare_parameter(name, default)
@@ -138,28 +137,24 @@ class SimNode(Node):
         _stamp(clock.clock, t_ns)
         self.pub_clock.publish(clock)
 
-        frame = self.env.camera_image()
+        fields = schema.image_fields(self.env.camera_image())
         img = Image()
         _stamp(img.header.stamp, t_ns)
         img.header.frame_id = self.camera_frame
-        img.height, img.width = int(frame.shape[0]), int(frame.shape[1])
-        img.encoding = "mono8" if frame.ndim == 2 else "rgb8"
+        img.height, img.width, img.encoding, img.step = fields.height, fields.width, fields.encoding, fields.step
         img.is_bigendian = 0
-        img.step = img.width * (1 if frame.ndim == 2 else 3)
-        img.data = frame.tobytes()
+        img.data = fields.data
         self.pub_image.publish(img)
 
-        (px, py, pz), (qx, qy, qz, qw) = self.env.car_pose_3d()
-        forward, lateral, yaw_rate = self.env.car_velocity()
+        o = schema.odometry_fields(self.env)
         odom = Odometry()
         _stamp(odom.header.stamp, t_ns)
-        odom.header.frame_id = "odom"
-        odom.child_frame_id = "base_link"
+        odom.header.frame_id, odom.child_frame_id = schema.ODOM_FRAME, schema.BASE_FRAME
         pos, ori = odom.pose.pose.position, odom.pose.pose.orientation
-        pos.x, pos.y, pos.z = float(px), float(py), float(pz)
-        ori.x, ori.y, ori.z, ori.w = float(qx), float(qy), float(qz), float(qw)
-        odom.twist.twist.linear.x, odom.twist.twist.linear.y = float(forward), float(lateral)
-        odom.twist.twist.angular.z = float(yaw_rate)
+        pos.x, pos.y, pos.z = o.position
+        ori.x, ori.y, ori.z, ori.w = o.orientation
+        odom.twist.twist.linear.x, odom.twist.twist.linear.y = o.linear
+        odom.twist.twist.angular.z = o.yaw_rate
         self.pub_odom.publish(odom)
         self.last_observation = (clock, img, odom)
         return t_ns
@@ -168,7 +163,7 @@ class SimNode(Node):
         if self.episode >= 0:
             # A reset takes one control period of sim time, so the new episode's first observation
             # never shares a stamp with the last one of the episode before.
-            self.time_offset_ns = self.now_ns() + CONTROL_PERIOD_NS
+            self.time_offset_ns = self.now_ns() + schema.CONTROL_PERIOD_NS
         self.episode += 1
         self.env.reset(seed=self.seed + self.episode)
         self.step_index = 0
@@ -223,22 +218,11 @@ class SimNode(Node):
         _stamp(clock.clock, next_stamp)
         self.pub_clock.publish(clock)
         self.pub_reward.publish(Float32(data=float(reward)))
-        record = {
-            "episode": self.episode,
-            "step": self.step_index,
-            "obs_stamp_ns": self.obs_stamp_ns,
-            "next_obs_stamp_ns": next_stamp,
-            "action": int(action),
-            "linear_x": linear_x,
-            "angular_z": angular_z,
-            "reward": float(reward),
-            "reward_kind": self.reward_kind,
-            "reward_terms": {k: (v if isinstance(v, str) else float(v)) for k, v in info["reward_terms"].items()},
-            "damage": float(info["damage"]),
-            "terminated": bool(terminated),
-            "truncated": bool(truncated),
-            "termination_reason": info.get("termination_reason"),
-        }
+        record = schema.step_record(
+            episode=self.episode, step=self.step_index, obs_stamp_ns=self.obs_stamp_ns, next_obs_stamp_ns=next_stamp,
+            action=action, linear_x=linear_x, angular_z=angular_z, reward=reward, reward_kind=self.reward_kind,
+            info=info, terminated=terminated, truncated=truncated,
+        )
         self.pub_step.publish(String(data=json.dumps(record)))
         self.step_index += 1
         # The observation after the step is published even when the episode ended: a truncated
