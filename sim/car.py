@@ -97,6 +97,10 @@ class CarWorld:
             p.changeDynamics(self.car, j, lateralFriction=self.drive.tyre_friction, physicsClientId=cid)
         p.setJointMotorControlArray(self.car, FREE_WHEEL_JOINTS, p.VELOCITY_CONTROL, targetVelocities=[0, 0],
                                     forces=[0, 0], physicsClientId=cid)  # disable the default joint motors
+        self._car_colours = [(v[1], v[7]) for v in p.getVisualShapeData(self.car, physicsClientId=cid)]
+        # The forward camera sits ahead of the chassis and never sees it, but the CPU renderer would
+        # still spend ~40 % of a frame on the car's meshes: hide them (alpha 0) except for chase views.
+        self.set_car_visible(False)
         vx, vy = speed * math.cos(yaw), speed * math.sin(yaw)
         p.resetBaseVelocity(self.car, (vx, vy, 0.0), (0, 0, 0), physicsClientId=cid)
         for j in DRIVE_JOINTS + FREE_WHEEL_JOINTS:
@@ -119,15 +123,15 @@ class CarWorld:
         p.changeVisualShape(ground, -1, textureUniqueId=tex, physicsClientId=cid)
 
     def _static_boxes(self, boxes: list[tuple[tuple[float, float, float], tuple[float, float, float], float]],
-                      rgba: tuple[float, float, float, float]) -> list[int]:
+                      rgba: tuple[float, float, float, float], mesh: tuple[list, list, list] | None = None) -> list[int]:
         """Static bodies made of boxes ``(half_extents, centre, yaw)``; returns their ids.
 
         PyBullet silently keeps only the first 16 children of a collision shape array (and crashes
         on visual arrays beyond 16), so collision goes in chunks of 16 boxes per body and the look
-        of all boxes is one triangle mesh on the first body.
+        of all boxes is one triangle mesh on the first body (``mesh``, default: the boxes' own faces).
         """
         cid = self.client
-        verts, idx, normals = _box_mesh(boxes)
+        verts, idx, normals = mesh if mesh is not None else _box_mesh(boxes)
         vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, rgbaColor=rgba,
                                   physicsClientId=cid)
         bodies = []
@@ -161,7 +165,35 @@ class CarWorld:
                     rc = r_face * math.cos(dphi / 2) - side * t / 2
                     boxes.append(((seg_len / 2, t / 2, h / 2),
                                   (cx + rc * math.cos(phi), rc * math.sin(phi), h / 2), phi + math.pi / 2))
-        return self._static_boxes(boxes, (0.85, 0.85, 0.9, 1.0))
+        return self._static_boxes(boxes, (0.85, 0.85, 0.9, 1.0), self._wall_mesh())
+
+    def _wall_mesh(self) -> tuple[list, list, list]:
+        """What the camera can see of the walls: the road-facing faces and the tops (a third of the
+        triangles of the boxes, and the renderer's cost grows with triangles)."""
+        cfg = self.track.config
+        L2, R, n = cfg.straight_length / 2, cfg.radius, self.drive.wall_segments_per_turn
+        turn = math.pi * R
+        breaks = [0.0, L2] + [L2 + turn * k / n for k in range(1, n + 1)] \
+            + [3 * L2 + turn + turn * k / n for k in range(n + 1)] + [self.track.length]
+        verts, idx, normals = [], [], []
+        h, t = cfg.wall_height, cfg.wall_thickness
+        for side in (+1, -1):  # inner wall (offset +wall_offset), outer wall (−wall_offset)
+            d_face = side * self.track.wall_offset
+            for s0, s1 in zip(breaks[:-1], breaks[1:]):
+                a, b = self.track.pose_at(s0, d_face), self.track.pose_at(s1, d_face)
+                a_back = self.track.pose_at(s0, d_face + side * t)
+                b_back = self.track.pose_at(s1, d_face + side * t)
+                yaw = (a[2] + b[2]) / 2 if abs(a[2] - b[2]) < math.pi else a[2]
+                nx, ny = side * math.sin(yaw), -side * math.cos(yaw)  # towards the road
+                quads = (([a[0], a[1], 0.0], [b[0], b[1], 0.0], [b[0], b[1], h], [a[0], a[1], h]), (nx, ny, 0.0)), \
+                    (([a[0], a[1], h], [b[0], b[1], h], [b_back[0], b_back[1], h], [a_back[0], a_back[1], h]),
+                     (0.0, 0.0, 1.0))
+                for corners, normal in quads:
+                    base = len(verts)
+                    verts += corners
+                    normals += [list(normal)] * 4
+                    idx += [base, base + 1, base + 2, base, base + 2, base + 3]
+        return verts, idx, normals
 
     def _build_obstacles(self) -> list[int]:
         if not self.track.obstacles:
@@ -169,6 +201,11 @@ class CarWorld:
         boxes = [((ob.length / 2, ob.width / 2, ob.height / 2), (ob.x, ob.y, ob.height / 2), ob.yaw)
                  for ob in self.track.obstacles]
         return self._static_boxes(boxes, (0.95, 0.45, 0.05, 1.0))
+
+    def set_car_visible(self, visible: bool) -> None:
+        for link, rgba in self._car_colours:
+            colour = list(rgba[:3]) + [rgba[3] if visible else 0.0]
+            p.changeVisualShape(self.car, link, rgbaColor=colour, physicsClientId=self.client)
 
     # ----- driving --------------------------------------------------------------------------------
     def apply_command(self, linear_x: float, angular_z: float) -> None:

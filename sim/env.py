@@ -216,7 +216,11 @@ class TrackEnv(gym.Env):
             self._chase_camera = Camera(CameraConfig(width=320, height=240, encoding="rgb8", forward=-1.2,
                                                      mount_height=0.9, pitch_deg=25.0, fov_deg=60.0),
                                         self.world.client)
-        return self._chase_camera.render(*self.world.pose())
+        self.world.set_car_visible(True)
+        try:
+            return self._chase_camera.render(*self.world.pose())
+        finally:
+            self.world.set_car_visible(False)
 
     def close(self) -> None:
         self.world.close()

@@ -167,3 +167,15 @@ def test_frame_stack_wrapper_and_expert_under_it():
     env.close()
     with pytest.raises(ValueError, match="k must be"):
         stack_frames(TrackEnv(), k=0)
+
+
+def test_render_rgb_array_chase_view_shows_the_car():
+    env = TrackEnv(obs_mode="pixels", render_mode="rgb_array")
+    obs, _ = env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8
+    # the chase view shows the (blue) car; the forward camera never does, and is unchanged by render()
+    blue = (frame[..., 2] > 150) & (frame[..., 0] < 80) & (frame[..., 1] < 80)
+    assert blue.sum() > 100
+    np.testing.assert_array_equal(env.camera_image(), obs)
+    env.close()
