@@ -220,9 +220,10 @@ class Track:
     # ----- geometry -------------------------------------------------------------------------------
     def frame(self, x, y) -> TrackFrame:
         """Nearest-centreline coordinates of point(s) ``(x, y)``; vectorised over arrays."""
+        if np.ndim(x) == 0 and np.ndim(y) == 0:
+            return self._frame_scalar(float(x), float(y))
         cfg = self.config
         L2, R = cfg.straight_length / 2, cfg.radius
-        scalar = np.ndim(x) == 0 and np.ndim(y) == 0
         x, y = np.broadcast_arrays(np.atleast_1d(np.asarray(x, dtype=float)),
                                    np.atleast_1d(np.asarray(y, dtype=float)))
         right = x > L2
@@ -249,9 +250,23 @@ class Track:
         curv = np.where(right | left, 1.0 / R, 0.0)
         s = np.mod(s, self.length)
         yaw = wrap_angle(yaw)
-        if scalar:
-            return TrackFrame(float(s[0]), float(d[0]), float(yaw[0]), float(curv[0]))
         return TrackFrame(s, d, yaw, curv)
+
+    def _frame_scalar(self, x: float, y: float) -> TrackFrame:
+        """:meth:`frame` for one point with ``math`` (the per-step path; 10× faster than 1-element arrays)."""
+        L2, R = self.config.straight_length / 2, self.config.radius
+        if x > L2:
+            phi = math.atan2(y, x - L2)
+            s, d, yaw, curv = L2 + R * (phi + math.pi / 2), R - math.hypot(x - L2, y), phi + math.pi / 2, 1.0 / R
+        elif x < -L2:
+            phi = math.atan2(y, x + L2) % (2 * math.pi)
+            s, d, yaw, curv = 3 * L2 + math.pi * R + R * (phi - math.pi / 2), R - math.hypot(x + L2, y), \
+                phi + math.pi / 2, 1.0 / R
+        elif y < 0:
+            s, d, yaw, curv = x, y + R, 0.0, 0.0
+        else:
+            s, d, yaw, curv = L2 + math.pi * R + (L2 - x), R - y, math.pi, 0.0
+        return TrackFrame(s % self.length, d, wrap_angle(yaw), curv)
 
     def pose_at(self, s: float, offset: float = 0.0) -> tuple[float, float, float]:
         """World pose ``(x, y, yaw)`` of the point at arc length ``s`` and lateral ``offset``."""

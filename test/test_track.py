@@ -144,3 +144,14 @@ def test_ground_texture_has_markings():
     grey = img.mean(axis=2)
     assert (grey > 240).mean() > 0.005  # white lane markings present
     assert (np.abs(grey - 61) < 3).mean() > 0.05  # asphalt
+
+
+def test_scalar_and_vectorised_frame_agree():
+    t = Track()
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-14, 14, 500), rng.uniform(-7, 7, 500)
+    f = t.frame(x, y)
+    for i in range(0, 500, 7):
+        g = t.frame(float(x[i]), float(y[i]))
+        assert g.s == pytest.approx(f.s[i]) and g.offset == pytest.approx(f.offset[i])
+        assert g.road_yaw == pytest.approx(f.road_yaw[i]) and g.curvature == f.curvature[i]
