@@ -205,30 +205,58 @@ class GridWorldEnv(gym.Env):
 class PathDemonstrator:
     """Walks the '+'-marked path (the default map's long path), or the shortest path on an unmarked map.
 
-    From a cell off that path it walks the shortest path to the goal. Deterministic: ``μ(a|s)`` is 1 for
-    the chosen action.
+    ``noise`` (an imperfect demonstrator, as in the paper's sec. 5.6) is the probability of a uniformly
+    random action instead. From a cell off the path it walks back to the nearest path cell (the goal
+    counts as one), so noise never demonstrates a different route. ``action_probs`` is the exact mu.
     """
 
-    def __init__(self, grid: GridMap):
+    def __init__(self, grid: GridMap, noise: float = 0.0):
+        if not 0.0 <= noise <= 1.0:
+            raise ValueError(f"noise must be in [0, 1], got {noise}")
         self.grid = grid
-        only = grid.demo_path_cells or None
-        path = shortest_path(grid, only)
-        self.path = path
-        self._action_at = dict(zip((grid.index(p) for p in path[:-1]), path_actions(grid, path)))
+        self.noise = float(noise)
+        self.path = shortest_path(grid, grid.demo_path_cells or None)
+        self._action_at = dict(zip((grid.index(p) for p in self.path[:-1]), path_actions(grid, self.path)))
 
-    def act(self, obs: int) -> int:
+    def _intended(self, obs: int) -> int:
         obs = int(obs)
         if obs not in self._action_at:
-            path = shortest_path(self.grid, start=self.grid.cell(obs))
-            if path is None or len(path) < 2:
-                raise ValueError(f"no path to the goal from cell index {obs}")
-            self._action_at[obs] = path_actions(self.grid, path)[0]
+            back = _path_to_any(self.grid, self.grid.cell(obs), set(self.path))
+            if back is None or len(back) < 2:
+                raise ValueError(f"no way back to the demonstrator's path from cell index {obs}")
+            self._action_at[obs] = path_actions(self.grid, back)[0]
         return self._action_at[obs]
 
     def action_probs(self, obs: int) -> np.ndarray:
-        probs = np.zeros(4)
-        probs[self.act(obs)] = 1.0
+        probs = np.full(4, self.noise / 4)
+        probs[self._intended(obs)] += 1.0 - self.noise
         return probs
+
+    def act(self, obs: int, rng: np.random.Generator | None = None) -> int:
+        if self.noise > 0.0:
+            if rng is None:
+                raise ValueError("a noisy PathDemonstrator needs an rng to act")
+            return int(rng.choice(4, p=self.action_probs(obs)))
+        return self._intended(obs)
+
+
+def _path_to_any(grid: GridMap, src: tuple[int, int], targets: set) -> list[tuple[int, int]] | None:
+    """Breadth-first shortest water-free path from ``src`` to the nearest cell in ``targets``."""
+    parent: dict = {src: None}
+    queue = deque([src])
+    while queue:
+        cell = queue.popleft()
+        if cell in targets and cell != src:
+            path = [cell]
+            while parent[path[-1]] is not None:
+                path.append(parent[path[-1]])
+            return path[::-1]
+        for a in range(4):
+            nxt = grid.move(cell, a)
+            if nxt not in parent and nxt not in grid.water:
+                parent[nxt] = cell
+                queue.append(nxt)
+    return None
 
 
 @dataclass
@@ -247,12 +275,13 @@ def record_demonstrations(env: GridWorldEnv, demonstrator: PathDemonstrator, n_e
                           seed: int = 0) -> list[Episode]:
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    rng = np.random.default_rng(seed)
     episodes = []
     for i in range(n_episodes):
         obs, _ = env.reset(seed=seed + i)
         observations, actions, rewards, probs = [obs], [], [], []
         while True:
-            a = demonstrator.act(obs)
+            a = demonstrator.act(obs, rng)
             probs.append(demonstrator.action_probs(obs)[a])
             obs, r, terminated, truncated, _ = env.step(a)
             observations.append(obs)

@@ -1,0 +1,326 @@
+"""The one learner for every method (paper Alg. 1): ``fit`` pretrains k updates on demonstrations,
+``fit_online`` then acts in a Gymnasium env and keeps learning with the same loss.
+
+    for t in 1, 2, ...:
+        if t <= k: batch <- demonstrations D
+        else:      act (pi_Q sample, or epsilon-greedy for Q methods), store in M; batch <- M (+ D for DQfD)
+        theta <- theta - lr(t) * clip(grad loss(batch), 10)
+        if t mod T == 0: theta' <- theta
+
+Run directory layout (``out_dir``): ``config.json``, ``metrics.csv``, ``tb/`` (TensorBoard),
+``checkpoint.pt`` (+ ``replay.npz`` once finetuning started) and ``policy.pt`` (network only).
+Checkpoints are written atomically every ``checkpoint_interval`` updates while pretraining and at the
+first episode end after every ``checkpoint_interval`` env steps while finetuning, and at the end of each
+phase; :meth:`Learner.resume` continues a run from its last checkpoint.
+"""
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from nac_ros import checkpoint as ckpt
+from nac_ros import targets
+from nac_ros.batch import Batch, SequenceBatch
+from nac_ros.config import LearnerConfig, config_from_dict
+from nac_ros.evaluate import FrameStacker, evaluate, obs_tensor
+from nac_ros.losses import method_spec
+from nac_ros.nets import make_q_network
+from nac_ros.replay import ReplayBuffer
+from nac_ros.runlog import RunLogger, truncate_csv
+
+CHECKPOINT_FORMAT = 1
+
+
+def obs_spec(space: gym.Space) -> tuple[tuple, np.dtype, int | None]:
+    """(obs_shape, obs_dtype, n_states) of one observation as the env returns it."""
+    if isinstance(space, gym.spaces.Discrete):
+        return (), np.dtype(np.int64), int(space.n)
+    if isinstance(space, gym.spaces.Box):
+        return tuple(space.shape), np.dtype(space.dtype), None
+    raise ValueError(f"observation space must be Discrete or Box, got {space}")
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The env reset seed of online episode ``episode`` (so a resumed run resets the same way)."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+class Learner:
+    def __init__(self, cfg: LearnerConfig, observation_space: gym.Space, n_actions: int,
+                 out_dir: str | Path | None = None):
+        cfg.validate()
+        self.cfg = cfg
+        self.method = method_spec(cfg.method)
+        self.obs_shape, self.obs_dtype, self.n_states = obs_spec(observation_space)
+        self.n_actions = int(n_actions)
+        self.device = torch.device(cfg.device)
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        frame_stack = cfg.frame_stack if cfg.network == "cnn" else 1
+        self.frame_stack = frame_stack
+        self.net_kwargs = dict(network=cfg.network, obs_shape=list(self.obs_shape), n_actions=self.n_actions,
+                               n_states=self.n_states, frame_stack=frame_stack, mlp_hidden=list(cfg.mlp_hidden))
+        self.q_net = _build(self.net_kwargs).to(self.device)
+        self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
+        params = self.q_net.parameters()
+        if cfg.optimizer == "sgd":
+            self.optimizer = torch.optim.SGD(params, lr=cfg.lr_start)
+        else:
+            self.optimizer = torch.optim.Adam(params, lr=cfg.lr_start)
+        self.n_step = cfg.dqfd_n_step if self.method.n_step == -1 else self.method.n_step
+        self.demo_fraction = (self.method.demo_fraction_online if cfg.demo_fraction_online is None
+                              else cfg.demo_fraction_online)
+        # counters (all in the checkpoint)
+        self.updates = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.replay: ReplayBuffer | None = None
+        self.logger = RunLogger(self.out_dir, cfg.tensorboard)
+        if self.out_dir is not None:
+            cfg.save_json(self.out_dir / "config.json")
+
+    # ------------------------------------------------------------------ one update
+
+    def learning_rate(self, update: int) -> float:
+        """Paper: linear from lr_start to lr_end over the first tenth of training, then constant."""
+        anneal = self.cfg.lr_anneal_fraction * self.cfg.total_updates
+        if anneal <= 0 or update >= anneal:
+            return self.cfg.lr_end
+        return self.cfg.lr_start + (update / anneal) * (self.cfg.lr_end - self.cfg.lr_start)
+
+    def update(self, batch: Batch | SequenceBatch, online: bool) -> dict[str, float]:
+        loss_fn = self.method.online_loss if online else self.method.pretrain_loss
+        lr = self.learning_rate(self.updates)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        terms = loss_fn(batch.to(self.device), self.q_net, self.target_net, self.cfg)
+        self.optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        grad_norm = nn.utils.clip_grad_norm_(self.q_net.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.cfg.target_update_interval == 0:
+            self.target_net.load_state_dict(self.q_net.state_dict())
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out["grad_norm"] = float(grad_norm)
+        out["learning_rate"] = lr
+        return out
+
+    def _sample(self, buffer: ReplayBuffer, n: int) -> Batch | SequenceBatch:
+        if self.method.sequences:
+            return buffer.sample_sequences(n, self.cfg.pcl_rollout, self.rng)
+        return buffer.sample(n, self.rng, n_step=self.n_step, gamma=self.cfg.gamma)
+
+    def _log_terms(self, phase: str, terms: dict[str, float]) -> None:
+        for k, v in terms.items():
+            name = f"charts/{k}" if k == "learning_rate" else f"losses/{k}"
+            self.logger.log(phase, self.updates, self.env_steps, name, v)
+
+    def _evaluate(self, env, phase: str) -> float:
+        res = evaluate(self.q_net, env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
+                       frame_stack=self.frame_stack, max_steps=self.cfg.eval_max_steps, device=self.device)
+        self.logger.log(phase, self.updates, self.env_steps, "charts/eval_return", res.mean_return)
+        self.logger.log(phase, self.updates, self.env_steps, "charts/eval_length", res.mean_length)
+        if res.successes:
+            self.logger.log(phase, self.updates, self.env_steps, "charts/eval_success", res.success_rate)
+        return res.mean_return
+
+    # ------------------------------------------------------------------ phase 1: demonstrations
+
+    def fit(self, demos: ReplayBuffer, eval_env=None) -> None:
+        """Pretrain until ``cfg.pretrain_updates`` updates on the demo buffer (continues a resumed run)."""
+        self._check_buffer(demos, "demos")
+        self.demos = demos
+        cfg = self.cfg
+        todo = cfg.pretrain_updates - self.updates
+        if todo <= 0:
+            return
+        bar = tqdm(total=cfg.pretrain_updates, initial=self.updates, desc=f"{cfg.method} pretrain", unit="upd",
+                   disable=not cfg.progress, dynamic_ncols=True)
+        t0, u0 = time.perf_counter(), self.updates
+        while self.updates < cfg.pretrain_updates:
+            terms = self.update(self._sample(demos, cfg.batch_size), online=False)
+            bar.update(1)
+            if self.updates % cfg.log_interval == 0:
+                self._log_terms("pretrain", terms)
+                sps = (self.updates - u0) / max(time.perf_counter() - t0, 1e-9)
+                self.logger.log("pretrain", self.updates, self.env_steps, "charts/updates_per_second", sps)
+                bar.set_postfix(loss=f"{terms['loss']:.4g}")
+            if eval_env is not None and cfg.eval_interval and self.updates % cfg.eval_interval == 0:
+                bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'pretrain'):.3g}")
+            if cfg.checkpoint_interval and self.updates % cfg.checkpoint_interval == 0:
+                self.save_checkpoint()
+        bar.close()
+        self.save_checkpoint()
+
+    # ------------------------------------------------------------------ phase 2: environment
+
+    def act(self, state: np.ndarray, explore: bool = True) -> tuple[int, float]:
+        """(action, behaviour probability mu(a|s)) under the method's exploration policy."""
+        with torch.no_grad():
+            q = self.q_net(obs_tensor(state, self.device))[0].double().cpu()
+        greedy = int(q.argmax())
+        if not explore:
+            return greedy, 1.0
+        if self.method.exploration == "softmax":
+            probs = targets.soft_policy(q, self.cfg.alpha).numpy()
+            probs = probs / probs.sum()
+            a = int(self.rng.choice(self.n_actions, p=probs))
+            return a, float(probs[a])
+        eps = self.cfg.epsilon
+        a = int(self.rng.integers(self.n_actions)) if self.rng.random() < eps else greedy
+        return a, float(eps / self.n_actions + (1.0 - eps) * (a == greedy))
+
+    def fit_online(self, env: gym.Env, eval_env=None, demos: ReplayBuffer | None = None) -> None:
+        """Act and learn until ``cfg.online_steps`` env steps (continues a resumed run)."""
+        cfg = self.cfg
+        demos = demos if demos is not None else getattr(self, "demos", None)
+        n_demo = int(round(self.demo_fraction * cfg.batch_size))
+        if n_demo > 0:
+            self._check_buffer(demos, "demos (this method mixes them into finetuning batches)")
+        if self.replay is None:
+            self.replay = ReplayBuffer(cfg.replay_capacity, self.obs_shape, self.obs_dtype, self.frame_stack)
+        if self.env_steps >= cfg.online_steps:
+            return
+        stacker = FrameStacker(self.frame_stack)
+        bar = tqdm(total=cfg.online_steps, initial=self.env_steps, desc=f"{cfg.method} online", unit="step",
+                   disable=not cfg.progress, dynamic_ncols=True)
+        t0, s0 = time.perf_counter(), self.env_steps
+        last_ckpt = self.env_steps
+        while self.env_steps < cfg.online_steps:
+            obs, _ = env.reset(seed=episode_seed(cfg.seed, self.episodes))
+            self.replay.start_episode(obs)
+            state = stacker.reset(obs)
+            ep_return, ep_len, done = 0.0, 0, False
+            while not done and self.env_steps < cfg.online_steps:
+                action, mu = self.act(state)
+                obs, reward, terminated, truncated, info = env.step(action)
+                self.replay.add(action, reward, obs, terminated, truncated, behaviour_prob=mu)
+                state = stacker.step(obs)
+                self.env_steps += 1
+                ep_return += float(reward)
+                ep_len += 1
+                done = terminated or truncated
+                bar.update(1)
+                if len(self.replay) >= max(cfg.learning_starts, 1) and self.env_steps % cfg.train_freq == 0:
+                    batch = self._sample(self.replay, cfg.batch_size - n_demo)
+                    if n_demo > 0:
+                        batch = type(batch).cat([batch, self._sample_demo(demos, n_demo)])
+                    terms = self.update(batch, online=True)
+                    if self.updates % cfg.log_interval == 0:
+                        self._log_terms("online", terms)
+                        bar.set_postfix(loss=f"{terms['loss']:.4g}")
+                if self.env_steps % cfg.log_interval == 0:
+                    sps = (self.env_steps - s0) / max(time.perf_counter() - t0, 1e-9)
+                    self.logger.log("online", self.updates, self.env_steps, "charts/SPS", sps)
+                if eval_env is not None and cfg.eval_interval and self.env_steps % cfg.eval_interval == 0:
+                    bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'online'):.3g}")
+            self.episodes += 1
+            self.logger.log("online", self.updates, self.env_steps, "charts/episodic_return", ep_return)
+            self.logger.log("online", self.updates, self.env_steps, "charts/episodic_length", ep_len)
+            if "success" in info:
+                self.logger.log("online", self.updates, self.env_steps, "charts/episodic_success",
+                                float(info["success"]))
+            if cfg.checkpoint_interval and self.env_steps - last_ckpt >= cfg.checkpoint_interval:
+                self.save_checkpoint()
+                last_ckpt = self.env_steps
+        bar.close()
+        self.save_checkpoint()
+
+    def _sample_demo(self, demos: ReplayBuffer, n: int):
+        if self.method.sequences:
+            return demos.sample_sequences(n, self.cfg.pcl_rollout, self.rng, is_demo=True)
+        return demos.sample(n, self.rng, n_step=self.n_step, gamma=self.cfg.gamma, is_demo=True)
+
+    def _check_buffer(self, buf, name: str) -> None:
+        if buf is None or len(buf) == 0:
+            raise ValueError(f"{name}: need a non-empty ReplayBuffer")
+        if tuple(buf.obs_shape) != tuple(self.obs_shape):
+            raise ValueError(f"{name}: buffer obs_shape {buf.obs_shape} does not match the env's {self.obs_shape}")
+        if buf.frame_stack != self.frame_stack:
+            raise ValueError(f"{name}: buffer frame_stack {buf.frame_stack} != the network's {self.frame_stack}")
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.cfg.to_dict(),
+            "net_kwargs": self.net_kwargs,
+            "q_net": self.q_net.state_dict(),
+            "target_net": self.target_net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "has_replay": self.replay is not None,
+            "rng": ckpt.rng_state(self.rng),
+        }
+
+    def save_checkpoint(self) -> None:
+        if self.out_dir is None:
+            return
+        self.logger.flush()
+        if self.replay is not None:
+            self.replay.save(self.out_dir / "replay.npz")  # before the checkpoint that refers to it
+        ckpt.save_checkpoint(self.out_dir / "checkpoint.pt", self.state_dict())
+        save_policy(self.out_dir / "policy.pt", self.q_net, self.net_kwargs, self.cfg)
+
+    @classmethod
+    def resume(cls, out_dir: str | Path, observation_space: gym.Space, n_actions: int) -> "Learner":
+        """Continue the run in ``out_dir`` from its checkpoint; then call ``fit`` / ``fit_online`` again.
+
+        The CSV rows logged after the checkpoint are dropped (they are redone). Wall-clock figures
+        (``wall_time``, SPS, updates/s) and TensorBoard files (the redone points are appended) differ
+        from an uninterrupted run; every learned number is identical.
+        """
+        out = Path(out_dir)
+        state = ckpt.load_checkpoint(out / "checkpoint.pt")
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint {out / 'checkpoint.pt'} has format {state.get('format')}, "
+                             f"expected {CHECKPOINT_FORMAT}")
+        truncate_csv(out / "metrics.csv", state["updates"], state["env_steps"])
+        self = cls(config_from_dict(state["config"]), observation_space, n_actions, out_dir=out)
+        self.q_net.load_state_dict(state["q_net"])
+        self.target_net.load_state_dict(state["target_net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates, self.env_steps, self.episodes = state["updates"], state["env_steps"], state["episodes"]
+        if state["has_replay"]:
+            self.replay = ReplayBuffer.load(out / "replay.npz")
+        ckpt.set_rng_state(self.rng, state["rng"])
+        return self
+
+    def close(self) -> None:
+        self.logger.close()
+
+
+def _build(net_kwargs: dict) -> nn.Module:
+    kw = dict(net_kwargs)
+    return make_q_network(kw.pop("network"), tuple(kw.pop("obs_shape")), kw.pop("n_actions"),
+                          n_states=kw.pop("n_states"), frame_stack=kw.pop("frame_stack"),
+                          mlp_hidden=tuple(kw.pop("mlp_hidden")))
+
+
+def save_policy(path: str | Path, q_net: nn.Module, net_kwargs: dict, cfg: LearnerConfig) -> None:
+    """The network alone (what policy_node needs): weights, how to build it, and the run's config."""
+    ckpt.save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "net_kwargs": net_kwargs,
+                                "q_net": q_net.state_dict(), "config": cfg.to_dict()})
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[nn.Module, LearnerConfig]:
+    """(Q network in eval mode, its LearnerConfig) from a ``policy.pt`` or ``checkpoint.pt``."""
+    state = ckpt.load_checkpoint(path, map_location=device)
+    missing = {"net_kwargs", "q_net", "config"} - set(state)
+    if missing:
+        raise ValueError(f"{path} is not a nac_ros policy (lacks {sorted(missing)})")
+    net = _build(state["net_kwargs"]).to(device)
+    net.load_state_dict(state["q_net"])
+    return net.eval(), config_from_dict(state["config"])
