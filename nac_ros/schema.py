@@ -56,10 +56,12 @@ def image_fields(frame: np.ndarray) -> ImageFields:
 def step_record(
     *, episode: int, step: int, obs_stamp_ns: int, next_obs_stamp_ns: int, action: int, linear_x: float,
     angular_z: float, reward: float, reward_kind: str, info: dict, terminated: bool, truncated: bool,
+    behaviour_prob: float | None = None,
 ) -> dict:
     """The ``episode/step`` JSON object (field list: ``nac_ros.topics.EPISODE_STEP_FIELDS``)."""
     if not 0 <= int(action) < actions.NUM_ACTIONS:
         raise ValueError(f"action must be 0..{actions.NUM_ACTIONS - 1}, got {action}")
+    extra = {} if behaviour_prob is None else {"behaviour_prob": float(behaviour_prob)}
     return {
         "episode": int(episode),
         "step": int(step),
@@ -75,7 +77,7 @@ def step_record(
         "terminated": bool(terminated),
         "truncated": bool(truncated),
         "termination_reason": info.get("termination_reason"),
-    }
+    } | extra
 
 
 def split_ns(t_ns: int) -> tuple[int, int]:

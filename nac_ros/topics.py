@@ -63,6 +63,8 @@ EPISODE_STEP_FIELDS = (
     "terminated",  # bool
     "truncated",  # bool
     "termination_reason",  # null | "crash" | "off_road" | "wrong_way" | "stuck" | "time_limit"
+    # optional: "behaviour_prob" — μ(a|s) of the action, written by nac-demos (the scripted
+    # demonstrator knows its policy); absent when a human or another policy drove
 )
 
 

@@ -1,0 +1,453 @@
+"""Read demonstration bags (rosbag2, MCAP or sqlite3, through rosbags' AnyReader) into episodes.
+
+Two alignment rules turn messages into transitions ``(s, a, r, s', terminated, truncated)``:
+
+* **Lossless** — the bag has ``episode/step`` (every bag sim_node + recorder_node or ``nac-demos``
+  writes, and ``ros2 bag record`` of the same topics). Each record names the header stamps of the
+  observation before and after its step; images and odometry are looked up by header stamp, so bag
+  timestamps and message order do not matter and repeated observations (the lock-step sim re-sends
+  while idle) collapse. The action, reward, damage and episode end come from the record.
+* **By arrival** — no ``episode/step`` (e.g. a bag of only camera, odom and cmd_vel). Messages are
+  taken in bag order (by time; ties in the order they were written). A command's observation is the
+  last one received before it (for an episode's first command) or the previous command's next
+  observation; its next observation is the first one received after it and before the next command
+  (a command with none is skipped). The action is ``cmd_action`` received within 50 ms of the Twist,
+  else decoded from the Twist by sim/actions.py's rule. An episode ends where the car's odometry
+  jumps by more than 1 m between commands (a reset); every episode ends ``truncated`` (the bag cannot
+  tell a terminal) and damage counts as 0. Rewards come from the first ``reward`` message after each
+  command, or are recomputed from odometry and the track description.
+
+``reward="bag"`` keeps the recorded reward; ``"lane"`` or ``"speed2"`` recomputes it from the
+odometry after the step, the recorded damage and the track description (``sim.reward``).
+``obs="state"`` rebuilds the state vectors from odometry and the track description
+(``sim.env.state_observation``), with the speed set-point from the previous command.
+
+Every problem is a :class:`BagError` whose message starts with the bag's path.
+"""
+from __future__ import annotations
+
+import bisect
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from nac_ros.images import ImageFormatError, convert_image
+from sim import actions
+from sim.env import state_observation
+from sim.episode import Episode
+from sim.reward import REWARD_KINDS, compute_reward
+from sim.track import Track
+
+OBS_MODES = ("pixels", "state")
+REWARD_SOURCES = ("bag", *REWARD_KINDS)
+RESET_JUMP_M = 1.0
+ACTION_MATCH_NS = 50_000_000
+
+
+class BagError(ValueError):
+    """A bag that cannot be turned into demonstrations; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class BagTopics:
+    """Topic names to read (override for bags recorded under other names or namespaces)."""
+
+    image: str = "/camera/image_raw"
+    odom: str = "/odom"
+    cmd_vel: str = "/cmd_vel"
+    cmd_action: str = "/cmd_action"
+    reward: str = "/reward"
+    episode_step: str = "/episode/step"
+    track: str = "/track/description"
+
+
+EXPECTED_TYPES = {
+    "image": "sensor_msgs/msg/Image",
+    "odom": "nav_msgs/msg/Odometry",
+    "cmd_vel": "geometry_msgs/msg/Twist",
+    "cmd_action": "std_msgs/msg/UInt8",
+    "reward": "std_msgs/msg/Float32",
+    "episode_step": "std_msgs/msg/String",
+    "track": "std_msgs/msg/String",
+}
+
+
+@dataclass
+class DemoDataset:
+    episodes: list[Episode]
+    obs_mode: str
+    obs_shape: tuple[int, ...]
+    obs_dtype: np.dtype
+    reward: str  # "bag" or the recomputed kind
+    track_description: dict | None
+    sources: list[str] = field(default_factory=list)
+
+    @property
+    def transitions(self) -> int:
+        return sum(len(ep) for ep in self.episodes)
+
+    @property
+    def returns(self) -> np.ndarray:
+        return np.array([ep.episode_return for ep in self.episodes])
+
+    def action_histogram(self) -> np.ndarray:
+        counts = np.zeros(actions.NUM_ACTIONS, dtype=np.int64)
+        for ep in self.episodes:
+            counts += np.bincount(ep.actions, minlength=actions.NUM_ACTIONS)
+        return counts
+
+    def summary(self) -> str:
+        ret = self.returns
+        ends = Counter("terminated" if ep.terminated else "truncated" for ep in self.episodes)
+        hist = self.action_histogram()
+        total = max(int(hist.sum()), 1)
+        lines = [
+            f"dataset: {len(self.sources)} bag(s), {len(self.episodes)} episodes, {self.transitions} transitions, "
+            f"obs={self.obs_mode} {self.obs_shape}, reward={self.reward}",
+            f"  episode ends: {dict(ends)}",
+            f"  return: mean {ret.mean():.2f}  std {ret.std():.2f}  min {ret.min():.2f}  max {ret.max():.2f}",
+            f"  episode length: mean {np.mean([len(e) for e in self.episodes]):.1f}",
+            "  actions: " + "  ".join(f"{actions.ACTION_NAMES[a]} {100 * hist[a] / total:.1f}%" for a in range(len(hist))),
+        ]
+        return "\n".join(lines)
+
+    def to_replay(self, frame_stack: int = 1):
+        """A demonstration replay buffer holding exactly these episodes."""
+        from nac_ros.replay import ReplayBuffer
+
+        return ReplayBuffer.from_episodes(self.episodes, self.obs_shape, self.obs_dtype, frame_stack, is_demo=True)
+
+
+def _stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _yaw(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+@dataclass
+class _Odom:
+    x: float
+    y: float
+    yaw: float
+    speed: float
+
+
+def _open(path: Path) -> AnyReader:
+    if not path.exists():
+        raise BagError(f"{path}: no such file or folder")
+    if path.is_dir() and not (path / "metadata.yaml").exists():
+        if not any(path.glob("*.mcap")) and not any(path.glob("*.db3")):
+            raise BagError(f"{path}: not a rosbag2 folder (no metadata.yaml, .mcap or .db3 file)")
+    try:
+        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as exc:  # rosbags raises several types for unreadable storage
+        raise BagError(f"{path}: cannot open bag: {exc}") from exc
+    return reader
+
+
+def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),
+             image_size: int = 84) -> tuple[list[Episode], dict | None]:
+    """Episodes of one bag, and its track description (or None)."""
+    path = Path(path)
+    if obs not in OBS_MODES:
+        raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
+    if reward not in REWARD_SOURCES:
+        raise ValueError(f"reward must be one of {REWARD_SOURCES}, got {reward!r}")
+    reader = _open(path)
+    try:
+        return _read(reader, path, obs, reward, topics, image_size)
+    except BagError:
+        raise
+    except Exception as exc:  # a truncated chunk or a message that does not deserialize
+        raise BagError(f"{path}: cannot read messages: {type(exc).__name__}: {exc}") from exc
+    finally:
+        reader.close()
+
+
+def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int):
+    present = {c.topic: c.msgtype for c in reader.connections}
+    listing = ", ".join(f"{t} [{m}]" for t, m in sorted(present.items())) or "no topics"
+    for key, msgtype in EXPECTED_TYPES.items():
+        topic = getattr(names, key)
+        if topic in present and present[topic] != msgtype:
+            raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {msgtype}")
+    obs_topic = names.image if obs == "pixels" else names.odom
+    need = [obs_topic] + ([names.odom, names.track] if obs == "state" else [])
+    if reward != "bag":
+        need += [names.odom, names.track]
+    if names.episode_step not in present:
+        if names.cmd_vel not in present and names.cmd_action not in present:
+            need.append(f"{names.cmd_vel} or {names.cmd_action}")
+        if reward == "bag" and names.reward not in present:
+            need.append(f"{names.reward} (or pass a reward kind to recompute it)")
+    missing = [t for t in dict.fromkeys(need) if t not in present]
+    if missing:
+        raise BagError(f"{path}: required topic(s) missing: {', '.join(missing)}; the bag has: {listing}")
+    if sum(c.msgcount for c in reader.connections if c.topic == obs_topic) == 0:
+        raise BagError(f"{path}: topic {obs_topic} has no messages (empty bag?)")
+
+    wanted = {getattr(names, k) for k in EXPECTED_TYPES}
+    images: dict[int, np.ndarray] = {}
+    odoms: dict[int, _Odom] = {}
+    arrivals: list[tuple[int, str, object]] = []  # (bag time, topic, decoded) for the by-arrival rule
+    records: list[dict] = []
+    description = None
+    image_format = None
+    connections = [c for c in reader.connections if c.topic in wanted]
+    for conn, t, raw in reader.messages(connections=connections):
+        msg = reader.deserialize(raw, conn.msgtype)
+        topic = conn.topic
+        if topic == names.image:
+            fmt = (msg.width, msg.height, msg.encoding)
+            if image_format is None:
+                image_format = fmt
+            elif fmt != image_format:
+                raise BagError(f"{path}: images of inconsistent size: {image_format[0]}x{image_format[1]} "
+                               f"{image_format[2]} first, then {fmt[0]}x{fmt[1]} {fmt[2]} at {t} ns")
+            stamp = _stamp_ns(msg.header)
+            if stamp not in images:
+                try:
+                    images[stamp] = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data,
+                                                  size=image_size, target="mono8")
+                except ImageFormatError as exc:
+                    raise BagError(f"{path}: image at {t} ns: {exc}") from exc
+            arrivals.append((t, "obs_image", stamp))
+        elif topic == names.odom:
+            stamp = _stamp_ns(msg.header)
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            odoms.setdefault(stamp, _Odom(p.x, p.y, _yaw(q), msg.twist.twist.linear.x))
+            arrivals.append((t, "obs_odom", stamp))
+        elif topic == names.episode_step:
+            try:
+                records.append(json.loads(msg.data))
+            except json.JSONDecodeError as exc:
+                raise BagError(f"{path}: {topic} message at {t} ns is not JSON: {exc}") from exc
+        elif topic == names.track:
+            try:
+                description = json.loads(msg.data)
+            except json.JSONDecodeError as exc:
+                raise BagError(f"{path}: {topic} is not JSON: {exc}") from exc
+        elif topic == names.cmd_vel:
+            arrivals.append((t, "cmd_vel", (msg.linear.x, msg.angular.z)))
+        elif topic == names.cmd_action:
+            arrivals.append((t, "cmd_action", int(msg.data)))
+        elif topic == names.reward:
+            arrivals.append((t, "reward", float(msg.data)))
+
+    track = None
+    if description is not None:
+        try:
+            track = Track.from_description(description)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BagError(f"{path}: track description cannot be used: {exc}") from exc
+    ctx = _Context(path, obs, reward, images, odoms, track)
+    if records:
+        episodes = _lossless(ctx, records)
+    else:
+        episodes = _by_arrival(ctx, sorted(arrivals, key=lambda a: a[0]))
+    if not episodes:
+        raise BagError(f"{path}: no complete transition in the bag")
+    return episodes, description
+
+
+@dataclass
+class _Context:
+    path: Path
+    obs: str
+    reward: str
+    images: dict[int, np.ndarray]
+    odoms: dict[int, _Odom]
+    track: Track | None
+
+    def observation(self, stamp: int, setpoint: float) -> np.ndarray:
+        if self.obs == "pixels":
+            if stamp not in self.images:
+                raise BagError(f"{self.path}: no camera image with stamp {stamp} ns (a step refers to it)")
+            return self.images[stamp]
+        o = self.odom(stamp)
+        return state_observation(self.track, o.x, o.y, o.yaw, o.speed, setpoint)
+
+    def odom(self, stamp: int) -> _Odom:
+        if stamp not in self.odoms:
+            raise BagError(f"{self.path}: no odometry with stamp {stamp} ns (a step refers to it)")
+        return self.odoms[stamp]
+
+    def recomputed_reward(self, next_stamp: int, damage: float) -> float:
+        o = self.odom(next_stamp)
+        r, _ = compute_reward(self.reward, self.track, o.x, o.y, o.yaw, o.speed, damage)
+        return float(r)
+
+
+def _episode(ctx: _Context, obs: list, acts: list, rews: list, mus: list, terminated: bool, truncated: bool) -> Episode:
+    return Episode(np.stack(obs), np.asarray(acts, dtype=np.int64), np.asarray(rews, dtype=np.float32),
+                   terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path))
+
+
+def _lossless(ctx: _Context, records: list[dict]) -> list[Episode]:
+    try:
+        records = sorted(records, key=lambda r: (int(r["episode"]), int(r["step"])))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BagError(f"{ctx.path}: episode/step records lack episode/step indices: {exc}") from exc
+    episodes = []
+    by_episode: dict[int, list[dict]] = {}
+    for r in records:
+        by_episode.setdefault(int(r["episode"]), []).append(r)
+    for _, steps in sorted(by_episode.items()):
+        # a recording may start or stop mid-episode: keep the longest run of consecutive steps
+        obs, acts, rews, mus = [], [], [], []
+        setpoint = 0.0
+        first = steps[0]
+        if int(first["step"]) != 0:
+            # started mid-episode: the set-point before the first step is the command before it,
+            # which is not in the bag; the previous record is missing too — use this record's own
+            # command as the best estimate only for the state vector's set-point field.
+            setpoint = min(max(float(first["linear_x"]), 0.0), actions.MAX_SPEED)
+        try:
+            obs.append(ctx.observation(int(first["obs_stamp_ns"]), setpoint))
+            for i, r in enumerate(steps):
+                if i and int(r["step"]) != int(steps[i - 1]["step"]) + 1:
+                    raise BagError(f"{ctx.path}: episode {r['episode']} misses steps between "
+                                   f"{steps[i - 1]['step']} and {r['step']}")
+                if i and int(r["obs_stamp_ns"]) != int(steps[i - 1]["next_obs_stamp_ns"]):
+                    raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']} does not start "
+                                   "where the step before it ended")
+                a = int(r["action"])
+                if not 0 <= a < actions.NUM_ACTIONS:
+                    raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']}: action {a} is not 0..8")
+                setpoint = min(max(float(r["linear_x"]), 0.0), actions.MAX_SPEED)
+                obs.append(ctx.observation(int(r["next_obs_stamp_ns"]), setpoint))
+                acts.append(a)
+                rew = float(r["reward"]) if ctx.reward == "bag" else ctx.recomputed_reward(
+                    int(r["next_obs_stamp_ns"]), float(r.get("damage", 0.0)))
+                rews.append(rew)
+                mus.append(float(r.get("behaviour_prob", float("nan"))))
+        except KeyError as exc:
+            raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
+        last = steps[-1]
+        terminated = bool(last.get("terminated", False))
+        # a recording that stops before the episode's end leaves it open: that is a truncation
+        truncated = not terminated
+        episodes.append(_episode(ctx, obs, acts, rews, mus, terminated, truncated))
+    return episodes
+
+
+def _by_arrival(ctx: _Context, arrivals: list[tuple[int, str, object]]) -> list[Episode]:
+    """``arrivals`` in bag order: (bag time, kind, value); positions in this list order events."""
+    obs_kind = "obs_image" if ctx.obs == "pixels" else "obs_odom"
+    obs_pos = [i for i, (_, k, _) in enumerate(arrivals) if k == obs_kind]
+    odom_pos = [i for i, (_, k, _) in enumerate(arrivals) if k == "obs_odom"]
+    reward_pos = [i for i, (_, k, _) in enumerate(arrivals) if k == "reward"]
+    twists = [i for i, (_, k, _) in enumerate(arrivals) if k == "cmd_vel"]
+    indices = [i for i, (_, k, _) in enumerate(arrivals) if k == "cmd_action"]
+    if not twists and not indices:
+        raise BagError(f"{ctx.path}: no commands (cmd_vel / cmd_action messages) in the bag")
+    if ctx.reward == "bag" and not reward_pos:
+        raise BagError(f"{ctx.path}: no reward messages; pass a reward kind (lane|speed2) to recompute rewards")
+    if (ctx.reward != "bag" or ctx.obs == "state") and ctx.track is None:
+        raise BagError(f"{ctx.path}: the track description topic is missing (needed for rewards / state)")
+
+    # A command: a Twist plus the index sent within ACTION_MATCH_NS of it, or a lone index.
+    commands: list[tuple[int, tuple[float, float] | None, int | None]] = []  # (position, twist, index)
+    free = list(indices)
+    for i in twists:
+        t = arrivals[i][0]
+        near = [j for j in free if abs(arrivals[j][0] - t) <= ACTION_MATCH_NS]
+        j = min(near, key=lambda j: abs(arrivals[j][0] - t)) if near else None
+        if j is not None:
+            free.remove(j)
+        commands.append((i, arrivals[i][2], None if j is None else arrivals[j][2]))
+    if not twists:
+        commands = [(i, None, arrivals[i][2]) for i in indices]
+
+    def last_before(positions, pos):
+        k = bisect.bisect_left(positions, pos) - 1
+        return positions[k] if k >= 0 else None
+
+    def first_between(positions, lo, hi):
+        k = bisect.bisect_right(positions, lo)
+        return positions[k] if k < len(positions) and (hi is None or positions[k] < hi) else None
+
+    odom_times = [arrivals[i][0] for i in odom_pos]
+
+    def odom_with(obs_position) -> int | None:
+        """Position of the odometry of an observation: same header stamp, else nearest in bag time."""
+        stamp = arrivals[obs_position][2]
+        if ctx.obs == "state" or stamp in ctx.odoms:
+            return stamp
+        if not odom_pos:
+            return None
+        k = bisect.bisect_left(odom_times, arrivals[obs_position][0])
+        near = [i for i in (k - 1, k) if 0 <= i < len(odom_pos)]
+        best = min(near, key=lambda i: abs(odom_times[i] - arrivals[obs_position][0]))
+        return arrivals[odom_pos[best]][2]
+
+    def pose_of(obs_position):
+        stamp = odom_with(obs_position)
+        return None if stamp is None else ctx.odoms[stamp]
+
+    episodes: list[Episode] = []
+    obs, acts, rews, mus = [], [], [], []
+    prev_linear, chain = 0.0, None  # chain: position of the previous step's next observation
+
+    def close() -> None:
+        nonlocal obs, acts, rews, mus, chain
+        if acts:  # the bag cannot tell a terminal: every episode ends truncated
+            episodes.append(_episode(ctx, obs, acts, rews, mus, False, True))
+        obs, acts, rews, mus, chain = [], [], [], [], None
+
+    for k, (pos, twist, index) in enumerate(commands):
+        hi = commands[k + 1][0] if k + 1 < len(commands) else None
+        latest = last_before(obs_pos, pos)
+        nxt = first_between(obs_pos, pos, hi)  # the observation this command produced
+        if latest is None or nxt is None:
+            close()
+            continue
+        if chain is not None and latest != chain:
+            a, b = pose_of(chain), pose_of(latest)
+            if a is not None and b is not None and math.hypot(b.x - a.x, b.y - a.y) > RESET_JUMP_M:
+                close()  # the car jumped: the sim was reset between the two commands
+        if chain is None:
+            prev_linear = 0.0
+            obs.append(ctx.observation(arrivals[latest][2], 0.0))
+        if index is None:
+            index = actions.twist_to_action(twist[0], twist[1], prev_linear)
+        linear_x = twist[0] if twist is not None else actions.action_to_twist(index, prev_linear).linear_x
+        prev_linear = linear_x
+        obs.append(ctx.observation(arrivals[nxt][2], min(max(float(linear_x), 0.0), actions.MAX_SPEED)))
+        acts.append(int(index))
+        if ctx.reward == "bag":
+            r = first_between(reward_pos, pos, hi)
+            if r is None:
+                raise BagError(f"{ctx.path}: no reward message between the command at {arrivals[pos][0]} ns and the next")
+            rews.append(arrivals[r][2])
+        else:
+            rews.append(ctx.recomputed_reward(odom_with(nxt), 0.0))
+        mus.append(float("nan"))
+        chain = nxt
+    close()
+    return episodes
+
+
+def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),
+              image_size: int = 84) -> DemoDataset:
+    """All episodes of one or more bags (each a rosbag2 folder or a single .mcap / .db3 file)."""
+    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
+    if not paths:
+        raise BagError("no bag given")
+    episodes, description = [], None
+    for path in paths:
+        eps, desc = read_bag(path, obs=obs, reward=reward, topics=topics, image_size=image_size)
+        episodes += eps
+        description = description if description is not None else desc
+    obs_shape = tuple(episodes[0].observations.shape[1:])
+    return DemoDataset(episodes, obs, obs_shape, episodes[0].observations.dtype, reward, description,
+                       [str(p) for p in paths])

@@ -1,0 +1,116 @@
+"""Record the scripted demonstrator straight to a bag, in-process, exactly as the ROS graph would.
+
+The episode loop mirrors sim_node in lock-step mode (reset seeds ``seed + episode``, sim time that
+runs on across episodes with one control period per reset, the observation after the last step
+published too) with the demonstrator in the place of teleop_node, so the bag matches one that
+recorder_node writes from ``sim_node`` + a driver. The rollout's own transitions are returned for
+checking (the round-trip test reads the bag back and compares).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from nac_ros import schema
+from nac_ros.bag_writer import DemoBagWriter
+from sim import actions
+from sim.demonstrator import ScriptedExpert
+from sim.env import TrackEnv
+from sim.episode import Episode
+from sim.track import TrackConfig
+
+STYLES = ("expert", "human-like")
+
+
+@dataclass
+class DemoConfig:
+    transitions: int = 3000  # stop after the episode in which this many transitions are reached
+    corrupt: float = 0.0  # p: probability of the demonstrator's worst action (its own scoring)
+    epsilon: float = 0.01  # uniform random actions on top
+    style: str = "expert"  # or "human-like": style drawn per episode
+    seed: int = 0  # demonstrator and reset seeds
+    track_seed: int = 0
+    n_obstacles: int | None = None  # None = the track's default
+    reward: str = "lane"
+    time_limit: int = 500  # steps per episode
+    image_size: int = 84
+    storage: str = "mcap"
+
+    def validate(self) -> None:
+        if self.transitions < 1:
+            raise ValueError(f"transitions must be >= 1, got {self.transitions}")
+        if not 0.0 <= self.corrupt <= 1.0:
+            raise ValueError(f"corrupt must be in [0, 1], got {self.corrupt}")
+        if self.style not in STYLES:
+            raise ValueError(f"style must be one of {STYLES}, got {self.style!r}")
+
+
+@dataclass
+class Rollout:
+    """What the demonstrator did: per episode, pixel frames, state vectors and the transitions."""
+
+    pixel_episodes: list[Episode]
+    state_episodes: list[Episode]
+
+
+def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = True) -> Rollout:
+    cfg.validate()
+    track_kwargs = {"seed": cfg.track_seed}
+    if cfg.n_obstacles is not None:
+        track_kwargs["n_obstacles"] = cfg.n_obstacles
+    env = TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=cfg.reward,
+                   image_size=cfg.image_size, time_limit=cfg.time_limit)
+    expert = ScriptedExpert(p=cfg.corrupt, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed)
+    pixel_eps, state_eps = [], []
+    total, episode, offset_ns = 0, 0, 0
+    bar = tqdm(total=cfg.transitions, desc="nac-demos", unit="tr", disable=not progress, dynamic_ncols=True)
+    with DemoBagWriter(path, storage=cfg.storage) as bag:
+        description = env.description()
+        description["demonstrator"] = asdict(cfg)
+        bag.write_track(description, 0)
+        while total < cfg.transitions:
+            frame, _ = env.reset(seed=cfg.seed + episode)
+            expert.reset(env, seed=int(np.random.SeedSequence([cfg.seed, episode]).generate_state(1)[0]))
+            frames, states = [frame], [env.state_observation()]
+            acts, rews, mus = [], [], []
+            obs_stamp = offset_ns
+            bag.write_observation(env, obs_stamp, frame)
+            setpoint = 0.0
+            terminated = truncated = False
+            step = 0
+            while not (terminated or truncated):
+                mu = expert.action_probs(env)
+                a = expert.act(env)
+                twist = actions.action_to_twist(a, setpoint)
+                bag.write_command(a, twist.linear_x, twist.angular_z, obs_stamp)
+                frame, reward, terminated, truncated, info = env.step_twist(twist.linear_x, twist.angular_z, _action=a)
+                setpoint = info["speed_setpoint"]
+                next_stamp = offset_ns + int(round(env.sim_time * 1e9))
+                record = schema.step_record(
+                    episode=episode, step=step, obs_stamp_ns=obs_stamp, next_obs_stamp_ns=next_stamp, action=a,
+                    linear_x=twist.linear_x, angular_z=twist.angular_z, reward=reward, reward_kind=cfg.reward,
+                    info=info, terminated=terminated, truncated=truncated, behaviour_prob=float(mu[a]),
+                )
+                bag.write_step(record, next_stamp)
+                bag.write_observation(env, next_stamp, frame)
+                frames.append(frame)
+                states.append(env.state_observation())
+                acts.append(a)
+                rews.append(reward)
+                mus.append(mu[a])
+                obs_stamp = next_stamp
+                step += 1
+                bar.update(1)
+            total += step
+            offset_ns = obs_stamp + schema.CONTROL_PERIOD_NS  # a reset takes one control period
+            source = str(path)
+            for store, obs in ((pixel_eps, frames), (state_eps, states)):
+                store.append(Episode(np.stack(obs), np.asarray(acts, np.int64), np.asarray(rews, np.float32),
+                                     bool(terminated), bool(truncated), np.asarray(mus, np.float32), source))
+            episode += 1
+    bar.close()
+    env.close()
+    return Rollout(pixel_eps, state_eps)

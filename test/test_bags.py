@@ -1,0 +1,114 @@
+"""Demonstration bags: nac-demos writes them in-process; the reader turns them back into transitions."""
+import numpy as np
+import pytest
+
+from nac_ros.bag_reader import BagError, read_bags
+from nac_ros.demos import DemoConfig, record_demonstrations
+
+
+@pytest.fixture(scope="module")
+def demo_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "demo"
+    cfg = DemoConfig(transitions=120, corrupt=0.3, seed=5, time_limit=50)
+    rollout = record_demonstrations(path, cfg, progress=False)
+    return path, rollout
+
+
+def assert_same_episodes(read, expected, exact=True):
+    assert len(read) == len(expected)
+    for got, want in zip(read, expected):
+        assert got.actions.tolist() == want.actions.tolist()
+        assert (got.terminated, got.truncated) == (want.terminated, want.truncated)
+        np.testing.assert_array_equal(got.rewards, want.rewards)
+        np.testing.assert_array_equal(got.behaviour_probs, want.behaviour_probs)
+        assert got.observations.shape == want.observations.shape
+        if exact:
+            np.testing.assert_array_equal(got.observations, want.observations)
+        else:
+            np.testing.assert_allclose(got.observations, want.observations, atol=1e-6)
+
+
+def test_pixel_roundtrip_is_exact(demo_bag):
+    path, rollout = demo_bag
+    data = read_bags([path], obs="pixels")
+    assert data.transitions == sum(len(e) for e in rollout.pixel_episodes) >= 120
+    assert len(data.episodes) >= 3  # time_limit 50 with p = 0.3 ends several episodes
+    assert_same_episodes(data.episodes, rollout.pixel_episodes)
+    assert data.obs_shape == (84, 84) and data.obs_dtype == np.uint8
+
+
+def test_state_rebuilt_from_odometry_and_track(demo_bag):
+    path, rollout = demo_bag
+    data = read_bags([path], obs="state")
+    assert_same_episodes(data.episodes, rollout.state_episodes, exact=False)
+
+
+def test_recomputed_reward_equals_recorded(demo_bag):
+    path, rollout = demo_bag
+    data = read_bags([path], obs="state", reward="lane")
+    for got, want in zip(data.episodes, rollout.state_episodes):
+        np.testing.assert_allclose(got.rewards, want.rewards, rtol=1e-5, atol=1e-5)
+    speed2 = read_bags([path], obs="state", reward="speed2")
+    assert not np.allclose(speed2.episodes[0].rewards, data.episodes[0].rewards)
+
+
+def test_summary_and_replay(demo_bag):
+    path, _ = demo_bag
+    data = read_bags(path, obs="pixels")
+    text = data.summary()
+    assert f"{data.transitions} transitions" in text and "straight+accelerate" in text
+    buf = data.to_replay(frame_stack=4)
+    assert len(buf) == data.transitions
+
+
+def test_real_foreign_bag_is_refused_with_its_topics():
+    real = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared/data/real-bags/nav2_turtlebot.mcap"
+    if not real.exists():
+        pytest.skip("../shared/data/real-bags not present")
+    with pytest.raises(BagError) as err:
+        read_bags([real], obs="pixels")
+    msg = str(err.value)
+    assert str(real) in msg and "/camera/image_raw" in msg and "/odom [nav_msgs/msg/Odometry]" in msg
+
+
+def filtered_copy(src, dst, keep):
+    """A bag of only the ``keep`` topics, raw messages and QoS copied as they are (what
+    `ros2 bag record` of those topics would hold)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {}
+        for c in reader.connections:
+            if c.topic in keep:
+                conns[c.id] = writer.add_connection(c.topic, c.msgtype, typestore=ts,
+                                                    offered_qos_profiles=c.ext.offered_qos_profiles)
+        for c, t, raw in reader.messages(connections=[c for c in reader.connections if c.id in conns]):
+            writer.write(conns[c.id], t, raw)
+
+
+def test_bag_without_step_records_aligns_by_arrival(demo_bag, tmp_path):
+    from sim import actions
+
+    path, rollout = demo_bag
+    bare = tmp_path / "bare"
+    filtered_copy(path, bare, {"/camera/image_raw", "/odom", "/cmd_vel", "/reward", "/track/description"})
+    data = read_bags([bare], obs="pixels")
+    want = rollout.pixel_episodes
+    assert len(data.episodes) == len(want)  # resets found from the odometry jump
+    for got, ep in zip(data.episodes, want):
+        np.testing.assert_array_equal(got.observations, ep.observations)
+        np.testing.assert_array_equal(got.rewards, ep.rewards)
+        assert got.truncated and not got.terminated  # no episode/step: the end is unknown
+        # decoded from the Twist: equal except where a set-point clamp hides accelerate/brake as hold
+        for a_got, a_want in zip(got.actions, ep.actions):
+            if a_got != a_want:
+                assert actions.decompose(a_got)[0] == actions.decompose(a_want)[0]
+                assert actions.decompose(a_got)[1] == 1
+        assert np.isnan(got.behaviour_probs).all()
+    recomputed = read_bags([bare], obs="state", reward="lane")
+    for got, ep in zip(recomputed.episodes, rollout.state_episodes):
+        # damage is unknown without episode/step: equal on every step without contact
+        np.testing.assert_allclose(got.rewards[ep.rewards > -5], ep.rewards[ep.rewards > -5], rtol=1e-5, atol=1e-5)
