@@ -29,6 +29,7 @@ setup(
             "nac-gridworld = nac_ros.cli.gridworld:main",
             # ROS 2 nodes: `ros2 run nac_ros <name>` finds these in lib/nac_ros/
             "sim_node = nac_ros.nodes.sim_node:main",
+            "policy_node = nac_ros.nodes.policy_node:main",
             "recorder_node = nac_ros.nodes.recorder_node:main",
             "teleop_node = nac_ros.nodes.teleop_node:main",
         ],

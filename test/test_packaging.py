@@ -13,6 +13,7 @@ from rosgraph import ROOT, ros_env
 # installed entry point imports the package from the install tree and runs the node's own code.
 NODES = {
     "sim_node": "mode:=warp",
+    "policy_node": "checkpoint:=missing/policy.pt",
     "recorder_node": "output:=exists",
     "teleop_node": "rate_hz:=5.0",  # stdin is not a terminal here
 }

@@ -1,0 +1,113 @@
+"""policy_node drives the lock-step sim with a checkpoint from a short training (all real processes)."""
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from rosgraph import ros_env, start_node, stop, wait_for
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+@pytest.fixture(scope="module")
+def pixel_policy(tmp_path_factory):
+    """A Nature-CNN NAC policy pretrained briefly on an expert's pixel demonstrations."""
+    from nac_ros.config import LearnerConfig
+    from nac_ros.learner import Learner
+    from nac_ros.replay import ReplayBuffer
+    from sim.demonstrator import ScriptedExpert
+    from sim.env import TrackEnv
+
+    out = tmp_path_factory.mktemp("policy")
+    env = TrackEnv(obs_mode="pixels", time_limit=60)
+    expert = ScriptedExpert(p=0.0, seed=0)
+    demos = ReplayBuffer(capacity=200, obs_shape=(84, 84), obs_dtype=np.uint8, frame_stack=4)
+    obs, _ = env.reset(seed=0)
+    expert.reset(env, seed=0)
+    demos.start_episode(obs)
+    done = False
+    while not done:
+        a = expert.act(env)
+        obs, r, terminated, truncated, _ = env.step(a)
+        demos.add(a, r, obs, terminated, truncated)
+        done = terminated or truncated
+    env.close()
+    cfg = LearnerConfig(method="nac", network="cnn", pretrain_updates=10, online_steps=0, batch_size=16,
+                        target_update_interval=10, eval_interval=0, checkpoint_interval=0, progress=False,
+                        tensorboard=False)
+    learner = Learner(cfg, env.observation_space, 9, out_dir=out)
+    learner.fit(demos)
+    learner.close()
+    assert (out / "policy.pt").exists()
+    return out / "policy.pt"
+
+
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def log_has(path, text: str) -> bool:
+    return path.exists() and text.encode() in path.read_bytes()
+
+
+def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pixel_policy):
+    from nac_ros.policy import Policy
+
+    env = ros_env()
+    bag = tmp_path / "bag"
+    logs = {name: tmp_path / f"{name}.log" for name in ("rec", "sim", "policy")}
+    rec = start_node("recorder_node", f"output:={bag}", env=env, log=logs["rec"])
+    procs = [rec]
+    try:
+        wait_for(lambda: log_has(logs["rec"], "recording"), 30, "recorder start")
+        sim = start_node("sim_node", "mode:=lockstep", "seed:=1", "time_limit:=25", env=env, log=logs["sim"])
+        procs.append(sim)
+        wait_for(lambda: log_has(logs["rec"], "first message on /camera/image_raw"), 60, "first image in the recorder")
+        policy = start_node("policy_node", f"checkpoint:={pixel_policy}", env=env, log=logs["policy"])
+        procs.append(policy)
+        wait_for(lambda: log_has(logs["rec"], "first message on /cmd_vel"), 60, "the policy's first command")
+        time.sleep(6.0)
+        assert stop(policy) == 0, logs["policy"].read_text()
+        time.sleep(1.0)
+    finally:
+        for proc in reversed(procs):
+            stop(proc)
+    assert rec.returncode == 0, logs["rec"].read_text()
+
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        msgs = [(c.topic, reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
+    steps = [json.loads(m.data) for topic, m in msgs if topic == "/episode/step"]
+    sent = [m.data for topic, m in msgs if topic == "/cmd_action"]
+    images = {}
+    for topic, m in msgs:
+        if topic == "/camera/image_raw":
+            images[stamp_ns(m)] = np.frombuffer(m.data, np.uint8).reshape(m.height, m.width)
+    assert len(steps) >= 40, f"only {len(steps)} lock-step steps in 6 s"
+    episodes = sorted({s["episode"] for s in steps})
+    assert len(episodes) >= 2, "no episode ended: time_limit 25 should end several"
+    # one command per step, never two for one observation (no double stepping across resets)
+    assert sent[: len(steps)] == [s["action"] for s in steps] and len(sent) - len(steps) <= 1
+    for e in episodes:
+        idx = [s["step"] for s in steps if s["episode"] == e]
+        assert idx == list(range(idx[0], idx[0] + len(idx))) and idx[-1] < 25
+    # The node's actions are exactly the policy's greedy actions on the recorded frames.
+    policy = Policy.from_checkpoint(pixel_policy)
+    replayed = []
+    for i, s in enumerate(steps):
+        if i == 0 or s["episode"] != steps[i - 1]["episode"]:
+            policy.start_episode()
+        replayed.append(policy.act(images[s["obs_stamp_ns"]]))
+    assert replayed == [s["action"] for s in steps]
+
+
+def test_bad_checkpoint_is_one_clear_line(tmp_path):
+    bad = tmp_path / "policy.pt"
+    bad.write_bytes(b"not a checkpoint")
+    proc = start_node("policy_node", f"checkpoint:={bad}", env=ros_env(), log=tmp_path / "p.log")
+    assert proc.wait(60) == 2
+    log = (tmp_path / "p.log").read_text()
+    assert str(bad) in log and "Traceback" not in log
