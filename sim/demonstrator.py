@@ -26,6 +26,7 @@ from sim import actions
 from sim.track import INNER_LANE, OUTER_LANE, Track
 
 CRASH_PENALTY = 10.0
+EDGE_MARGIN = 0.12  # m inside the edge line that the scoring already counts as off the road
 HESITATION_TOLERANCE = 3.0  # score units a hesitant straight may cost against the best action
 OVERSPEED_COST = 3.0
 PLANNED_BRAKE = 2.5  # m/s², the deceleration the expert plans with (the car can do 6)  # per (m/s)² above the expert's target speed, per step
@@ -56,7 +57,7 @@ class ScriptedExpert:
 
     # ----- per-episode style --------------------------------------------------------------------
     def _set_style(self, kind: str, hesitation: float = 0.0, speed_scale: float = 1.0,
-                   lateral_accel: float = 1.4, lookahead_time: float = 2.0) -> None:
+                   lateral_accel: float = 1.1, lookahead_time: float = 2.0) -> None:
         self.episode_style = {"kind": kind, "hesitation": hesitation, "speed_scale": speed_scale,
                               "lateral_accel": lateral_accel, "lookahead_time": lookahead_time}
 
@@ -144,7 +145,7 @@ class ScriptedExpert:
             r = (np.cos(theta) - np.abs(np.sin(theta)) - np.abs(f.offset - d_target) / lw) * V
             # speed discipline: the lane reward pays for speed, grip does not forgive it in the turns
             r -= OVERSPEED_COST * np.maximum(V - self._target_speed(track, f.s, d_target), 0.0) ** 2
-            crashed = (np.abs(f.offset) > lw - 0.12) | _hits_obstacle(track, X, Y, YAW)
+            crashed = (np.abs(f.offset) > lw - EDGE_MARGIN) | _hits_obstacle(track, X, Y, YAW)
             newly = alive & crashed
             remaining = sum(self.DISCOUNT ** j for j in range(k, self.HORIZON))
             score = np.where(newly, score - CRASH_PENALTY * remaining, score)

@@ -23,13 +23,18 @@ def test_expert_drives_a_lap_without_damage():
         assert st["damage"] == 0 and st["termination_reason"] == "time_limit", st
 
 
-def test_mean_return_falls_strictly_with_p(env):
+def test_mean_return_falls_strictly_with_p():
+    # imperfect experts crash within ~20 steps, so more of their (short) episodes are cheap and
+    # keep the standard errors (~2) below the gaps between the means (measured: 117, 12, 3, −2;
+    # seeds 100 and 200 order the same way)
+    env = TrackEnv(obs_mode="state", time_limit=60)
     means = []
     for p in (0.0, 0.3, 0.5, 0.8):
-        stats = rollout(env, ScriptedExpert(p=p, seed=0), n_episodes=8, seed=0)
+        stats = rollout(env, ScriptedExpert(p=p, seed=0), n_episodes=8 if p == 0 else 24, seed=0)
         means.append(np.mean([s["return"] for s in stats]))
+    env.close()
     assert means[0] > means[1] > means[2] > means[3], means
-    assert means[0] > 150  # the p = 0 expert really drives (> 1.5 m/s of lane-kept speed on average)
+    assert means[0] > 100  # the p = 0 expert really drives: ~2 m/s of lane-kept speed on average
 
 
 def test_rollout_is_deterministic(env):
