@@ -111,3 +111,33 @@ def test_bad_checkpoint_is_one_clear_line(tmp_path):
     assert proc.wait(60) == 2
     log = (tmp_path / "p.log").read_text()
     assert str(bad) in log and "Traceback" not in log
+
+
+def test_wrong_images_are_converted_or_dropped_and_the_node_survives(tmp_path, pixel_policy):
+    import subprocess
+    import sys
+
+    from rosgraph import ROOT
+
+    env = ros_env()
+    log = tmp_path / "policy.log"
+    policy = start_node("policy_node", f"checkpoint:={pixel_policy}", env=env, log=log)
+    try:
+        wait_for(lambda: log_has(log, "policy_node ready"), 60, "policy_node start")
+        out = subprocess.run(
+            [sys.executable, str(ROOT / "test" / "ros_client.py"), "images",
+             "84:84:mono8", "168:168:rgb8", "100:50:mono8", "84:84:yuv422", "64:64:bgr8", "84:84:mono8"],
+            env=env, capture_output=True, text=True, timeout=90,
+        )
+        assert out.returncode == 0, out.stderr
+        assert policy.poll() is None, "policy_node died on bad input"
+    finally:
+        stop(policy)
+    results = {r["spec"]: r["actions"] for r in map(json.loads, out.stdout.splitlines())}
+    assert len(results["84:84:mono8"]) == 1
+    assert len(results["168:168:rgb8"]) == 1  # colour and 2x size: converted
+    assert len(results["64:64:bgr8"]) == 1  # resized (nearest) and converted
+    assert results["100:50:mono8"] == [] and results["84:84:yuv422"] == []  # not square / unknown: dropped
+    text = log.read_text()
+    assert "dropping camera image" in text and "not square" in text  # later drops: rate-limited (5 s)
+    assert text.count("dropping camera image") == 1

@@ -1,5 +1,6 @@
 """sim_node with teleop_node and recorder_node as real processes on a private DDS domain."""
 import json
+import math
 import shlex
 import shutil
 import signal
@@ -115,3 +116,32 @@ def test_bad_parameter_is_one_clear_line(tmp_path):
     assert sim.wait(60) == 2
     log = (tmp_path / "sim.log").read_text()
     assert "'mode'" in log and "fast" in log and "Traceback" not in log
+
+
+def test_realtime_holds_then_brakes_without_commands_and_resets(tmp_path):
+    env = ros_env()
+    # no obstacles and a slow straight drive: the episode cannot end by itself while we watch
+    sim = start_node("sim_node", "mode:=realtime", "command_timeout:=1.0", "n_obstacles:=0", env=env,
+                     log=tmp_path / "sim.log")
+    try:
+        out = subprocess.run(
+            [sys.executable, str(ROOT / "test" / "ros_client.py"), "drive", "--speed", "1.0", "--drive-s", "2.5",
+             "--idle-s", "5.0"],
+            env=env, capture_output=True, text=True, timeout=120,
+        )
+        assert out.returncode == 0, out.stderr
+    finally:
+        assert stop(sim) == 0, (tmp_path / "sim.log").read_text()
+    result = json.loads(out.stdout.splitlines()[-1])
+    # (an idle real-time sim also ends episodes by itself: "stuck" after 5 s without progress)
+    assert result["reset"]["success"] and result["reset"]["message"].startswith("episode ")
+    odom = result["odom"]
+    t_stop = result["t_stop"]
+    def speed_at(t):
+        return min(odom, key=lambda o: abs(o[0] - t))[1]
+    assert speed_at(t_stop) > 0.8  # tracking the 1 m/s set-point
+    assert abs(speed_at(t_stop + 1.5) - speed_at(t_stop)) < 0.2  # idle < 2 timeouts: holds its speed
+    assert speed_at(t_stop + 4.8) < 0.5 * speed_at(t_stop)  # then brakes
+    # the reset put the car back near the start line
+    last = odom[-1]
+    assert math.hypot(last[2] - odom[0][2], last[3] - odom[0][3]) < 1.0
