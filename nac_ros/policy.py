@@ -4,13 +4,13 @@ Used by policy_node (live) and by evaluations that run a saved policy; no rclpy 
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from nac_ros.evaluate import FrameStacker
 from nac_ros.learner import load_policy
 from nac_ros.targets import soft_policy
 
@@ -29,7 +29,8 @@ class Policy:
         self.alpha = float(alpha)
         self.spec = spec
         self.rng = np.random.default_rng(seed)
-        self._frames: deque[np.ndarray] = deque(maxlen=spec.frame_stack)
+        self._stacker = FrameStacker(spec.frame_stack)
+        self._started = False
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, seed: int = 0) -> "Policy":
@@ -46,17 +47,15 @@ class Policy:
     def start_episode(self) -> None:
         """Forget the frames of the episode before (the next frame is repeated to fill the stack,
         as the replay buffer does at an episode start)."""
-        self._frames.clear()
+        self._started = False
 
     def observe(self, obs: np.ndarray) -> np.ndarray:
         """Add one observation (an (H, W) frame or a state vector); returns the network input."""
         if self.spec.mode == "state":
-            return np.asarray(obs, dtype=np.float32)[None]
-        if not self._frames:
-            self._frames.extend([obs] * self.spec.frame_stack)
-        else:
-            self._frames.append(obs)
-        return np.stack(self._frames)[None]
+            obs = np.asarray(obs, dtype=np.float32)
+        stacked = self._stacker.step(obs) if self._started else self._stacker.reset(obs)
+        self._started = True
+        return stacked[None]
 
     @torch.no_grad()
     def q_values(self, net_input: np.ndarray) -> torch.Tensor:
