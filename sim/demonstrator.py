@@ -75,7 +75,7 @@ class ScriptedExpert:
         else:
             self._set_style("aggressive", hesitation=float(self.rng.uniform(0.05, 0.2)),
                             speed_scale=float(self.rng.uniform(0.9, 1.0)),
-                            lateral_accel=float(self.rng.uniform(1.6, 1.9)),
+                            lateral_accel=float(self.rng.uniform(1.3, 1.6)),
                             lookahead_time=float(self.rng.uniform(1.4, 1.9)))
 
     # ----- scoring ------------------------------------------------------------------------------
