@@ -11,7 +11,6 @@ and pixels env within 1.3× of the bare loop. Resets are timed apart from steps.
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import numpy as np

@@ -6,19 +6,20 @@ dimensions are real metres for that car (lanes 0.8 m wide) and no ``globalScalin
 
 Drive controller (tracks a Twist set-point, shared/DESIGN.md): the commanded wheel speed ramps
 towards ``linear_x`` with at most ``max_accel`` (speeding up) or ``max_brake`` (slowing down) m/s²
-and is applied to all four wheel joints as a velocity motor; the steering hinges get the bicycle-model
+and is applied to the two rear wheel joints as velocity motors (rear-wheel drive, the front wheels
+roll freely); the steering hinges get the bicycle-model
 angle ``δ = atan(ω'·wheelbase / max(v, v_min))`` with a PI correction on the measured yaw rate
 (``ω' = ω + kp·e + ki·∫e``; the tyres slip, so pure feed-forward understeers), clipped to
 ``±max_steer``. The yaw-rate set-point is first capped at ``max_lateral_accel / v``: a real car cannot
-turn harder than its grip allows, so at speed the car must brake before a curve. Physics runs at ``physics_hz`` (≥ 100) with a fixed time step (deterministic in
-DIRECT mode); the world is rebuilt on every reset so no contact cache survives an episode.
+turn harder than its grip allows, so at speed the car must brake before a curve. Physics runs at
+``physics_hz`` (≥ 100) with a fixed time step (deterministic in DIRECT mode); the world is rebuilt
+on every reset so no contact cache survives an episode.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import pybullet as p
 import pybullet_data
 
@@ -123,7 +124,8 @@ class CarWorld:
         p.changeVisualShape(ground, -1, textureUniqueId=tex, physicsClientId=cid)
 
     def _static_boxes(self, boxes: list[tuple[tuple[float, float, float], tuple[float, float, float], float]],
-                      rgba: tuple[float, float, float, float], mesh: tuple[list, list, list] | None = None) -> list[int]:
+                      rgba: tuple[float, float, float, float],
+                      mesh: tuple[list, list, list] | None = None) -> list[int]:
         """Static bodies made of boxes ``(half_extents, centre, yaw)``; returns their ids.
 
         PyBullet silently keeps only the first 16 children of a collision shape array (and crashes

@@ -110,7 +110,8 @@ class TrackEnv(gym.Env):
         self.world = CarWorld(self.track, drive)
         self.physics_substeps = self.world.drive.physics_hz // CONTROL_HZ
         if self.world.drive.physics_hz % CONTROL_HZ:
-            raise ValueError(f"DriveConfig.physics_hz must be a multiple of {CONTROL_HZ}, got {self.world.drive.physics_hz}")
+            raise ValueError(f"DriveConfig.physics_hz must be a multiple of {CONTROL_HZ}, "
+                             f"got {self.world.drive.physics_hz}")
         self.camera_config = camera
         self.camera = Camera(camera, self.world.client)
         self._chase_camera: Camera | None = None
@@ -147,7 +148,8 @@ class TrackEnv(gym.Env):
             raise ValueError(f"reset option lane must be 0 (inner) or 1 (outer), got {lane!r}")
         jitter = self.random_start and "pose" not in options
         s = float(options.get("s", 0.0))
-        offset = float(options.get("offset", self.track.lane_offset(lane) + (rng.uniform(-0.05, 0.05) if jitter else 0.0)))
+        jitter_d = rng.uniform(-0.05, 0.05) if jitter else 0.0
+        offset = float(options.get("offset", self.track.lane_offset(lane) + jitter_d))
         if "pose" in options:
             x, y, yaw = (float(v) for v in options["pose"])
         else:
