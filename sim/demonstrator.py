@@ -169,8 +169,11 @@ class ScriptedExpert:
         probs[worst] += (1 - eps) * p
         return probs
 
-    def act(self, env) -> int:
-        probs = self.action_probs(env)
+    def act(self, env, probs: np.ndarray | None = None) -> int:
+        """Sample an action from μ(·|s); pass ``probs`` from :meth:`action_probs` to avoid re-scoring."""
+        probs = self.action_probs(env) if probs is None else np.asarray(probs, dtype=float)
+        if probs.shape != (actions.NUM_ACTIONS,) or not np.isclose(probs.sum(), 1.0) or (probs < 0).any():
+            raise ValueError(f"probs must be a distribution over {actions.NUM_ACTIONS} actions, got {probs!r}")
         return int(self.rng.choice(actions.NUM_ACTIONS, p=probs / probs.sum()))
 
 

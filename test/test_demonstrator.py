@@ -70,6 +70,11 @@ def test_act_samples_from_action_probs():
     n = 4000
     counts = np.bincount([ex.act(None) for _ in range(n)], minlength=9) / n
     np.testing.assert_allclose(counts, ex.action_probs(None), atol=0.025)
+    a, b = _FixedScores(p=0.3, epsilon=0.1, seed=5), _FixedScores(p=0.3, epsilon=0.1, seed=5)
+    mu = a.action_probs(None)
+    assert [a.act(None, mu) for _ in range(50)] == [b.act(None) for _ in range(50)]  # precomputed μ: same draws
+    with pytest.raises(ValueError, match="distribution"):
+        ex.act(None, np.ones(9))
 
 
 def test_human_like_styles_and_hesitation(env):
