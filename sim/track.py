@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 DESCRIPTION_FORMAT = "nac_ros.track/1"
+TEXTURE_VERSION = 1  # bump when ground_texture() changes, so cached PNGs are not reused
 INNER_LANE, OUTER_LANE = 0, 1
 
 
@@ -419,7 +420,7 @@ class Track:
         """Path of a cached PNG of :meth:`ground_texture` (written once per track digest)."""
         cache = os.path.join(tempfile.gettempdir(), "nac_ros_sim")
         os.makedirs(cache, exist_ok=True)
-        path = os.path.join(cache, f"ground_{self.digest()}_{metres_per_pixel:g}.png")
+        path = os.path.join(cache, f"ground_v{TEXTURE_VERSION}_{self.digest()}_{metres_per_pixel:g}.png")
         if not os.path.exists(path):
             tmp = f"{path}.{os.getpid()}.tmp"
             write_png(tmp, self.ground_texture(metres_per_pixel))

@@ -46,6 +46,16 @@ def test_spaces_and_shapes():
     env.close()
 
 
+@pytest.mark.parametrize("lane", [0, 1])
+def test_lane_markings_visible_in_mono8(lane):
+    env = TrackEnv(obs_mode="pixels")
+    obs, _ = env.reset(seed=0, options={"lane": lane})
+    road = obs[30:]  # below the horizon
+    assert (road > 200).sum() >= 50  # white edge / divider lines (asphalt is ≈ 56)
+    assert (np.abs(road.astype(int) - 56) <= 4).mean() > 0.5
+    env.close()
+
+
 def test_same_seed_identical_image_bytes():
     actions = [STRAIGHT_ACCEL, STRAIGHT_ACCEL, A.action_index(0, 0), STRAIGHT_HOLD, A.action_index(2, 1)]
 
