@@ -111,3 +111,21 @@ def test_bad_arguments():
         ScriptedExpert(p=1.5)
     with pytest.raises(ValueError, match="style"):
         ScriptedExpert(style="robot")
+
+
+def test_sim_demo_cli_writes_its_files(tmp_path, capsys):
+    import json
+
+    from nac_ros.cli.sim_demo import main
+
+    assert main(["--out", str(tmp_path), "--episodes", "1", "--p", "0", "0.5", "--time-limit", "20",
+                 "--frames", "3"]) == 0
+    for name in ("camera_frames.png", "track_topdown.png", "returns.json", "sim_demo_config.json"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    returns = json.loads((tmp_path / "returns.json").read_text())
+    assert set(returns) == {"0", "0.5"} and returns["0"][0]["length"] == 20
+    config = json.loads((tmp_path / "sim_demo_config.json").read_text())
+    assert config["env"]["format"] == "nac_ros.track/1" and config["args"]["p"] == [0.0, 0.5]
+    assert "mean" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path), "--p", "1.5"])
