@@ -295,3 +295,8 @@ class TrackEnv(gym.Env):
             "action": action,
             "termination_reason": reason,
         }
+
+
+ENV_ID = "nac_ros/Track-v0"
+if ENV_ID not in gym.registry:  # gymnasium.make(ENV_ID, obs_mode="pixels", ...) works after `import sim.env`
+    gym.register(id=ENV_ID, entry_point="sim.env:TrackEnv")

@@ -189,3 +189,15 @@ def test_render_rgb_array_chase_view_shows_the_car():
     assert blue.sum() > 100
     np.testing.assert_array_equal(env.camera_image(), obs)
     env.close()
+
+
+def test_registered_with_gymnasium():
+    import gymnasium as gym
+
+    from sim.env import ENV_ID
+
+    env = gym.make(ENV_ID, obs_mode="state", time_limit=2)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (len(STATE_FIELDS),)
+    assert env.step(STRAIGHT_ACCEL)[3] is False and env.step(STRAIGHT_ACCEL)[3] is True  # own time limit
+    env.close()
