@@ -27,6 +27,8 @@ setup(
         "console_scripts": [
             "nac-sim-demo = nac_ros.cli.sim_demo:main",
             "nac-gridworld = nac_ros.cli.gridworld:main",
+            "nac-demos = nac_ros.cli.demos:main",
+            "nac-train = nac_ros.cli.train:main",
             # ROS 2 nodes: `ros2 run nac_ros <name>` finds these in lib/nac_ros/
             "sim_node = nac_ros.nodes.sim_node:main",
             "policy_node = nac_ros.nodes.policy_node:main",

@@ -28,7 +28,8 @@ STYLES = ("expert", "human-like")
 @dataclass
 class DemoConfig:
     transitions: int = 3000  # stop after the episode in which this many transitions are reached
-    corrupt: float = 0.0  # p: probability of the demonstrator's worst action (its own scoring)
+    corrupt: tuple[float, ...] = (0.0,)  # p: probability of the demonstrator's worst action (its own
+    # scoring); several values make a mixed-quality bag, episode i driven with corrupt[i % len(corrupt)]
     epsilon: float = 0.01  # uniform random actions on top
     style: str = "expert"  # or "human-like": style drawn per episode
     seed: int = 0  # demonstrator and reset seeds
@@ -42,8 +43,9 @@ class DemoConfig:
     def validate(self) -> None:
         if self.transitions < 1:
             raise ValueError(f"transitions must be >= 1, got {self.transitions}")
-        if not 0.0 <= self.corrupt <= 1.0:
-            raise ValueError(f"corrupt must be in [0, 1], got {self.corrupt}")
+        self.corrupt = tuple(float(p) for p in (self.corrupt if isinstance(self.corrupt, (tuple, list)) else [self.corrupt]))
+        if not self.corrupt or not all(0.0 <= p <= 1.0 for p in self.corrupt):
+            raise ValueError(f"corrupt must be one or more probabilities in [0, 1], got {self.corrupt}")
         if self.style not in STYLES:
             raise ValueError(f"style must be one of {STYLES}, got {self.style!r}")
 
@@ -63,7 +65,8 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
         track_kwargs["n_obstacles"] = cfg.n_obstacles
     env = TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=cfg.reward,
                    image_size=cfg.image_size, time_limit=cfg.time_limit)
-    expert = ScriptedExpert(p=cfg.corrupt, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed)
+    experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
+               for k, p in enumerate(cfg.corrupt)]
     pixel_eps, state_eps = [], []
     total, episode, offset_ns = 0, 0, 0
     bar = tqdm(total=cfg.transitions, desc="nac-demos", unit="tr", disable=not progress, dynamic_ncols=True)
@@ -73,6 +76,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
         bag.write_track(description, 0)
         while total < cfg.transitions:
             frame, _ = env.reset(seed=cfg.seed + episode)
+            expert = experts[episode % len(experts)]
             expert.reset(env, seed=int(np.random.SeedSequence([cfg.seed, episode]).generate_state(1)[0]))
             frames, states = [frame], [env.state_observation()]
             acts, rews, mus = [], [], []

@@ -9,7 +9,7 @@ from nac_ros.demos import DemoConfig, record_demonstrations
 @pytest.fixture(scope="module")
 def demo_bag(tmp_path_factory):
     path = tmp_path_factory.mktemp("bags") / "demo"
-    cfg = DemoConfig(transitions=120, corrupt=0.3, seed=5, time_limit=50)
+    cfg = DemoConfig(transitions=120, corrupt=(0.0, 0.3), seed=5, time_limit=50)
     rollout = record_demonstrations(path, cfg, progress=False)
     return path, rollout
 

@@ -1,0 +1,60 @@
+"""nac-demos: write demonstration bags straight from the scripted demonstrator (no DDS needed).
+
+    nac-demos --out bags/expert_p30 --corrupt 0.3 --transitions 3000 --style expert --seed 0
+
+The bag has the schema recorder_node writes (nac_ros/demos.py), so nac-train and any rosbag2
+reader treat it like a recording of sim_node driven by a human.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from nac_ros.bag_reader import read_bags
+from nac_ros.demos import STYLES, DemoConfig, record_demonstrations
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = DemoConfig()
+    p = argparse.ArgumentParser(prog="nac-demos", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, required=True, help="bag folder to create (must not exist)")
+    p.add_argument("--corrupt", default="0", help="p: probability of the worst action; a comma list "
+                   "(e.g. 0,0.3,0.5) makes a mixed-quality bag, episode i driven with the (i mod n)-th value")
+    p.add_argument("--epsilon", type=float, default=d.epsilon, help="uniform random actions on top")
+    p.add_argument("--transitions", type=int, default=d.transitions)
+    p.add_argument("--style", choices=STYLES, default=d.style)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--track-seed", type=int, default=d.track_seed)
+    p.add_argument("--n-obstacles", type=int, default=None)
+    p.add_argument("--reward", choices=("lane", "speed2"), default=d.reward)
+    p.add_argument("--time-limit", type=int, default=d.time_limit, help="steps per episode")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default=d.storage)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.out.exists():
+        print(f"nac-demos: error: {args.out} already exists; refusing to overwrite it", file=sys.stderr)
+        return 2
+    try:
+        corrupt = tuple(float(v) for v in args.corrupt.split(","))
+    except ValueError:
+        print(f"nac-demos: error: --corrupt must be numbers separated by commas, got {args.corrupt!r}", file=sys.stderr)
+        return 2
+    cfg = DemoConfig(transitions=args.transitions, corrupt=corrupt, epsilon=args.epsilon, style=args.style,
+                     seed=args.seed, track_seed=args.track_seed, n_obstacles=args.n_obstacles, reward=args.reward,
+                     time_limit=args.time_limit, storage=args.storage)
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        print(f"nac-demos: error: {exc}", file=sys.stderr)
+        return 2
+    record_demonstrations(args.out, cfg, progress=not args.no_progress)
+    print(read_bags([args.out], obs="state").summary())
+    size = sum(f.stat().st_size for f in args.out.rglob("*") if f.is_file())
+    print(f"wrote {args.out} ({size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

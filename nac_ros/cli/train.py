@@ -1,0 +1,189 @@
+"""nac-train: demonstration bags → pretrain → online fine-tune in the in-process sim → policy.pt.
+
+    nac-train --bag bags/demo_mixed --algo nac --obs state --out runs/demo
+
+Reads the bags (nac_ros/bag_reader.py), rebuilds the track they were recorded on from their
+``track/description``, pretrains for ``--pretrain-steps`` updates on the demonstrations, fine-tunes
+for ``--online-steps`` environment steps in that track (paper Alg. 1), evaluates greedily against
+the demonstrations' own mean return, and leaves in ``--out``: ``policy.pt`` (for policy_node),
+``checkpoint.pt`` (+ ``replay.npz``) for ``--resume``, ``config.json``, ``metrics.csv``,
+TensorBoard logs, ``learning_curve.png`` and ``results.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from nac_ros.bag_reader import BagError, BagTopics, read_bags
+from nac_ros.config import METHODS, LearnerConfig, paper_config, track_state_config
+from nac_ros.evaluate import evaluate
+from nac_ros.runlog import read_csv
+from sim.env import TrackEnv
+from sim.track import Track, TrackConfig
+
+ALGO_ALIASES = {"softq": "soft_q", "bc_q": "bc", "pclr": "pcl_r"}
+PRESETS = ("quick", "paper")
+
+
+def preset_config(preset: str, obs: str, method: str) -> LearnerConfig:
+    """``paper``: the paper's hyperparameters (Nature CNN, 1M replay; for a GPU). ``quick``: CPU-sized."""
+    if preset == "paper":
+        return paper_config(method) if obs == "pixels" else paper_config(method, network="mlp", frame_stack=1)
+    if obs == "state":
+        return track_state_config(method, pretrain_updates=3000, online_steps=2000, learning_starts=200,
+                                  eval_interval=1000, eval_episodes=3, checkpoint_interval=1000)
+    # Nature CNN on 4 stacked frames at CPU budgets (~20 updates/s on 2 cores)
+    return paper_config(method, replay_capacity=50_000, target_update_interval=500, pretrain_updates=1500,
+                        online_steps=500, learning_starts=200, eval_interval=500, eval_episodes=2,
+                        checkpoint_interval=500, lr_start=2.5e-4, lr_end=1e-4)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nac-train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--bag", action="append", required=True, type=Path, help="demonstration bag (repeatable)")
+    p.add_argument("--algo", default="nac", help=f"one of {', '.join(METHODS)} (softq = soft_q)")
+    p.add_argument("--obs", choices=("pixels", "state"), default="pixels")
+    p.add_argument("--reward", choices=("bag", "lane", "speed2"), default="bag",
+                   help="take the reward from the bag, or recompute it from odometry + track description")
+    p.add_argument("--preset", choices=PRESETS, default="quick")
+    p.add_argument("--pretrain-steps", type=int, default=None, help="updates on the demonstrations (k)")
+    p.add_argument("--online-steps", type=int, default=None, help="environment steps of fine-tuning")
+    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    for field in BagTopics.__dataclass_fields__:
+        p.add_argument(f"--topic-{field.replace('_', '-')}", default=getattr(BagTopics(), field), metavar="NAME",
+                       help=f"topic of the {field.replace('_', ' ')} messages")
+    return p
+
+
+def fail(msg: str) -> int:
+    print(f"nac-train: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def make_env(description: dict, obs: str, reward: str) -> TrackEnv:
+    """The track the bag was recorded on, with its reward, time limit and camera."""
+    recorded = Track.from_description(description)
+    config = TrackConfig(**description["config"])
+    if Track(config).description()["obstacles"] != recorded.description()["obstacles"]:
+        raise ValueError("the bag's obstacles differ from those its track config generates")
+    camera = description.get("camera", {})
+    time_limit = int(description.get("termination", {}).get("time_limit", 1000))
+    return TrackEnv(obs_mode=obs, track_config=config, reward=reward, time_limit=time_limit,
+                    image_size=int(camera.get("width", 84)))
+
+
+def plot_learning_curve(metrics: list[dict], pretrain_updates: int, demo_return: float, title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in metrics if r["name"] == "charts/eval_return"]
+    x = [r["update"] if r["phase"] == "pretrain" else pretrain_updates + r["env_step"] for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(x, [r["value"] for r in rows], marker="o", label="greedy evaluation (mean return)")
+    online = [r for r in metrics if r["name"] == "charts/episodic_return" and r["phase"] == "online"]
+    if online:
+        ax.plot([pretrain_updates + r["env_step"] for r in online], [r["value"] for r in online], ".", alpha=0.4,
+                label="fine-tuning episodes")
+    ax.axvline(pretrain_updates, color="k", lw=1, ls="--", label="fine-tuning starts")
+    ax.axhline(demo_return, color="tab:green", lw=1, ls=":", label="demonstrations (mean return)")
+    ax.set_xlabel("updates on demonstrations, then environment steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    method = ALGO_ALIASES.get(args.algo, args.algo)
+    if method not in METHODS:
+        return fail(f"--algo must be one of {', '.join(METHODS)} (or softq), got {args.algo!r}")
+    out: Path = args.out
+    if (out / "checkpoint.pt").exists() and not args.resume:
+        return fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if args.resume and not (out / "checkpoint.pt").exists():
+        return fail(f"--resume: no checkpoint.pt in {out}")
+    topics = BagTopics(**{f: getattr(args, f"topic_{f}") for f in BagTopics.__dataclass_fields__})
+    try:
+        data = read_bags(args.bag, obs=args.obs, reward=args.reward, topics=topics)
+    except (BagError, ValueError) as exc:
+        return fail(str(exc))
+    print(data.summary())
+    if data.track_description is None:
+        return fail(f"{args.bag[0]}: no {topics.track} message: the track to fine-tune on is unknown")
+    reward_kind = args.reward if args.reward != "bag" else data.track_description.get("reward", {}).get("kind", "lane")
+    try:
+        env = make_env(data.track_description, args.obs, reward_kind)
+        eval_env = make_env(data.track_description, args.obs, reward_kind)
+    except (KeyError, TypeError, ValueError) as exc:
+        return fail(f"{args.bag[0]}: track description cannot be used: {exc}")
+
+    from nac_ros.learner import Learner  # torch import after argument and bag checks
+
+    if args.resume:
+        learner = Learner.resume(out, env.observation_space, env.action_space.n)
+        cfg = learner.cfg
+        print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")
+    else:
+        cfg = preset_config(args.preset, args.obs, method)
+        overrides = {"seed": args.seed, "progress": not args.no_progress}
+        if args.pretrain_steps is not None:
+            overrides["pretrain_updates"] = args.pretrain_steps
+        if args.online_steps is not None:
+            overrides["online_steps"] = args.online_steps
+        if args.eval_episodes is not None:
+            overrides["eval_episodes"] = args.eval_episodes
+        try:
+            cfg = replace(cfg, **overrides)
+        except ValueError as exc:
+            return fail(str(exc))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "command.json").write_text(json.dumps({"argv": sys.argv if argv is None else ["nac-train", *argv],
+                                                      "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
+        learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
+    demos = data.to_replay(frame_stack=learner.frame_stack)
+    learner.fit(demos, eval_env=eval_env)
+    learner.fit_online(env, eval_env=eval_env, demos=demos)
+    final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
+                     frame_stack=learner.frame_stack)
+    learner.close()
+    demo_return = float(np.mean(data.returns))
+    metrics = read_csv(out / "metrics.csv")
+    plot_learning_curve(metrics, cfg.pretrain_updates, demo_return,
+                        f"{cfg.method} on {len(data.sources)} bag(s), {args.obs} observations", out / "learning_curve.png")
+    results = {
+        "method": cfg.method, "obs": args.obs, "reward": reward_kind, "seed": cfg.seed,
+        "pretrain_updates": cfg.pretrain_updates, "online_steps": cfg.online_steps,
+        "demonstrations": {"episodes": len(data.episodes), "transitions": data.transitions,
+                           "mean_return": demo_return, "std_return": float(np.std(data.returns))},
+        "final_eval": {"episodes": cfg.eval_episodes, "mean_return": final.mean_return,
+                       "std_return": final.std_return, "mean_length": final.mean_length, "returns": final.returns},
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    verdict = "above" if final.mean_return > demo_return else "below"
+    print(f"\nfinal greedy evaluation over {cfg.eval_episodes} episodes: mean return {final.mean_return:.2f} "
+          f"± {final.std_return:.2f} ({verdict} the demonstrations' {demo_return:.2f})")
+    print(f"policy:         {out / 'policy.pt'}   (ros2 run nac_ros policy_node --ros-args -p checkpoint:={out / 'policy.pt'})")
+    print(f"learning curve: {out / 'learning_curve.png'}")
+    print(f"results:        {out / 'results.json'}   config: {out / 'config.json'}   logs: {out / 'metrics.csv'}, {out / 'tb'}")
+    env.close()
+    eval_env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

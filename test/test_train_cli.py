@@ -1,0 +1,154 @@
+"""nac-train end to end, and one clear line for every kind of bad input."""
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from nac_ros.demos import DemoConfig, record_demonstrations
+from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+REAL_BAG = ROOT.parent / "shared" / "data" / "real-bags" / "nav2_turtlebot.mcap"
+
+
+def nac_train(*args, cwd=None, timeout=600):
+    return subprocess.run([sys.executable, "-m", "nac_ros.cli.train", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd or ROOT)
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "mixed"
+    record_demonstrations(path, DemoConfig(transitions=150, corrupt=(0.0, 0.3), seed=1, time_limit=60), progress=False)
+    return path
+
+
+def image_msg(width, height, stamp_s):
+    T = TS.types
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=stamp_s, nanosec=0), frame_id="camera")
+    return T["sensor_msgs/msg/Image"](header=header, height=height, width=width, encoding="mono8", is_bigendian=0,
+                                      step=width, data=np.zeros(width * height, np.uint8))
+
+
+def write_bag(path, messages):
+    """messages: (topic, msgtype, msg) in order; one connection per topic."""
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {}
+        for i, (topic, msgtype, msg) in enumerate(messages):
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=TS)
+            if msg is not None:
+                writer.write(conns[topic], i * 1000, TS.serialize_cdr(msg, msgtype))
+    return path
+
+
+def corrupt_copy(src, dst, how):
+    shutil.copytree(src, dst)
+    storage = next(dst.glob("*.mcap"))
+    data = bytearray(storage.read_bytes())
+    if how == "truncate":
+        data = data[: len(data) // 2]
+    else:
+        data[len(data) // 3 : len(data) // 3 + 4000] = b"\0" * 4000
+    storage.write_bytes(bytes(data))
+    return dst
+
+
+def bad_inputs(tmp, small_bag):
+    String = TS.types["std_msgs/msg/String"]
+    (tmp / "notabag").mkdir()
+    (tmp / "notabag" / "readme.txt").write_text("hello")
+    return {
+        "missing path": (tmp / "nowhere", "no such file"),
+        "folder that is not a bag": (tmp / "notabag", "not a rosbag2 folder"),
+        "truncated storage file": (corrupt_copy(small_bag, tmp / "trunc", "truncate"), "cannot open bag"),
+        "corrupt storage file": (corrupt_copy(small_bag, tmp / "corrupt", "zero"), "cannot read messages"),
+        "required topics missing": (REAL_BAG, "required topic(s) missing"),
+        "wrong message types": (write_bag(tmp / "types", [("/camera/image_raw", "std_msgs/msg/String", String(data="x"))]),
+                                "has type std_msgs/msg/String, expected sensor_msgs/msg/Image"),
+        "inconsistent image sizes": (write_bag(tmp / "sizes", [
+            ("/camera/image_raw", "sensor_msgs/msg/Image", image_msg(84, 84, 1)),
+            ("/camera/image_raw", "sensor_msgs/msg/Image", image_msg(64, 64, 2)),
+            ("/cmd_vel", "geometry_msgs/msg/Twist", None), ("/reward", "std_msgs/msg/Float32", None)]),
+            "images of inconsistent size"),
+        "empty bag": (write_bag(tmp / "empty", [("/camera/image_raw", "sensor_msgs/msg/Image", None),
+                                                 ("/cmd_vel", "geometry_msgs/msg/Twist", None),
+                                                 ("/reward", "std_msgs/msg/Float32", None)]), "has no messages"),
+    }
+
+
+CASES = ["missing path", "folder that is not a bag", "truncated storage file", "corrupt storage file",
+         "required topics missing", "wrong message types", "inconsistent image sizes", "empty bag"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_bad_bag_is_one_clear_line(case, tmp_path, small_bag):
+    path, expected = bad_inputs(tmp_path, small_bag)[case]
+    if case == "required topics missing" and not path.exists():
+        pytest.skip("../shared/data/real-bags not present")
+    out = nac_train("--bag", path, "--obs", "pixels", "--out", tmp_path / "run", "--no-progress")
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = [line for line in out.stderr.splitlines() if line.strip() and not line.startswith("pybullet build")]
+    assert len(lines) == 1, out.stderr
+    assert lines[0].startswith(f"nac-train: error: {path}") and expected in lines[0], lines[0]
+    assert "Traceback" not in out.stderr
+    if case == "required topics missing":
+        assert "/odom [nav_msgs/msg/Odometry]" in lines[0]  # lists what the bag does contain
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_train_then_policy_node_drives_the_sim(tmp_path, small_bag):
+    run = tmp_path / "run"
+    out = nac_train("--bag", small_bag, "--obs", "state", "--algo", "nac", "--pretrain-steps", "200",
+                    "--online-steps", "100", "--eval-episodes", "1", "--out", run, "--no-progress")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "transitions" in out.stdout and "final greedy evaluation" in out.stdout
+    for name in ("policy.pt", "checkpoint.pt", "config.json", "metrics.csv", "learning_curve.png", "results.json",
+                 "command.json"):
+        assert (run / name).exists(), name
+    results = json.loads((run / "results.json").read_text())
+    assert results["demonstrations"]["transitions"] >= 150 and results["online_steps"] == 100
+    config = json.loads((run / "config.json").read_text())
+    assert config["method"] == "nac" and config["network"] == "mlp" and config["pretrain_updates"] == 200
+    # the same --out again is refused (no silent overwrite); --resume of a finished run does no more work
+    again = nac_train("--bag", small_bag, "--obs", "state", "--out", run, "--no-progress")
+    assert again.returncode == 2 and "--resume" in again.stderr
+    resumed = nac_train("--bag", small_bag, "--obs", "state", "--out", run, "--resume", "--no-progress")
+    assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr[-2000:]
+
+    # policy_node on that checkpoint drives the lock-step sim (state policy: odometry + track description)
+    env = ros_env()
+    logs = {n: tmp_path / f"{n}.log" for n in ("sim", "policy")}
+    sim = start_node("sim_node", "mode:=lockstep", "seed:=0", env=env, log=logs["sim"])
+    policy = start_node("policy_node", f"checkpoint:={run / 'policy.pt'}", env=env, log=logs["policy"])
+    try:
+        client = subprocess.Popen([sys.executable, "-c", WATCH_STEPS], env=env, stdout=subprocess.PIPE, text=True)
+        watched, _ = client.communicate(timeout=120)
+    finally:
+        stop(policy)
+        stop(sim)
+    steps = json.loads(watched)
+    assert len(steps) >= 30, (logs["policy"].read_text(), logs["sim"].read_text())
+    assert sum(s["reward_terms"].get("speed", 0.0) for s in steps) > 0  # it moved
+
+
+WATCH_STEPS = """
+import json, time, rclpy
+from std_msgs.msg import String
+from nac_ros import topics
+from nac_ros.nodes.qos import profile
+rclpy.init(); node = rclpy.create_node("watch"); got = []
+node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: got.append(json.loads(m.data)), profile(topics.EPISODE_STEP))
+end = time.monotonic() + 60
+while len(got) < 30 and time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(json.dumps(got))
+"""
