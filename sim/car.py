@@ -6,8 +6,8 @@ dimensions are real metres for that car (lanes 0.8 m wide) and no ``globalScalin
 
 Drive controller (tracks a Twist set-point, shared/DESIGN.md): the commanded wheel speed ramps
 towards ``linear_x`` with at most ``max_accel`` (speeding up) or ``max_brake`` (slowing down) m/s²
-and is applied to the two rear wheel joints as velocity motors (rear-wheel drive, the front wheels
-roll freely); the steering hinges get the bicycle-model
+and is applied to the two rear wheel joints as velocity motors (rear-wheel drive; the front wheels
+roll freely: braking them too would cost the steering its grip); the steering hinges get the bicycle-model
 angle ``δ = atan(ω'·wheelbase / max(v, v_min))`` with a PI correction on the measured yaw rate
 (``ω' = ω + kp·e + ki·∫e``; the tyres slip, so pure feed-forward understeers), clipped to
 ``±max_steer``. The yaw-rate set-point is first capped at ``max_lateral_accel / v``: a real car cannot
@@ -35,8 +35,8 @@ _MAX_COMPOUND_CHILDREN = 16  # PyBullet's limit per createCollisionShapeArray
 @dataclass(frozen=True)
 class DriveConfig:
     physics_hz: int = 120  # physics steps per second (≥ 100)
-    max_accel: float = 3.0  # m/s², bound on speeding up
-    max_brake: float = 6.0  # m/s², bound on slowing down
+    max_accel: float = 2.0  # m/s², bound on speeding up (rear-wheel traction allows ≈ 2.5)
+    max_brake: float = 3.0  # m/s², bound on slowing down (rear-wheel braking; the tyres give ≈ 2.7)
     max_steer: float = 0.6  # rad, steering hinge limit we use (the URDF allows 1.0)
     min_steer_speed: float = 0.3  # m/s, speed floor in the bicycle-model steering law
     wheelbase: float = 0.325  # m (URDF: front axle at x = 0.325)
@@ -214,11 +214,14 @@ class CarWorld:
         """One physics tick of the drive controller towards the Twist set-point."""
         d = self.drive
         dt = 1.0 / d.physics_hz
+        v, _, yaw_rate = self.velocity()
+        if linear_x < self.wheel_speed_cmd and v < self.wheel_speed_cmd:
+            # slowing down while the car still lags the ramp: brake from the actual speed, not the command
+            self.wheel_speed_cmd = max(v, linear_x)
         err = linear_x - self.wheel_speed_cmd
         # forward driving only (the env clamps set-points to [0, MAX_SPEED]): up by max_accel, down by max_brake
         limit = (d.max_accel if err > 0 else d.max_brake) * dt
         self.wheel_speed_cmd += min(max(err, -limit), limit)
-        v, _, yaw_rate = self.velocity()
         v_floor = max(abs(v), d.min_steer_speed)
         cap = d.max_lateral_accel / v_floor
         omega = min(max(angular_z, -cap), cap)

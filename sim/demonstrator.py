@@ -29,7 +29,7 @@ CRASH_PENALTY = 10.0
 EDGE_MARGIN = 0.12  # m inside the edge line that the scoring already counts as off the road
 HESITATION_TOLERANCE = 3.0  # score units a hesitant straight may cost against the best action
 OVERSPEED_COST = 3.0  # per (m/s)² above the expert's target speed, per step
-PLANNED_BRAKE = 2.5  # m/s², the deceleration the expert plans with (the car can do 6)
+PLANNED_BRAKE = 2.0  # m/s², the deceleration the expert plans with (the car brakes at up to 3)
 _STEER_SIGN = np.array([+1.0, 0.0, -1.0])  # steer index → sign of yaw rate (left +)
 
 

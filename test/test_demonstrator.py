@@ -25,7 +25,7 @@ def test_expert_drives_a_lap_without_damage():
 
 def test_mean_return_falls_strictly_with_p():
     # imperfect experts crash within ~20 steps, so more of their (short) episodes are cheap and
-    # keep the standard errors (~2) below the gaps between the means (measured: 117, 12, 3, −2;
+    # keep the standard errors (~2) below the gaps between the means (measured: 111, 18, 7, −1;
     # seeds 100 and 200 order the same way)
     env = TrackEnv(obs_mode="state", time_limit=60)
     means = []

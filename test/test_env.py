@@ -201,3 +201,18 @@ def test_registered_with_gymnasium():
     assert obs.shape == (len(STATE_FIELDS),)
     assert env.step(STRAIGHT_ACCEL)[3] is False and env.step(STRAIGHT_ACCEL)[3] is True  # own time limit
     env.close()
+
+
+def test_drive_controller_bounds_acceleration_and_braking(state_env):
+    from sim.car import DriveConfig
+
+    drive = DriveConfig()
+    state_env.reset(seed=0, options={"lane": OUTER_LANE})
+    speeds = [state_env.step_twist(A.MAX_SPEED, 0.0)[4]["speed"] for _ in range(3)]  # set-point jumps to 4
+    for k, v in enumerate(speeds, start=1):  # ramps at ≤ 3 m/s² (tracking lags the ramp a little)
+        assert 0.8 * drive.max_accel * 0.2 * k <= v <= drive.max_accel * 0.2 * k + 0.03, (k, v)
+    before = speeds[-1]
+    after = state_env.step_twist(0.0, 0.0)[4]["speed"]  # brakes at ≤ 6 m/s²
+    assert 0.8 * drive.max_brake * 0.2 <= before - after <= drive.max_brake * 0.2 + 0.03, (before, after)
+    with pytest.raises(ValueError, match="physics_hz"):
+        DriveConfig(physics_hz=50)
