@@ -245,6 +245,8 @@ class CarWorld:
     # ----- state ------------------------------------------------------------------------------------
     def pose(self) -> tuple[float, float, float]:
         """base_link ``(x, y, yaw)``."""
+        if self.car < 0:
+            raise RuntimeError("the world has no car yet: call env.reset() (CarWorld.build) first")
         pos, orn = p.getBasePositionAndOrientation(self.car, physicsClientId=self.client)
         x, y, z, w = orn
         yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

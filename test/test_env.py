@@ -148,6 +148,15 @@ def test_state_observation_hand_values():
     assert state_observation(t, 6.0, -5.4, 0.0, 2.0)[STATE_FIELDS.index("curvature_ahead")] == pytest.approx(1.0)
 
 
+def test_accessors_before_reset_fail_clearly():
+    env = TrackEnv()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.car_pose()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
+    env.close()
+
+
 def test_step_twist_and_bad_input(state_env):
     state_env.reset(seed=0)
     _, _, _, _, info = state_env.step_twist(9.0, 0.0)  # clamped to MAX_SPEED
