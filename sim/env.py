@@ -106,12 +106,12 @@ class TrackEnv(gym.Env):
         self.render_mode = render_mode
         self.termination = termination if termination is not None else TerminationConfig()
         self.random_start = random_start
+        drive = drive if drive is not None else DriveConfig()
+        if drive.physics_hz % CONTROL_HZ:
+            raise ValueError(f"DriveConfig.physics_hz must be a multiple of {CONTROL_HZ}, got {drive.physics_hz}")
         self.track = Track(track_config)
         self.world = CarWorld(self.track, drive)
-        self.physics_substeps = self.world.drive.physics_hz // CONTROL_HZ
-        if self.world.drive.physics_hz % CONTROL_HZ:
-            raise ValueError(f"DriveConfig.physics_hz must be a multiple of {CONTROL_HZ}, "
-                             f"got {self.world.drive.physics_hz}")
+        self.physics_substeps = drive.physics_hz // CONTROL_HZ
         self.camera_config = camera
         self.camera = Camera(camera, self.world.client)
         self._chase_camera: Camera | None = None
