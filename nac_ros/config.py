@@ -138,10 +138,13 @@ def track_state_config(method: str = "nac", **overrides) -> LearnerConfig:
 
 
 def gridworld_config(method: str = "nac", **overrides) -> LearnerConfig:
-    """Tabular Q with plain SGD for toy Minecraft; the choices are explained in docs/LEARNING.md."""
-    base = LearnerConfig(method=method, network="table", frame_stack=1, optimizer="sgd", alpha=0.01, gamma=0.99,
+    """Tabular Q with plain SGD for toy Minecraft. alpha and gamma are NOT the paper's TORCS values: with a
+    table, pi_Q-sampling can only explore the short path if the demonstrated action's soft advantage at the
+    start is a few alpha, yet the entropy of wandering, alpha ln4 / (1 - gamma), must stay below the goal's
+    discounted reward; with gamma = 0.99 no alpha does both (docs/LEARNING.md has the numbers)."""
+    base = LearnerConfig(method=method, network="table", frame_stack=1, optimizer="sgd", alpha=0.0025, gamma=0.6,
                          lr_start=0.5, lr_end=0.5, batch_size=32, target_update_interval=50,
-                         replay_capacity=100_000, pretrain_updates=2_000, online_steps=3_000, learning_starts=32,
+                         replay_capacity=100_000, pretrain_updates=2_000, online_steps=10_000, learning_starts=32,
                          eval_interval=0, eval_episodes=1, checkpoint_interval=0, dqfd_n_step=10, pcl_rollout=10,
                          log_interval=50, progress=False, tensorboard=False)
     return replace(base, **overrides)
