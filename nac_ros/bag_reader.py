@@ -196,6 +196,8 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
         raise BagError(f"{path}: topic {obs_topic} has no messages (empty bag?)")
 
     wanted = {getattr(names, k) for k in EXPECTED_TYPES}
+    if names.episode_step in present:  # lossless rule: commands and rewards are in the records
+        wanted -= {names.cmd_vel, names.cmd_action, names.reward}
     images: dict[int, np.ndarray] = {}
     odoms: dict[int, _Odom] = {}
     arrivals: list[tuple[int, str, object]] = []  # (bag time, topic, decoded) for the by-arrival rule

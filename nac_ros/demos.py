@@ -87,10 +87,10 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
             step = 0
             while not (terminated or truncated):
                 mu = expert.action_probs(env)
-                a = expert.act(env)
-                twist = actions.action_to_twist(a, setpoint)
+                a = expert.act(env, mu)
+                twist = actions.action_to_twist(a, setpoint)  # what env.step(a) commands
                 bag.write_command(a, twist.linear_x, twist.angular_z, obs_stamp)
-                frame, reward, terminated, truncated, info = env.step_twist(twist.linear_x, twist.angular_z, _action=a)
+                frame, reward, terminated, truncated, info = env.step(a)
                 setpoint = info["speed_setpoint"]
                 next_stamp = offset_ns + int(round(env.sim_time * 1e9))
                 record = schema.step_record(
