@@ -1,0 +1,30 @@
+"""Track sanity (state observations, small budget): NAC pretrained on p = 0.3 expert demos drives clearly
+better than DQN trained on the same demos, and better than random. Figures with more seeds:
+``python bench/bench_track_sanity.py``."""
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import bench_track_sanity as B  # noqa: E402  (the benchmark owns the demo recording and the random policy)
+
+from nac_ros.config import track_state_config  # noqa: E402
+from nac_ros.evaluate import evaluate  # noqa: E402
+from nac_ros.learner import Learner  # noqa: E402
+from sim.demonstrator import ScriptedExpert  # noqa: E402
+from sim.env import TrackEnv  # noqa: E402
+
+
+def test_nac_beats_dqn_and_random_on_imperfect_demos():
+    torch.set_num_threads(1)
+    env = TrackEnv(obs_mode="state", time_limit=B.TIME_LIMIT)
+    demos = B.record_expert(env, ScriptedExpert(p=0.3, seed=0), 2500, seed=0)
+    returns = {"random": evaluate(B.RandomPolicy(0), env, 3, seed=1000).mean_return}
+    for method in ("nac", "dqn"):
+        lrn = Learner(track_state_config(method, seed=1, pretrain_updates=2500, progress=False, tensorboard=False),
+                      env.observation_space, 9)
+        lrn.fit(demos)
+        returns[method] = evaluate(lrn.q_net, env, 3, seed=1000).mean_return
+    assert returns["nac"] > 1.5 * returns["dqn"], returns
+    assert returns["nac"] > returns["random"] + 30.0, returns
