@@ -88,3 +88,21 @@ def test_bad_actions_and_arguments():
         env.step(4)
     with pytest.raises(ValueError, match="max_steps"):
         G.GridWorldEnv(max_steps=0)
+
+
+def test_noisy_demonstrator_mu_and_recovery_to_the_path():
+    g = G.default_map()
+    demo = G.PathDemonstrator(g, noise=0.4)
+    probs = demo.action_probs(21)  # start: intended "up"
+    np.testing.assert_allclose(probs, [0.1 + 0.6, 0.1, 0.1, 0.1])
+    assert demo.action_probs(22).argmax() == G.LEFT  # off the path (bottom row): back to the start
+    eps = G.record_demonstrations(G.GridWorldEnv(g), demo, 20, seed=1)
+    for e in eps:
+        for s, a, mu in zip(e.observations[:-1], e.actions, e.behaviour_probs):
+            assert mu == pytest.approx(demo.action_probs(s)[a])
+    again = G.record_demonstrations(G.GridWorldEnv(g), G.PathDemonstrator(g, noise=0.4), 20, seed=1)
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(eps, again))  # seeded
+    with pytest.raises(ValueError, match="noise"):
+        G.PathDemonstrator(g, noise=1.5)
+    with pytest.raises(ValueError, match="rng"):
+        demo.act(21)

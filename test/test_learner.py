@@ -143,6 +143,19 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(tmp_path, method):
     assert strip(read_csv(tmp_path / "full" / "metrics.csv")) == strip(read_csv(tmp_path / "crash" / "metrics.csv"))
 
 
+def test_periodic_greedy_evaluation_is_logged():
+    env = G.GridWorldEnv()
+    lrn = Learner(small_cfg("dqn", pretrain_updates=40, online_steps=30, eval_interval=20, eval_episodes=2),
+                  env.observation_space, 4)
+    lrn.fit(demo_buffer(env), eval_env=G.GridWorldEnv())
+    lrn.fit_online(env, eval_env=G.GridWorldEnv())
+    evals = [(r["phase"], r["update"], r["env_step"], r["value"]) for r in lrn.logger.rows
+             if r["name"] == "charts/eval_return"]
+    assert [(p, u) for p, u, _, _ in evals[:2]] == [("pretrain", 20), ("pretrain", 40)]
+    assert [(p, e) for p, _, e, _ in evals[2:]] == [("online", 20)]
+    assert all(v in (0.0, 1.0) for *_, v in evals)  # one reward of 1 at the goal, mean of 2 greedy episodes
+
+
 def test_run_dir_has_config_logs_checkpoint_and_policy(tmp_path):
     lrn = run_full(tmp_path, "dqn", tensorboard=True)
     cfg = json.loads((tmp_path / "config.json").read_text())

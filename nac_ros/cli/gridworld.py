@@ -47,7 +47,7 @@ class RunResult:
     seconds: float
 
 
-def _route(env: G.GridWorldEnv, success: bool, length: int, short: int, long: int) -> str:
+def _route(success: bool, length: int, short: int, long: int) -> str:
     if not success:
         return "fail"
     return "short" if length == short else "long" if length == long else "other"
@@ -78,7 +78,7 @@ def run_one(grid: G.GridMap, method: str, seed: int, out_dir: Path | None, **cfg
             lrn.fit_online(env)
         ev = evaluate(lrn.q_net, env, 1, seed=seed)  # deterministic world + greedy: one episode says it all
         ok, length = bool(ev.successes[0]), ev.lengths[0]
-        phases.append(PhaseResult(ok, length, _route(env, ok, length, short, long)))
+        phases.append(PhaseResult(ok, length, _route(ok, length, short, long)))
     lrn.close()
     return RunResult(method, seed, phases[0], phases[1], time.perf_counter() - t0)
 
