@@ -211,9 +211,11 @@ class Learner:
                 done = terminated or truncated
                 bar.update(1)
                 if len(self.replay) >= max(cfg.learning_starts, 1) and self.env_steps % cfg.train_freq == 0:
-                    batch = self._sample(self.replay, cfg.batch_size - n_demo)
+                    n_own = cfg.batch_size - n_demo
+                    parts = [self._sample(self.replay, n_own)] if n_own > 0 else []
                     if n_demo > 0:
-                        batch = type(batch).cat([batch, self._sample_demo(demos, n_demo)])
+                        parts.append(self._sample_demo(demos, n_demo))
+                    batch = parts[0] if len(parts) == 1 else type(parts[0]).cat(parts)
                     terms = self.update(batch, online=True)
                     if self.updates % cfg.log_interval == 0:
                         self._log_terms("online", terms)
