@@ -112,3 +112,35 @@ def test_bag_without_step_records_aligns_by_arrival(demo_bag, tmp_path):
     for got, ep in zip(recomputed.episodes, rollout.state_episodes):
         # damage is unknown without episode/step: equal on every step without contact
         np.testing.assert_allclose(got.rewards[ep.rewards > -5], ep.rewards[ep.rewards > -5], rtol=1e-5, atol=1e-5)
+
+
+def test_sqlite3_bags_and_several_bags_at_once(tmp_path, demo_bag):
+    path, rollout = demo_bag
+    sq = tmp_path / "sq"
+    small = record_demonstrations(sq, DemoConfig(transitions=20, seed=9, time_limit=20, storage="sqlite3"),
+                                  progress=False)
+    assert next(sq.glob("*.db3"))
+    both = read_bags([path, sq], obs="pixels")
+    assert len(both.episodes) == len(rollout.pixel_episodes) + len(small.pixel_episodes)
+    assert_same_episodes(both.episodes, rollout.pixel_episodes + small.pixel_episodes)
+    assert both.sources == [str(path), str(sq)]
+
+
+def test_topic_names_can_be_overridden(demo_bag, tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from nac_ros.bag_reader import BagTopics
+
+    path, rollout = demo_bag
+    renamed = tmp_path / "renamed"
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([path], default_typestore=ts) as reader, Writer(renamed, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {c.id: w.add_connection("/car1" + c.topic, c.msgtype, typestore=ts) for c in reader.connections}
+        for c, t, raw in reader.messages():
+            w.write(conns[c.id], t, raw)
+    with pytest.raises(BagError, match="/camera/image_raw"):
+        read_bags([renamed])
+    names = BagTopics(**{k: "/car1" + v for k, v in BagTopics().__dict__.items()})
+    assert_same_episodes(read_bags([renamed], topics=names).episodes, rollout.pixel_episodes)

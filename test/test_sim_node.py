@@ -94,7 +94,8 @@ def test_sigint_mid_recording_leaves_readable_bag(tmp_path):
     env = ros_env()
     bag = tmp_path / "bag"
     rec_log = tmp_path / "rec.log"
-    sim = start_node("sim_node", "mode:=realtime", env=env, log=tmp_path / "sim.log")
+    sim = start_node("sim_node", "mode:=realtime", "image_size:=64", "image_encoding:=rgb8", env=env,
+                     log=tmp_path / "sim.log")
     rec = start_node("recorder_node", f"output:={bag}", "storage:=sqlite3", env=env, log=rec_log)
     try:
         wait_for(lambda: log_has(rec_log, "first message on /camera/image_raw"), 60, "images in the recorder")
@@ -106,8 +107,8 @@ def test_sigint_mid_recording_leaves_readable_bag(tmp_path):
     msgs = read_bag(bag)
     images = [m for topic, _, m in msgs if topic == "/camera/image_raw"]
     assert len(images) >= 5
-    assert (images[0].height, images[0].width, images[0].encoding) == (84, 84, "mono8")
-    assert len(images[0].data) == 84 * 84
+    assert (images[0].height, images[0].width, images[0].encoding, images[0].step) == (64, 64, "rgb8", 64 * 3)
+    assert len(images[0].data) == 64 * 64 * 3
     assert "closed" in rec_log.read_text()
 
 
