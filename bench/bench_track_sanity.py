@@ -5,7 +5,7 @@ with the exact mu. NAC and DQN (MLP Q, preset ``track_state_config``) are traine
 number of updates with the same seed, then driven greedily; a uniformly random policy and the
 demonstrator itself are the references. Prints one table of mean greedy return over the eval episodes.
 
-    python bench/bench_track_sanity.py [--transitions 4000] [--updates 4000] [--episodes 5] [--seeds 2]
+    python bench/bench_track_sanity.py [--transitions 2500] [--updates 2500] [--episodes 5] [--seeds 4]
 """
 from __future__ import annotations
 
@@ -57,10 +57,10 @@ class RandomPolicy(torch.nn.Module):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--transitions", type=int, default=4000)
-    p.add_argument("--updates", type=int, default=4000)
+    p.add_argument("--transitions", type=int, default=2500)
+    p.add_argument("--updates", type=int, default=2500)
     p.add_argument("--episodes", type=int, default=5)
-    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--seeds", type=int, default=4)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     env = TrackEnv(obs_mode="state", time_limit=TIME_LIMIT)

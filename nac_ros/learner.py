@@ -82,7 +82,8 @@ class Learner:
         self.updates = 0
         self.env_steps = 0
         self.episodes = 0
-        self.replay: ReplayBuffer | None = None
+        self.replay: ReplayBuffer | None = None  # online replay M, created by fit_online
+        self.demos: ReplayBuffer | None = None  # demonstrations D, handed over by fit
         self.logger = RunLogger(self.out_dir, cfg.tensorboard)
         if self.out_dir is not None:
             cfg.save_json(self.out_dir / "config.json")
@@ -182,7 +183,7 @@ class Learner:
     def fit_online(self, env: gym.Env, eval_env=None, demos: ReplayBuffer | None = None) -> None:
         """Act and learn until ``cfg.online_steps`` env steps (continues a resumed run)."""
         cfg = self.cfg
-        demos = demos if demos is not None else getattr(self, "demos", None)
+        demos = demos if demos is not None else self.demos
         n_demo = int(round(self.demo_fraction * cfg.batch_size))
         if n_demo > 0:
             self._check_buffer(demos, "demos (this method mixes them into finetuning batches)")

@@ -214,9 +214,9 @@ def test_pcl_two_steps_terminal_and_pcl_r_gradient():
     assert terms["pcl_loss"] == pytest.approx(0.5 * c2 ** 2, rel=1e-5)
 
 
-def _train_on_demos(method, updates=300, lr=0.5):
+def _train_on_demos(method, updates=300, lr=0.5, init=0.0):
     """Demos: state 0 -(action 1, r 0)-> state 1 -(action 2, r 1)-> terminal. Other actions never seen."""
-    net, _ = tables(np.zeros((2, 3)), np.zeros((2, 3)))
+    net, _ = tables(np.full((2, 3), init), np.zeros((2, 3)))
     tgt = copy.deepcopy(net)
     c = C.gridworld_config(method=method, alpha=0.1, gamma=0.9)
     b = batch(obs=[0, 1], action=[1, 2], reward=[0.0, 1.0], next_obs=[1, 1], terminated=[0.0, 1.0])
@@ -243,6 +243,14 @@ def test_normalisation_effect_nac_lowers_unseen_actions_dqn_does_not():
     pi = pi_np(q_nac, 0.1)
     assert pi[0, 1] > 0.99 and pi[1, 2] > 0.99, pi
     assert q_nac[1, 2] == pytest.approx(1.0, abs=1e-2) and q_nac[0, 1] == pytest.approx(0.9, abs=1e-2)
+
+
+def test_nac_from_an_overestimated_table_reaches_the_uniform_fixed_point():
+    # documented limitation (docs/LEARNING.md): started above the true values, NAC lowers every action
+    # of a demo state together and stops at a uniform row at the soft target (-log pi(a) = H(pi) holds)
+    q = _train_on_demos("nac", updates=600, init=2.0)
+    np.testing.assert_allclose(q[1], [1.0, 1.0, 1.0], atol=2e-3)
+    np.testing.assert_allclose(q[0], [0.9 + 0.9 * 0.1 * math.log(3)] * 3, atol=2e-3)
 
 
 def test_method_table_matches_config():
