@@ -8,6 +8,7 @@ import torch
 
 from nac_ros import config as C
 from nac_ros.learner import Learner, load_policy
+from nac_ros.losses import method_spec
 from nac_ros.replay import ReplayBuffer
 from nac_ros.runlog import read_csv
 from sim import gridworld as G
@@ -200,7 +201,7 @@ def test_the_same_losses_run_on_mlp_and_cnn(network, space):
     demos.add_episode(obs, rng.integers(0, 9, 5), rng.normal(size=5), True, False, np.full(5, 0.5))
     before = [p.detach().clone() for p in lrn.q_net.parameters()]
     for method in C.METHODS:
-        lrn.method = __import__("nac_ros.losses", fromlist=["method_spec"]).method_spec(method)
+        lrn.method = method_spec(method)
         lrn.n_step = 3 if method == "dqfd" else 1
         batch = lrn._sample(demos, 4)
         terms = lrn.update(batch, online=False)
