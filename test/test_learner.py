@@ -157,6 +157,30 @@ def test_periodic_greedy_evaluation_is_logged():
     assert all(v in (0.0, 1.0) for *_, v in evals)  # one reward of 1 at the goal, mean of 2 greedy episodes
 
 
+def test_resume_after_a_crash_while_pretraining(tmp_path, monkeypatch):
+    kw = dict(checkpoint_interval=15, tensorboard=False)
+    full = run_full(tmp_path / "full", "nac", **kw)
+    original = Learner.update
+
+    def crashing_update(self, batch, online):
+        if self.updates == 37:
+            raise KeyboardInterrupt("simulated kill")
+        return original(self, batch, online)
+
+    monkeypatch.setattr(Learner, "update", crashing_update)
+    with pytest.raises(KeyboardInterrupt):
+        run_full(tmp_path / "crash", "nac", **kw)
+    monkeypatch.setattr(Learner, "update", original)
+    env = G.GridWorldEnv()
+    resumed = Learner.resume(tmp_path / "crash", env.observation_space, 4)
+    assert (resumed.updates, resumed.env_steps, resumed.replay) == (30, 0, None)  # last checkpoint: update 30
+    resumed.fit(demo_buffer(env))
+    resumed.fit_online(env)
+    resumed.close()
+    assert torch.equal(full.q_net.table, resumed.q_net.table)
+    assert full.updates == resumed.updates and full.env_steps == resumed.env_steps
+
+
 def test_run_dir_has_config_logs_checkpoint_and_policy(tmp_path):
     lrn = run_full(tmp_path, "dqn", tensorboard=True)
     cfg = json.loads((tmp_path / "config.json").read_text())
