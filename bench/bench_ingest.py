@@ -82,7 +82,7 @@ def worker(mode: str, bag: Path) -> None:
         transitions = None
     else:
         data = read_bags([bag], obs=mode)
-        buf = data.to_replay(frame_stack=4 if mode == "pixels" else 1)
+        buf = data.to_replay(frame_stack=4 if mode == "pixels" else 1, release=True)
         n, transitions = len(buf), data.transitions
     seconds = time.perf_counter() - t0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

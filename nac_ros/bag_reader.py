@@ -88,15 +88,20 @@ class DemoDataset:
     track_description: dict | None
     sources: list[str] = field(default_factory=list)
 
+    # (transitions, returns, action histogram) once the episodes were moved into a replay buffer
+    _stats: tuple | None = field(default=None, init=False, repr=False)
+
     @property
     def transitions(self) -> int:
-        return sum(len(ep) for ep in self.episodes)
+        return self._stats[0] if self._stats else sum(len(ep) for ep in self.episodes)
 
     @property
     def returns(self) -> np.ndarray:
-        return np.array([ep.episode_return for ep in self.episodes])
+        return self._stats[1] if self._stats else np.array([ep.episode_return for ep in self.episodes])
 
     def action_histogram(self) -> np.ndarray:
+        if self._stats:
+            return self._stats[2]
         counts = np.zeros(actions.NUM_ACTIONS, dtype=np.int64)
         for ep in self.episodes:
             counts += np.bincount(ep.actions, minlength=actions.NUM_ACTIONS)
@@ -117,11 +122,20 @@ class DemoDataset:
         ]
         return "\n".join(lines)
 
-    def to_replay(self, frame_stack: int = 1):
-        """A demonstration replay buffer holding exactly these episodes."""
+    def to_replay(self, frame_stack: int = 1, release: bool = False):
+        """A demonstration replay buffer holding exactly these episodes. ``release=True`` moves them
+        (the dataset keeps only its statistics), so a large bag is not held twice in memory."""
         from nac_ros.replay import ReplayBuffer
 
-        return ReplayBuffer.from_episodes(self.episodes, self.obs_shape, self.obs_dtype, frame_stack, is_demo=True)
+        if not release:
+            return ReplayBuffer.from_episodes(self.episodes, self.obs_shape, self.obs_dtype, frame_stack, is_demo=True)
+        self._stats = (self.transitions, self.returns, self.action_histogram())
+        buf = ReplayBuffer(max(sum(len(ep.observations) for ep in self.episodes), 2), self.obs_shape, self.obs_dtype,
+                           frame_stack, is_demo=True)
+        while self.episodes:
+            ep = self.episodes.pop(0)
+            buf.add_episode(ep.observations, ep.actions, ep.rewards, ep.terminated, ep.truncated, ep.behaviour_probs)
+        return buf
 
 
 def _stamp_ns(header) -> int:
@@ -334,6 +348,10 @@ def _lossless(ctx: _Context, records: list[dict]) -> list[Episode]:
                 mus.append(float(r.get("behaviour_prob", float("nan"))))
         except KeyError as exc:
             raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
+        if ctx.obs == "pixels":  # each frame belongs to one episode: free the decoded copy now
+            for r in steps:
+                ctx.images.pop(int(r["obs_stamp_ns"]), None)
+            ctx.images.pop(int(steps[-1]["next_obs_stamp_ns"]), None)
         last = steps[-1]
         terminated = bool(last.get("terminated", False))
         # a recording that stops before the episode's end leaves it open: that is a truncation

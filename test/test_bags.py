@@ -144,3 +144,15 @@ def test_topic_names_can_be_overridden(demo_bag, tmp_path):
         read_bags([renamed])
     names = BagTopics(**{k: "/car1" + v for k, v in BagTopics().__dict__.items()})
     assert_same_episodes(read_bags([renamed], topics=names).episodes, rollout.pixel_episodes)
+
+
+def test_release_moves_episodes_into_replay_keeping_statistics(demo_bag):
+    path, _ = demo_bag
+    data = read_bags([path], obs="pixels")
+    n, mean_return, hist = data.transitions, data.returns.mean(), data.action_histogram().copy()
+    reference = read_bags([path], obs="pixels").to_replay(frame_stack=4)
+    buf = data.to_replay(frame_stack=4, release=True)
+    assert data.episodes == [] and len(buf) == len(reference) == n
+    assert data.returns.mean() == mean_return and (data.action_histogram() == hist).all()
+    batch, ref = buf.all_transitions(), reference.all_transitions()
+    assert (batch.obs == ref.obs).all() and (batch.action == ref.action).all()

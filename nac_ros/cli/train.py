@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         (out / "command.json").write_text(json.dumps({"argv": sys.argv if argv is None else ["nac-train", *argv],
                                                       "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
         learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
-    demos = data.to_replay(frame_stack=learner.frame_stack)
+    demos = data.to_replay(frame_stack=learner.frame_stack, release=True)  # the bag is not held twice
     learner.fit(demos, eval_env=eval_env)
     learner.fit_online(env, eval_env=eval_env, demos=demos)
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
