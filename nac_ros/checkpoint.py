@@ -14,7 +14,8 @@ import os
 import random
 import tempfile
 from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -28,12 +29,18 @@ def save_checkpoint(path, state: dict) -> None:
     """Write ``state`` to ``path`` atomically (tmp file in the same dir + fsync + ``os.replace``)."""
     if not isinstance(state, dict):
         raise ValueError(f"state must be a dict, got {type(state).__name__}")
+    atomic_write(path, lambda f: torch.save(state, f))
+
+
+def atomic_write(path, write: Callable[[BinaryIO], None]) -> None:
+    """Write a file so that a crash leaves either the old file or the complete new one: ``write``
+    fills a temporary file in the same folder, which is fsynced and renamed over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -29,14 +29,13 @@ per sampled element.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from nac_ros.batch import Batch, SequenceBatch
+from nac_ros.checkpoint import atomic_write
 
 _FORMAT_VERSION = 1
 # Rejection sampling draws uniform slots and keeps sampleable ones; after this many rounds
@@ -103,7 +102,7 @@ class ReplayBuffer:
         """A buffer sized exactly for ``episodes`` (one slot per observation) holding all of them.
 
         Each episode needs ``observations, actions, rewards, terminated, truncated`` and optionally
-        ``behaviour_probs`` attributes (e.g. ``sim.gridworld.Episode``). Default: a demo buffer.
+        ``behaviour_probs`` attributes (e.g. ``sim.episode.Episode``). Default: a demo buffer.
         """
         episodes = list(episodes)
         if not episodes:
@@ -459,21 +458,10 @@ class ReplayBuffer:
     def save(self, path) -> None:
         """Write the buffer to ``path`` (an .npz, no pickle), atomically (tmp file + rename)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = np.array([_FORMAT_VERSION, self.capacity, self.frame_stack, int(self.is_demo),
                          self._next_pos, int(self._episode_open), self._num_steps], dtype=np.int64)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, meta=meta, obs_shape=np.array(self.obs_shape, dtype=np.int64),
-                         obs_dtype=np.array(self.obs_dtype.str), **self._arrays())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write(path, lambda f: np.savez(f, meta=meta, obs_shape=np.array(self.obs_shape, dtype=np.int64),
+                                              obs_dtype=np.array(self.obs_dtype.str), **self._arrays()))
 
     @classmethod
     def load(cls, path) -> "ReplayBuffer":

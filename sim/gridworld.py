@@ -24,6 +24,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from sim.episode import Episode
+
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 ACTION_NAMES = ("up", "down", "left", "right")
 _MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))  # (d_row, d_col) per action index
@@ -118,11 +120,17 @@ def shortest_path(grid: GridMap, only_cells: frozenset | None = None,
     """Breadth-first shortest cell path start → goal avoiding water (through ``only_cells`` if given)."""
     src = grid.start if start is None else start
     allowed = None if only_cells is None else set(only_cells) | {src, grid.goal}
+    return _bfs(grid, src, {grid.goal}, allowed)
+
+
+def _bfs(grid: GridMap, src: tuple[int, int], targets: set, allowed: set | None = None) -> list[tuple[int, int]] | None:
+    """Shortest water-free cell path from ``src`` to the nearest cell of ``targets``, within ``allowed``
+    if given (``[src]`` if ``src`` is a target)."""
     parent: dict = {src: None}
     queue = deque([src])
     while queue:
         cell = queue.popleft()
-        if cell == grid.goal:
+        if cell in targets:
             path = [cell]
             while parent[path[-1]] is not None:
                 path.append(parent[path[-1]])
@@ -241,34 +249,9 @@ class PathDemonstrator:
 
 
 def _path_to_any(grid: GridMap, src: tuple[int, int], targets: set) -> list[tuple[int, int]] | None:
-    """Breadth-first shortest water-free path from ``src`` to the nearest cell in ``targets``."""
-    parent: dict = {src: None}
-    queue = deque([src])
-    while queue:
-        cell = queue.popleft()
-        if cell in targets and cell != src:
-            path = [cell]
-            while parent[path[-1]] is not None:
-                path.append(parent[path[-1]])
-            return path[::-1]
-        for a in range(4):
-            nxt = grid.move(cell, a)
-            if nxt not in parent and nxt not in grid.water:
-                parent[nxt] = cell
-                queue.append(nxt)
-    return None
-
-
-@dataclass
-class Episode:
-    """One recorded episode in the shape ``ReplayBuffer.add_episode`` takes."""
-
-    observations: np.ndarray  # (T+1,) int64
-    actions: np.ndarray  # (T,) int64
-    rewards: np.ndarray  # (T,) float32
-    terminated: bool
-    truncated: bool
-    behaviour_probs: np.ndarray  # (T,) float32 μ(a_t|s_t)
+    """Breadth-first shortest water-free path from ``src`` to the nearest other cell in ``targets``."""
+    others = set(targets) - {src}
+    return _bfs(grid, src, others) if others else None
 
 
 def record_demonstrations(env: GridWorldEnv, demonstrator: PathDemonstrator, n_episodes: int,

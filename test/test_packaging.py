@@ -1,6 +1,5 @@
 """colcon build of the package in the test venv, then start each executable the way `ros2 run` finds it."""
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path

@@ -1,6 +1,5 @@
 """policy_node drives the lock-step sim with a checkpoint from a short training (all real processes)."""
 import json
-import signal
 import time
 
 import numpy as np

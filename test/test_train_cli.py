@@ -1,11 +1,8 @@
 """nac-train end to end, and one clear line for every kind of bad input."""
 import json
 import shutil
-import signal
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +10,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.demos import DemoConfig, record_demonstrations
-from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, ros_env, start_node, stop
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 REAL_BAG = ROOT.parent / "shared" / "data" / "real-bags" / "nav2_turtlebot.mcap"
