@@ -149,3 +149,16 @@ while len(got) < 30 and time.monotonic() < end:
     rclpy.spin_once(node, timeout_sec=0.05)
 print(json.dumps(got))
 """
+
+
+def test_train_on_pixels_writes_a_cnn_policy(tmp_path, small_bag):
+    from nac_ros.policy import Policy
+
+    run = tmp_path / "px"
+    out = nac_train("--bag", small_bag, "--obs", "pixels", "--algo", "dqfd", "--pretrain-steps", "20",
+                    "--online-steps", "30", "--eval-episodes", "1", "--out", run, "--no-progress")
+    assert out.returncode == 0, out.stderr[-3000:]
+    policy = Policy.from_checkpoint(run / "policy.pt")
+    assert policy.spec.mode == "pixels" and policy.spec.frame_stack == 4 and policy.spec.image_size == 84
+    config = json.loads((run / "config.json").read_text())
+    assert config["method"] == "dqfd" and config["network"] == "cnn"

@@ -20,27 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from nac_ros.bag_reader import BagError, BagTopics, read_bags
-from nac_ros.config import METHODS, LearnerConfig, paper_config, track_state_config
+from nac_ros.config import METHODS, TRAIN_PRESETS, train_preset
 from nac_ros.evaluate import evaluate
 from nac_ros.runlog import read_csv
 from sim.env import TrackEnv
 from sim.track import Track, TrackConfig
 
 ALGO_ALIASES = {"softq": "soft_q", "bc_q": "bc", "pclr": "pcl_r"}
-PRESETS = ("quick", "paper")
-
-
-def preset_config(preset: str, obs: str, method: str) -> LearnerConfig:
-    """``paper``: the paper's hyperparameters (Nature CNN, 1M replay; for a GPU). ``quick``: CPU-sized."""
-    if preset == "paper":
-        return paper_config(method) if obs == "pixels" else paper_config(method, network="mlp", frame_stack=1)
-    if obs == "state":
-        return track_state_config(method, pretrain_updates=3000, online_steps=2000, learning_starts=200,
-                                  eval_interval=1000, eval_episodes=3, checkpoint_interval=1000)
-    # Nature CNN on 4 stacked frames at CPU budgets (~20 updates/s on 2 cores)
-    return paper_config(method, replay_capacity=50_000, target_update_interval=500, pretrain_updates=1500,
-                        online_steps=500, learning_starts=200, eval_interval=500, eval_episodes=2,
-                        checkpoint_interval=500, lr_start=2.5e-4, lr_end=1e-4)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obs", choices=("pixels", "state"), default="pixels")
     p.add_argument("--reward", choices=("bag", "lane", "speed2"), default="bag",
                    help="take the reward from the bag, or recompute it from odometry + track description")
-    p.add_argument("--preset", choices=PRESETS, default="quick")
+    p.add_argument("--preset", choices=TRAIN_PRESETS, default="quick")
     p.add_argument("--pretrain-steps", type=int, default=None, help="updates on the demonstrations (k)")
     p.add_argument("--online-steps", type=int, default=None, help="environment steps of fine-tuning")
     p.add_argument("--eval-episodes", type=int, default=None)
@@ -139,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = learner.cfg
         print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")
     else:
-        cfg = preset_config(args.preset, args.obs, method)
+        cfg = train_preset(args.preset, args.obs, method)
         overrides = {"seed": args.seed, "progress": not args.no_progress}
         if args.pretrain_steps is not None:
             overrides["pretrain_updates"] = args.pretrain_steps
