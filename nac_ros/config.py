@@ -155,8 +155,8 @@ TRAIN_PRESETS = ("quick", "paper")
 
 def train_preset(preset: str, obs: str, method: str = "nac") -> LearnerConfig:
     """``nac-train --preset``. ``paper``: the paper's hyperparameters (Nature CNN, 1M replay, T = 10k; for
-    a GPU). ``quick``: CPU-sized budgets — state: an MLP, 3000 updates on the demos + 2000 environment
-    steps (~2 min); pixels: the Nature CNN on 4 stacked frames, 1500 + 500 (~20 updates/s on 2 cores)."""
+    a GPU). ``quick``: CPU-sized budgets — state: an MLP, 5000 updates on the demos + 2000 environment
+    steps (~3 min); pixels: the Nature CNN on 4 stacked frames, 1500 + 500 (~20 updates/s on 2 cores)."""
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"preset must be one of {TRAIN_PRESETS}, got {preset!r}")
     if obs not in ("pixels", "state"):
@@ -164,8 +164,8 @@ def train_preset(preset: str, obs: str, method: str = "nac") -> LearnerConfig:
     if preset == "paper":
         return paper_config(method) if obs == "pixels" else paper_config(method, network="mlp", frame_stack=1)
     if obs == "state":
-        return track_state_config(method, pretrain_updates=3000, online_steps=2000, learning_starts=200,
-                                  eval_interval=1000, eval_episodes=3, checkpoint_interval=1000)
+        return track_state_config(method, pretrain_updates=5000, online_steps=2000, learning_starts=200,
+                                  eval_interval=1000, eval_episodes=5, checkpoint_interval=1000)
     return paper_config(method, replay_capacity=50_000, target_update_interval=500, pretrain_updates=1500,
                         online_steps=500, learning_starts=200, eval_interval=500, eval_episodes=2,
                         checkpoint_interval=500, lr_start=2.5e-4, lr_end=1e-4)

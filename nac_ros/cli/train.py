@@ -160,6 +160,13 @@ def main(argv: list[str] | None = None) -> int:
                        "std_return": final.std_return, "mean_length": final.mean_length, "returns": final.returns},
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    evals = [r for r in metrics if r["name"] == "charts/eval_return"]
+    if evals:
+        print("\ngreedy evaluations during training (mean return over "
+              f"{cfg.eval_episodes} episodes; demonstrations: {demo_return:.2f})")
+        print(f"  {'phase':<9}{'update':>8}{'env step':>10}{'return':>10}")
+        for r in evals:
+            print(f"  {r['phase']:<9}{r['update']:>8}{r['env_step']:>10}{r['value']:>10.2f}")
     verdict = "above" if final.mean_return > demo_return else "below"
     print(f"\nfinal greedy evaluation over {cfg.eval_episodes} episodes: mean return {final.mean_return:.2f} "
           f"± {final.std_return:.2f} ({verdict} the demonstrations' {demo_return:.2f})")
