@@ -7,11 +7,10 @@ out as ``cmd_action`` (UInt8) and then ``cmd_vel`` (Twist), see sim/actions.py.
 
 Robust to bad input: an image of another size or encoding is converted when that is sensible
 (colour → grey, integer down-scaling, nearest-neighbour resize of square images); otherwise it is
-dropped with a rate-limited warning. A repeated stamp (the lock-step sim re-sends its observation
-while it waits) is not acted on twice, nor is the observation after an episode's last step (the sim
-publishes it for recorders, then resets). The frame stack and speed set-point restart when
-``episode/step`` reports an episode end; that message is subscribed first, so it is served before
-an image that waits with it.
+dropped with a rate-limited warning. Which observations it acts on is :class:`ObservationGate`'s
+rule: one command per lock-step observation, none for the observation after an episode's last step
+(the sim publishes it for recorders, then resets), none twice for a repeated stamp. The frame stack
+and speed set-point restart with each new episode.
 
 Parameters: checkpoint (string, required; a ``policy.pt`` written by nac-train), sample (bool,
 false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0).
@@ -24,6 +23,7 @@ from collections import deque
 
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String, UInt8
@@ -37,6 +37,68 @@ from nac_ros.policy import Policy
 from sim import actions
 from sim.env import state_observation
 from sim.track import Track
+
+
+class ObservationGate:
+    """Decides which observations to act on, so each lock-step observation gets exactly one command.
+
+    Until the first ``episode/step`` record arrives (a sim that publishes none, or a node that joined
+    mid-run) every new stamp is acted on. Afterwards an observation waits until a record says what it
+    is: the observation after a non-final step → act; after a final step → skip (the sim has already
+    reset; a command would step the next episode); the first observation newer than a final one
+    starts an episode → act. Images and records travel on different topics with no ordering between
+    them, hence the wait; one that no record explains within ``timeout_ns`` is acted on anyway.
+    Repeated stamps (the lock-step sim re-sends while idle) are never acted on twice.
+    """
+
+    def __init__(self, timeout_ns: int = 500_000_000):
+        self.timeout_ns = timeout_ns
+        self.records_seen = False
+        self.final: dict[int, bool] = {}  # next-observation stamp -> the step before it ended the episode
+        self.after_final: int | None = None  # stamp of the latest final observation
+        self.pending: deque[tuple[int, object, int]] = deque()  # (stamp, observation, arrival ns)
+        self.last_stamp = -1
+
+    def record(self, next_obs_stamp: int, ended: bool) -> None:
+        self.records_seen = True
+        self.final[next_obs_stamp] = ended
+        if ended:
+            self.after_final = next_obs_stamp
+        while len(self.final) > 256:  # old stamps are never asked about again
+            self.final.pop(next(iter(self.final)))
+
+    def offer(self, stamp: int, observation, now_ns: int) -> None:
+        if stamp <= self.last_stamp or any(stamp == s for s, _, _ in self.pending):
+            return
+        self.pending.append((stamp, observation, now_ns))
+
+    def ready(self, now_ns: int) -> list[tuple[int, object, bool]]:
+        """Observations to act on now, in order: (stamp, observation, starts_episode)."""
+        out = []
+        while self.pending:
+            stamp, obs, arrived = self.pending[0]
+            ended = self.final.get(stamp)
+            if not self.records_seen:
+                decision = "act"
+            elif ended is True:
+                decision = "skip"
+            elif ended is False:
+                decision = "act"
+            elif self.after_final is not None and stamp > self.after_final:
+                decision = "start"
+            elif now_ns - arrived > self.timeout_ns:
+                decision = "act"
+            else:
+                break
+            self.pending.popleft()
+            self.last_stamp = max(self.last_stamp, stamp)
+            if decision == "skip":
+                continue
+            starts = decision == "start"
+            if starts:
+                self.after_final = None
+            out.append((stamp, obs, starts))
+        return out
 
 
 def _stamp_ns(header) -> int:
@@ -58,9 +120,10 @@ class PolicyNode(Node):
             raise NodeConfigError(f"policy_node: cannot load checkpoint: {exc}") from exc
         self.sample = bool(self.get_parameter("sample").value)
         self.setpoint = 0.0
-        self.last_stamp = -1
         self.track: Track | None = None
-        self.final_stamps: deque[int] = deque(maxlen=16)
+        self.gate = ObservationGate()
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.05, self._release, clock=self.steady)  # acts on observations that timed out
 
         self.pub_action = self.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
         self.pub_twist = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
@@ -79,28 +142,18 @@ class PolicyNode(Node):
         try:
             record = json.loads(msg.data)
             ended = bool(record.get("terminated")) or bool(record.get("truncated"))
-        except (ValueError, AttributeError):
-            self.get_logger().warn("ignoring an episode/step message that is not a JSON object", throttle_duration_sec=5.0)
+            next_stamp = int(record["next_obs_stamp_ns"])
+        except (ValueError, AttributeError, KeyError, TypeError):
+            self.get_logger().warn("ignoring an episode/step message that is not a step record", throttle_duration_sec=5.0)
             return
-        if ended:
-            # The observation after a final step is published for the bag, not to be acted on: the
-            # sim has already reset, and a command for it would step the next episode.
-            self.final_stamps.append(int(record.get("next_obs_stamp_ns", -1)))
-            self.policy.start_episode()
-            self.setpoint = 0.0
+        self.gate.record(next_stamp, ended)
+        self._release()
 
     def _on_track(self, msg: String) -> None:
         try:
             self.track = Track.from_description(json.loads(msg.data))
         except (ValueError, KeyError, TypeError) as exc:
             self.get_logger().error(f"cannot use track/description: {exc}", throttle_duration_sec=5.0)
-
-    def _is_new(self, header) -> bool:
-        stamp = _stamp_ns(header)
-        if stamp <= self.last_stamp or stamp in self.final_stamps:
-            return False
-        self.last_stamp = stamp
-        return True
 
     def _on_image(self, msg: Image) -> None:
         size = self.policy.spec.image_size
@@ -109,20 +162,27 @@ class PolicyNode(Node):
         except ImageFormatError as exc:
             self.get_logger().warn(f"dropping camera image: {exc}", throttle_duration_sec=5.0)
             return
-        if self._is_new(msg.header):
-            self._act(frame)
+        self.gate.offer(_stamp_ns(msg.header), frame, self.steady.now().nanoseconds)
+        self._release()
 
     def _on_odom(self, msg: Odometry) -> None:
         if self.track is None:
             self.get_logger().warn("waiting for track/description before acting on odom", throttle_duration_sec=5.0)
             return
-        if not self._is_new(msg.header):
-            return
-        q = msg.pose.pose.orientation
-        yaw = _yaw_from_quaternion(q.x, q.y, q.z, q.w)
-        pos = msg.pose.pose.position
-        state = state_observation(self.track, pos.x, pos.y, yaw, msg.twist.twist.linear.x, self.setpoint)
-        self._act(state)
+        q, pos = msg.pose.pose.orientation, msg.pose.pose.position
+        pose = (pos.x, pos.y, _yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x)
+        self.gate.offer(_stamp_ns(msg.header), pose, self.steady.now().nanoseconds)
+        self._release()
+
+    def _release(self) -> None:
+        for _, obs, starts_episode in self.gate.ready(self.steady.now().nanoseconds):
+            if starts_episode:
+                self.policy.start_episode()
+                self.setpoint = 0.0
+            if self.policy.spec.mode == "state":
+                x, y, yaw, speed = obs  # the set-point is the one in force when acting
+                obs = state_observation(self.track, x, y, yaw, speed, self.setpoint)
+            self._act(obs)
 
     # --- output ------------------------------------------------------------------------------
     def _act(self, obs) -> None:

@@ -2,8 +2,10 @@
 
 Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
 ``track/description`` (nac_ros/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
-``cmd_action``: an index received before a Twist that it matches is recorded in ``episode/step``
-as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule). Offers the
+``cmd_action``: an index received with a Twist that it matches is recorded in ``episode/step``
+as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule. In
+lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives first waits up to
+20 ms for its index). Offers the
 ``reset`` service (std_srvs/Trigger).
 
 Modes (parameter ``mode``):
@@ -46,6 +48,7 @@ from sim.env import TrackEnv
 from sim.track import TrackConfig
 
 MODES = ("realtime", "lockstep")
+INDEX_WAIT_S = 0.02  # lock-step: how long a Twist waits for its cmd_action index
 
 
 def _stamp(msg_stamp, t_ns: int) -> None:
@@ -107,6 +110,8 @@ class SimNode(Node):
         self.last_twist: tuple[float, float] | None = None
         self.last_command_wall = None
         self.pending_action: int | None = None
+        self.waiting_twist: tuple[float, float] | None = None
+        self.waiting_since = None
         self.last_observation = None
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.pub_track.publish(String(data=json.dumps(self.env.description(), sort_keys=True)))
@@ -118,6 +123,7 @@ class SimNode(Node):
             # was sent would wait forever, so while idle the same observation (same stamps) is sent again.
             self.steps_at_last_check = -1
             self.create_timer(float(p["republish_period"]), self._on_idle_check, clock=self.steady)
+            self.create_timer(INDEX_WAIT_S / 2, self._on_index_wait, clock=self.steady)
         self.get_logger().info(f"sim_node ready: mode={self.mode}, seed={self.seed}, reward={self.reward_kind}")
 
     # --- time and publishing -------------------------------------------------------------
@@ -174,10 +180,13 @@ class SimNode(Node):
 
     # --- commands --------------------------------------------------------------------------
     def _on_cmd_action(self, msg: UInt8) -> None:
-        if msg.data < actions.NUM_ACTIONS:
-            self.pending_action = int(msg.data)
-        else:
+        if msg.data >= actions.NUM_ACTIONS:
             self.get_logger().warn(f"ignoring cmd_action {msg.data}: not an action index 0..8", throttle_duration_sec=5.0)
+            return
+        self.pending_action = int(msg.data)
+        if self.waiting_twist is not None:  # its Twist came first and waits for it
+            twist, self.waiting_twist = self.waiting_twist, None
+            self._step(twist)
 
     def _on_cmd_vel(self, msg: Twist) -> None:
         twist = (float(msg.linear.x), float(msg.angular.z))
@@ -186,7 +195,19 @@ class SimNode(Node):
             return
         self.last_twist = twist
         self.last_command_wall = self.steady.now()
-        if self.mode == "lockstep":
+        if self.mode != "lockstep":
+            return
+        if self.pending_action is None and self.count_publishers(topics.CMD_ACTION.name) > 0:
+            # The sender also publishes the index, on another topic with no ordering against this
+            # one: give it INDEX_WAIT_S to arrive, then step with the Twist decoded.
+            self.waiting_twist = twist
+            self.waiting_since = self.steady.now()
+            return
+        self._step(twist)
+
+    def _on_index_wait(self) -> None:
+        if self.waiting_twist is not None and (self.steady.now() - self.waiting_since).nanoseconds > INDEX_WAIT_S * 1e9:
+            twist, self.waiting_twist = self.waiting_twist, None
             self._step(twist)
 
     def _on_realtime_tick(self) -> None:
