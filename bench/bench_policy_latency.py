@@ -57,6 +57,7 @@ def across_processes(path: Path, n: int, env: dict) -> list[float]:
     import rclpy
     from geometry_msgs.msg import Twist
     from sensor_msgs.msg import Image
+    from std_msgs.msg import UInt8
 
     from nac_ros import topics
     from nac_ros.nodes.qos import profile
@@ -70,6 +71,7 @@ def across_processes(path: Path, n: int, env: dict) -> list[float]:
     received: list[int] = []
     node.create_subscription(Twist, topics.CMD_VEL.name, lambda m: received.append(time.perf_counter_ns()),
                              profile(topics.CMD_VEL))
+    node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: None, profile(topics.CMD_ACTION))  # as the sim
     try:
         deadline = time.monotonic() + 60
         while (pub.get_subscription_count() < 1 or node.count_publishers(topics.CMD_VEL.name) < 1):

@@ -33,6 +33,7 @@ def images(args):
     pub = node.create_publisher(Image, topics.IMAGE.name, profile(topics.IMAGE))
     got = []
     node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: got.append(m.data), profile(topics.CMD_ACTION))
+    node.create_subscription(Twist, topics.CMD_VEL.name, lambda m: None, profile(topics.CMD_VEL))  # a sim would
     deadline = time.monotonic() + 30
     while (pub.get_subscription_count() < 1 or node.count_publishers(topics.CMD_ACTION.name) < 1) and time.monotonic() < deadline:
         spin_for(node, 0.1)

@@ -66,7 +66,8 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
         sim = start_node("sim_node", "mode:=lockstep", "seed:=1", "time_limit:=25", env=env, log=logs["sim"])
         procs.append(sim)
         wait_for(lambda: log_has(logs["rec"], "first message on /camera/image_raw"), 60, "first image in the recorder")
-        policy = start_node("policy_node", f"checkpoint:={pixel_policy}", env=env, log=logs["policy"])
+        policy = start_node("policy_node", f"checkpoint:={pixel_policy}", "wait_for_subscribers:=2", env=env,
+                            log=logs["policy"])
         procs.append(policy)
         wait_for(lambda: log_has(logs["rec"], "first message on /cmd_vel"), 60, "the policy's first command")
         time.sleep(6.0)

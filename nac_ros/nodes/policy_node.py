@@ -13,7 +13,9 @@ rule: one command per lock-step observation, none for the observation after an e
 and speed set-point restart with each new episode.
 
 Parameters: checkpoint (string, required; a ``policy.pt`` written by nac-train), sample (bool,
-false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0).
+false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_for_subscribers
+(int, 1): commands start once ``cmd_vel`` and ``cmd_action`` both have that many subscribers (the sim, a
+recorder), so none is lost.
 """
 from __future__ import annotations
 
@@ -111,6 +113,7 @@ class PolicyNode(Node):
         self.declare_parameter("checkpoint", "")
         self.declare_parameter("sample", False)
         self.declare_parameter("seed", 0)
+        self.declare_parameter("wait_for_subscribers", 1)
         path = self.get_parameter("checkpoint").value
         if not path:
             raise NodeConfigError("policy_node: parameter 'checkpoint' is required (a policy.pt from nac-train)")
@@ -119,6 +122,7 @@ class PolicyNode(Node):
         except (CheckpointError, ValueError, OSError) as exc:
             raise NodeConfigError(f"policy_node: cannot load checkpoint: {exc}") from exc
         self.sample = bool(self.get_parameter("sample").value)
+        self.wait_for_subscribers = int(self.get_parameter("wait_for_subscribers").value)
         self.setpoint = 0.0
         self.track: Track | None = None
         self.gate = ObservationGate()
@@ -175,6 +179,8 @@ class PolicyNode(Node):
         self._release()
 
     def _release(self) -> None:
+        if min(self.pub_twist.get_subscription_count(), self.pub_action.get_subscription_count()) < self.wait_for_subscribers:
+            return  # observations wait (the newest is acted on) until the command's subscribers are there
         for _, obs, starts_episode in self.gate.ready(self.steady.now().nanoseconds):
             if starts_episode:
                 self.policy.start_episode()
