@@ -6,7 +6,9 @@ Two alignment rules turn messages into transitions ``(s, a, r, s', terminated, t
   writes, and ``ros2 bag record`` of the same topics). Each record names the header stamps of the
   observation before and after its step; images and odometry are looked up by header stamp, so bag
   timestamps and message order do not matter and repeated observations (the lock-step sim re-sends
-  while idle) collapse. The action, reward, damage and episode end come from the record.
+  while idle) collapse. The action, reward, damage and episode end come from the record. A
+  recording that starts or stops mid-episode, or misses a record, gives partial episodes that end
+  truncated.
 * **By arrival** — no ``episode/step`` (e.g. a bag of only camera, odom and cmd_vel). Messages are
   taken in bag order (by time; ties in the order they were written). A command's observation is the
   last one received before it (for an episode's first command) or the previous command's next
@@ -308,55 +310,62 @@ def _episode(ctx: _Context, obs: list, acts: list, rews: list, mus: list, termin
                    terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path))
 
 
+def _setpoint_before(record: dict) -> float:
+    """The speed set-point in force before a step, from the step's own command (for a recording that
+    starts mid-episode, where the command before it is not in the bag): exact except at the clamps."""
+    _, throttle = actions.decompose(int(record["action"]))
+    before = float(record["linear_x"]) - (1 - throttle) * actions.SPEED_STEP  # throttle 0 = +1 step, 2 = -1
+    return min(max(before, 0.0), actions.MAX_SPEED)
+
+
 def _lossless(ctx: _Context, records: list[dict]) -> list[Episode]:
+    """Episodes from ``episode/step`` records. A recording that starts or stops mid-episode gives a
+    partial episode (ended truncated unless its last step terminated); a gap in the records (a lost
+    message) splits an episode into two such segments."""
     try:
-        records = sorted(records, key=lambda r: (int(r["episode"]), int(r["step"])))
+        records = sorted(records, key=lambda r: (int(r["episode"]), int(r["step"]), int(r["obs_stamp_ns"])))
     except (KeyError, TypeError, ValueError) as exc:
         raise BagError(f"{ctx.path}: episode/step records lack episode/step indices: {exc}") from exc
-    episodes = []
-    by_episode: dict[int, list[dict]] = {}
+    segments: list[list[dict]] = []
     for r in records:
-        by_episode.setdefault(int(r["episode"]), []).append(r)
-    for _, steps in sorted(by_episode.items()):
-        # a recording may start or stop mid-episode: keep the longest run of consecutive steps
+        prev = segments[-1][-1] if segments else None
+        if (prev is not None and int(prev["episode"]) == int(r["episode"])
+                and int(r["step"]) == int(prev["step"]) and int(r["obs_stamp_ns"]) == int(prev["obs_stamp_ns"])):
+            continue  # the same record twice (recorded from two sources)
+        continues = (prev is not None and int(prev["episode"]) == int(r["episode"])
+                     and int(r["step"]) == int(prev["step"]) + 1
+                     and int(r["obs_stamp_ns"]) == int(prev["next_obs_stamp_ns"]))
+        if continues:
+            segments[-1].append(r)
+        else:
+            segments.append([r])
+    episodes = []
+    for steps in segments:
         obs, acts, rews, mus = [], [], [], []
-        setpoint = 0.0
-        first = steps[0]
-        if int(first["step"]) != 0:
-            # started mid-episode: the set-point before the first step is the command before it,
-            # which is not in the bag; the previous record is missing too — use this record's own
-            # command as the best estimate only for the state vector's set-point field.
-            setpoint = min(max(float(first["linear_x"]), 0.0), actions.MAX_SPEED)
         try:
+            first = steps[0]
+            setpoint = 0.0 if int(first["step"]) == 0 else _setpoint_before(first)
             obs.append(ctx.observation(int(first["obs_stamp_ns"]), setpoint))
-            for i, r in enumerate(steps):
-                if i and int(r["step"]) != int(steps[i - 1]["step"]) + 1:
-                    raise BagError(f"{ctx.path}: episode {r['episode']} misses steps between "
-                                   f"{steps[i - 1]['step']} and {r['step']}")
-                if i and int(r["obs_stamp_ns"]) != int(steps[i - 1]["next_obs_stamp_ns"]):
-                    raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']} does not start "
-                                   "where the step before it ended")
+            for r in steps:
                 a = int(r["action"])
                 if not 0 <= a < actions.NUM_ACTIONS:
                     raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']}: action {a} is not 0..8")
                 setpoint = min(max(float(r["linear_x"]), 0.0), actions.MAX_SPEED)
                 obs.append(ctx.observation(int(r["next_obs_stamp_ns"]), setpoint))
                 acts.append(a)
-                rew = float(r["reward"]) if ctx.reward == "bag" else ctx.recomputed_reward(
-                    int(r["next_obs_stamp_ns"]), float(r.get("damage", 0.0)))
-                rews.append(rew)
+                rews.append(float(r["reward"]) if ctx.reward == "bag" else
+                            ctx.recomputed_reward(int(r["next_obs_stamp_ns"]), float(r.get("damage", 0.0))))
                 mus.append(float(r.get("behaviour_prob", float("nan"))))
         except KeyError as exc:
             raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
+        except (TypeError, ValueError) as exc:
+            raise BagError(f"{ctx.path}: a malformed episode/step record: {exc}") from exc
         if ctx.obs == "pixels":  # each frame belongs to one episode: free the decoded copy now
             for r in steps:
                 ctx.images.pop(int(r["obs_stamp_ns"]), None)
             ctx.images.pop(int(steps[-1]["next_obs_stamp_ns"]), None)
-        last = steps[-1]
-        terminated = bool(last.get("terminated", False))
-        # a recording that stops before the episode's end leaves it open: that is a truncation
-        truncated = not terminated
-        episodes.append(_episode(ctx, obs, acts, rews, mus, terminated, truncated))
+        terminated = bool(steps[-1].get("terminated", False))
+        episodes.append(_episode(ctx, obs, acts, rews, mus, terminated, not terminated))
     return episodes
 
 

@@ -156,3 +156,36 @@ def test_release_moves_episodes_into_replay_keeping_statistics(demo_bag):
     assert data.returns.mean() == mean_return and (data.action_histogram() == hist).all()
     batch, ref = buf.all_transitions(), reference.all_transitions()
     assert (batch.obs == ref.obs).all() and (batch.action == ref.action).all()
+
+
+def test_missing_record_splits_the_episode_and_a_late_start_keeps_the_set_point(demo_bag, tmp_path):
+    """A recording that lost one episode/step message, and one that starts mid-episode."""
+    import json as _json
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    path, rollout = demo_bag
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    long_ep = max(range(len(rollout.state_episodes)), key=lambda i: len(rollout.state_episodes[i]))
+    cut = 5  # drop step 5 of the longest episode
+    gappy = tmp_path / "gappy"
+    with AnyReader([path], default_typestore=ts) as reader, Writer(gappy, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
+        for c, t, raw in reader.messages():
+            if c.topic == "/episode/step":
+                r = _json.loads(reader.deserialize(raw, c.msgtype).data)
+                if (r["episode"], r["step"]) == (long_ep, cut):
+                    continue
+            w.write(conns[c.id], t, raw)
+    data = read_bags([gappy], obs="state")
+    assert len(data.episodes) == len(rollout.state_episodes) + 1
+    before, after = data.episodes[long_ep], data.episodes[long_ep + 1]
+    want = rollout.state_episodes[long_ep]
+    assert len(before) == cut and before.truncated and not before.terminated
+    np.testing.assert_allclose(before.observations, want.observations[: cut + 1], atol=1e-6)
+    # the segment after the gap starts at step 6; its first state's set-point comes from its own command
+    np.testing.assert_allclose(after.observations, want.observations[cut + 1 :], atol=1e-6)
+    assert after.actions.tolist() == want.actions[cut + 1 :].tolist()
+    assert after.terminated == want.terminated
