@@ -142,8 +142,15 @@ def main(argv: list[str] | None = None) -> int:
                                                       "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
         learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
     demos = data.to_replay(frame_stack=learner.frame_stack, release=True)  # the bag is not held twice
-    learner.fit(demos, eval_env=eval_env)
-    learner.fit_online(env, eval_env=eval_env, demos=demos)
+    try:
+        learner.fit(demos, eval_env=eval_env)
+        learner.fit_online(env, eval_env=eval_env, demos=demos)
+    except KeyboardInterrupt:
+        learner.close()
+        print(f"\nnac-train: interrupted at update {learner.updates}, env step {learner.env_steps}; the last "
+              f"checkpoint in {out} (every {cfg.checkpoint_interval or 'end of phase'}) continues with: "
+              f"nac-train --bag ... --out {out} --resume", file=sys.stderr)
+        return 130
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
                      frame_stack=learner.frame_stack)
     learner.close()
