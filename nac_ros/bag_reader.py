@@ -40,7 +40,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.images import ImageFormatError, convert_image
+from nac_ros.schema import stamp_ns
 from sim import actions
+from sim.car import yaw_from_quaternion
 from sim.env import state_observation
 from sim.episode import Episode
 from sim.reward import REWARD_KINDS, compute_reward
@@ -140,14 +142,6 @@ class DemoDataset:
         return buf
 
 
-def _stamp_ns(header) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-def _yaw(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-
-
 @dataclass
 class _Odom:
     x: float
@@ -231,7 +225,7 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
             elif fmt != image_format:
                 raise BagError(f"{path}: images of inconsistent size: {image_format[0]}x{image_format[1]} "
                                f"{image_format[2]} first, then {fmt[0]}x{fmt[1]} {fmt[2]} at {t} ns")
-            stamp = _stamp_ns(msg.header)
+            stamp = stamp_ns(msg.header)
             if stamp not in images:
                 try:
                     images[stamp] = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data,
@@ -240,9 +234,9 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
                     raise BagError(f"{path}: image at {t} ns: {exc}") from exc
             arrivals.append((t, "obs_image", stamp))
         elif topic == names.odom:
-            stamp = _stamp_ns(msg.header)
+            stamp = stamp_ns(msg.header)
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            odoms.setdefault(stamp, _Odom(p.x, p.y, _yaw(q), msg.twist.twist.linear.x))
+            odoms.setdefault(stamp, _Odom(p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x))
             arrivals.append((t, "obs_odom", stamp))
         elif topic == names.episode_step:
             try:

@@ -80,6 +80,11 @@ def step_record(
     } | extra
 
 
+def stamp_ns(header) -> int:
+    """Nanoseconds of a std_msgs/Header stamp (rclpy or rosbags message)."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
 def split_ns(t_ns: int) -> tuple[int, int]:
     """builtin_interfaces/Time (sec, nanosec) of a nanosecond stamp."""
     return divmod(int(t_ns), 1_000_000_000)

@@ -32,6 +32,11 @@ CAR_URDF = "racecar/racecar.urdf"
 _MAX_COMPOUND_CHILDREN = 16  # PyBullet's limit per createCollisionShapeArray
 
 
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Heading (rotation about z, ZYX convention) of an orientation quaternion (x, y, z, w)."""
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
 @dataclass(frozen=True)
 class DriveConfig:
     physics_hz: int = 120  # physics steps per second (≥ 100)
@@ -248,9 +253,7 @@ class CarWorld:
         if self.car < 0:
             raise RuntimeError("the world has no car yet: call env.reset() (CarWorld.build) first")
         pos, orn = p.getBasePositionAndOrientation(self.car, physicsClientId=self.client)
-        x, y, z, w = orn
-        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return pos[0], pos[1], yaw
+        return pos[0], pos[1], yaw_from_quaternion(*orn)
 
     def velocity(self) -> tuple[float, float, float]:
         """``(forward speed m/s, lateral speed m/s, yaw rate rad/s)`` in the base_link frame."""

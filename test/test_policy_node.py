@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-
 from rosgraph import ros_env, start_node, stop, wait_for
+
+from nac_ros.schema import stamp_ns
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -43,10 +44,6 @@ def pixel_policy(tmp_path_factory):
     learner.close()
     assert (out / "policy.pt").exists()
     return out / "policy.pt"
-
-
-def stamp_ns(msg) -> int:
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def log_has(path, text: str) -> bool:
@@ -85,7 +82,7 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
     images = {}
     for topic, m in msgs:
         if topic == "/camera/image_raw":
-            images[stamp_ns(m)] = np.frombuffer(m.data, np.uint8).reshape(m.height, m.width)
+            images[stamp_ns(m.header)] = np.frombuffer(m.data, np.uint8).reshape(m.height, m.width)
     assert len(steps) >= 40, f"only {len(steps)} lock-step steps in 6 s"
     episodes = sorted({s["episode"] for s in steps})
     assert len(episodes) >= 2, "no episode ended: time_limit 25 should end several"

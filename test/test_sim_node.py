@@ -11,8 +11,9 @@ import time
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-
 from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+
+from nac_ros.schema import stamp_ns
 from sim import actions
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -21,10 +22,6 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 def read_bag(path):
     with AnyReader([path], default_typestore=TYPESTORE) as reader:
         return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
-
-
-def stamp_ns(msg) -> int:
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def log_has(path, text: str) -> bool:
@@ -68,7 +65,7 @@ def test_lockstep_sim_teleop_recorder_bag_holds_every_step(tmp_path):
     commands = [m for topic, _, m in msgs if topic == "/cmd_vel"]
     indices = [m.data for topic, _, m in msgs if topic == "/cmd_action"]
     rewards = [m.data for topic, _, m in msgs if topic == "/reward"]
-    image_stamps = sorted({stamp_ns(m) for topic, _, m in msgs if topic == "/camera/image_raw"})
+    image_stamps = sorted({stamp_ns(m.header) for topic, _, m in msgs if topic == "/camera/image_raw"})
     n = len(steps)
     assert n >= 10, f"only {n} steps recorded"
     # every step: one command, one index, one reward, and an image before and after it

@@ -20,7 +20,6 @@ recorder), so none is lost.
 from __future__ import annotations
 
 import json
-import math
 from collections import deque
 
 from geometry_msgs.msg import Twist
@@ -36,7 +35,9 @@ from nac_ros.images import ImageFormatError, convert_image
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from nac_ros.policy import Policy
+from nac_ros.schema import stamp_ns
 from sim import actions
+from sim.car import yaw_from_quaternion
 from sim.env import state_observation
 from sim.track import Track
 
@@ -103,10 +104,6 @@ class ObservationGate:
         return out
 
 
-def _stamp_ns(header) -> int:
-    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-
-
 class PolicyNode(Node):
     def __init__(self) -> None:
         super().__init__("policy_node")
@@ -166,7 +163,7 @@ class PolicyNode(Node):
         except ImageFormatError as exc:
             self.get_logger().warn(f"dropping camera image: {exc}", throttle_duration_sec=5.0)
             return
-        self.gate.offer(_stamp_ns(msg.header), frame, self.steady.now().nanoseconds)
+        self.gate.offer(stamp_ns(msg.header), frame, self.steady.now().nanoseconds)
         self._release()
 
     def _on_odom(self, msg: Odometry) -> None:
@@ -174,8 +171,8 @@ class PolicyNode(Node):
             self.get_logger().warn("waiting for track/description before acting on odom", throttle_duration_sec=5.0)
             return
         q, pos = msg.pose.pose.orientation, msg.pose.pose.position
-        pose = (pos.x, pos.y, _yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x)
-        self.gate.offer(_stamp_ns(msg.header), pose, self.steady.now().nanoseconds)
+        pose = (pos.x, pos.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x)
+        self.gate.offer(stamp_ns(msg.header), pose, self.steady.now().nanoseconds)
         self._release()
 
     def _release(self) -> None:
@@ -199,10 +196,6 @@ class PolicyNode(Node):
         cmd.linear.x, cmd.angular.z = float(twist.linear_x), float(twist.angular_z)
         self.pub_action.publish(UInt8(data=action))  # the index first: the sim pairs it with the Twist
         self.pub_twist.publish(cmd)
-
-
-def _yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def main(args=None) -> int:
