@@ -176,6 +176,7 @@ class SimNode(Node):
         self.setpoint = 0.0
         self.last_twist = None
         self.pending_action = None
+        self.waiting_twist = None  # a command for the episode before must not step this one
         self.obs_stamp_ns = self._publish_observation()
 
     # --- commands --------------------------------------------------------------------------
