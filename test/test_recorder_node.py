@@ -9,6 +9,8 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from nac_ros import topics
+from nac_ros.bag_writer import spec_qos
 from rosgraph import ROOT, ros_env, start_node, stop, wait_for
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -46,6 +48,8 @@ def test_records_in_order_with_sim_time_and_qos(tmp_path, storage):
     qos = conns["/track/description"].ext.offered_qos_profiles[0]
     assert qos.durability.name == "TRANSIENT_LOCAL"
     assert conns["/episode/step"].ext.offered_qos_profiles[0].reliability.name == "RELIABLE"
+    # the same QoS metadata nac-demos writes for our topics
+    assert conns["/episode/step"].ext.offered_qos_profiles == [spec_qos(topics.EPISODE_STEP)]
 
 
 def test_sigterm_leaves_readable_bag(tmp_path):

@@ -26,6 +26,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros import topics
+from nac_ros.bag_writer import spec_qos
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile, subscription_profile, to_rosbag_qos
 
@@ -93,20 +94,21 @@ class RecorderNode(Node):
             if spec is not None:
                 # One of ours: type and QoS are fixed (nac_ros/topics.py), so subscribe at once and
                 # miss nothing a publisher sends after it matches.
-                msgtype, offered = spec.msgtype, [profile(spec)]
+                msgtype, offered, bag_qos = spec.msgtype, [profile(spec)], [spec_qos(spec)]
             else:
                 graph = dict(self.get_topic_names_and_types()) if graph is None else graph
                 publishers = self.get_publishers_info_by_topic(topic) if topic in graph else []
                 if not publishers:
                     continue
                 msgtype, offered = graph[topic][0], [info.qos_profile for info in publishers]
+                bag_qos = [to_rosbag_qos(q) for q in offered]
             try:
                 msg_class = _message_class(msgtype)
                 connection = self.writer.add_connection(
                     topic,
                     msgtype,
                     typestore=self.typestore,
-                    offered_qos_profiles=[to_rosbag_qos(q) for q in offered],
+                    offered_qos_profiles=bag_qos,
                 )
             except (ImportError, AttributeError, KeyError, WriterError) as exc:
                 self.get_logger().error(f"cannot record {topic} ({msgtype}): {exc}")
