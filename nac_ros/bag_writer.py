@@ -52,6 +52,7 @@ class DemoBagWriter:
         if compress and storage == "mcap":
             self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.writer.open()
+        self._last_clock_ns = -1
         self.connections = {
             spec.name: self.writer.add_connection(
                 "/" + spec.name.lstrip("/"), spec.msgtype, typestore=self.typestore, offered_qos_profiles=[spec_qos(spec)]
@@ -84,6 +85,10 @@ class DemoBagWriter:
         self._write(topics.TRACK_DESCRIPTION, String(data=json.dumps(description, sort_keys=True)), t_ns)
 
     def write_clock(self, t_ns: int) -> None:
+        """``/clock`` at ``t_ns``, once per value, as sim_node publishes it."""
+        if t_ns == self._last_clock_ns:
+            return
+        self._last_clock_ns = t_ns
         sec, nanosec = schema.split_ns(t_ns)
         Clock, Time = self.types["rosgraph_msgs/msg/Clock"], self.types["builtin_interfaces/msg/Time"]
         self._write(topics.CLOCK, Clock(clock=Time(sec=sec, nanosec=nanosec)), t_ns)

@@ -51,3 +51,8 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
             return value
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def log_has(path: Path, text: str) -> bool:
+    """Whether a node's log file exists and contains ``text`` yet."""
+    return path.exists() and text.encode() in path.read_bytes()

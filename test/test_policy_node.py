@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import ros_env, start_node, stop, wait_for
+from rosgraph import log_has, ros_env, start_node, stop, wait_for
 
 from nac_ros.schema import stamp_ns
 
@@ -44,10 +44,6 @@ def pixel_policy(tmp_path_factory):
     learner.close()
     assert (out / "policy.pt").exists()
     return out / "policy.pt"
-
-
-def log_has(path, text: str) -> bool:
-    return path.exists() and text.encode() in path.read_bytes()
 
 
 def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pixel_policy):

@@ -11,7 +11,7 @@ import time
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
 
 from nac_ros.schema import stamp_ns
 from sim import actions
@@ -22,10 +22,6 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 def read_bag(path):
     with AnyReader([path], default_typestore=TYPESTORE) as reader:
         return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
-
-
-def log_has(path, text: str) -> bool:
-    return path.exists() and text.encode() in path.read_bytes()
 
 
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux not installed (.ci/run installs it)")

@@ -113,6 +113,7 @@ class SimNode(Node):
         self.waiting_twist: tuple[float, float] | None = None
         self.waiting_since = None
         self.last_observation = None
+        self.last_clock_ns = -1
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.pub_track.publish(String(data=json.dumps(self.env.description(), sort_keys=True)))
         self._reset_episode()
@@ -137,11 +138,18 @@ class SimNode(Node):
                 publisher.publish(msg)
         self.steps_at_last_check = total
 
-    def _publish_observation(self) -> int:
-        t_ns = self.now_ns()
+    def _publish_clock(self, t_ns: int) -> ClockMsg:
+        """``/clock`` at ``t_ns``, published once per value (a step advances it before its reward)."""
         clock = ClockMsg()
         _stamp(clock.clock, t_ns)
-        self.pub_clock.publish(clock)
+        if t_ns != self.last_clock_ns:
+            self.pub_clock.publish(clock)
+            self.last_clock_ns = t_ns
+        return clock
+
+    def _publish_observation(self) -> int:
+        t_ns = self.now_ns()
+        clock = self._publish_clock(t_ns)
 
         fields = schema.image_fields(self.env.camera_image())
         img = Image()
@@ -236,9 +244,7 @@ class SimNode(Node):
         _, reward, terminated, truncated, info = self.env.step_twist(linear_x, angular_z)
         self.setpoint = float(info["speed_setpoint"])
         next_stamp = self.now_ns()
-        clock = ClockMsg()
-        _stamp(clock.clock, next_stamp)
-        self.pub_clock.publish(clock)
+        self._publish_clock(next_stamp)
         self.pub_reward.publish(Float32(data=float(reward)))
         record = schema.step_record(
             episode=self.episode, step=self.step_index, obs_stamp_ns=self.obs_stamp_ns, next_obs_stamp_ns=next_stamp,
