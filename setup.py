@@ -17,6 +17,7 @@ setup(
     ],
     # Runtime dependencies are pinned in requirements.txt (PyPI wheels, incl. ROS 2 Jazzy).
     install_requires=["setuptools"],
+    extras_require={"ray": ["ray==2.60.0"]},  # nac-repro's parallel cells; pins in requirements-ray.txt
     zip_safe=True,
     maintainer="nac_ros developers",
     maintainer_email="dev@nac-ros.invalid",
@@ -29,6 +30,7 @@ setup(
             "nac-gridworld = nac_ros.cli.gridworld:main",
             "nac-demos = nac_ros.cli.demos:main",
             "nac-train = nac_ros.cli.train:main",
+            "nac-repro = nac_ros.cli.repro:main",
             # ROS 2 nodes: `ros2 run nac_ros <name>` finds these in lib/nac_ros/
             "sim_node = nac_ros.nodes.sim_node:main",
             "policy_node = nac_ros.nodes.policy_node:main",

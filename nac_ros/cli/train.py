@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrain-steps", type=int, default=None, help="updates on the demonstrations (k)")
     p.add_argument("--online-steps", type=int, default=None, help="environment steps of fine-tuning")
     p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--eval-interval", type=int, default=None,
+                   help="greedy evaluation every N updates (pretraining) / environment steps (fine-tuning)")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="no demonstrations: the bag only names the track and reward; no pretraining")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -98,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     method = ALGO_ALIASES.get(args.algo, args.algo)
     if method not in METHODS:
         return fail(f"--algo must be one of {', '.join(METHODS)} (or softq), got {args.algo!r}")
+    if args.from_scratch and args.pretrain_steps:
+        return fail("--from-scratch has no demonstrations to pretrain on; drop --pretrain-steps")
     out: Path = args.out
     if (out / "checkpoint.pt").exists() and not args.resume:
         return fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
@@ -133,6 +139,10 @@ def main(argv: list[str] | None = None) -> int:
             overrides["online_steps"] = args.online_steps
         if args.eval_episodes is not None:
             overrides["eval_episodes"] = args.eval_episodes
+        if args.eval_interval is not None:
+            overrides["eval_interval"] = args.eval_interval
+        if args.from_scratch:
+            overrides["pretrain_updates"] = 0
         try:
             cfg = replace(cfg, **overrides)
         except ValueError as exc:
@@ -141,9 +151,10 @@ def main(argv: list[str] | None = None) -> int:
         (out / "command.json").write_text(json.dumps({"argv": sys.argv if argv is None else ["nac-train", *argv],
                                                       "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
         learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
-    demos = data.to_replay(frame_stack=learner.frame_stack, release=True)  # the bag is not held twice
+    demos = None if args.from_scratch else data.to_replay(frame_stack=learner.frame_stack, release=True)
     try:
-        learner.fit(demos, eval_env=eval_env)
+        if demos is not None:  # the bag is not held twice (release=True)
+            learner.fit(demos, eval_env=eval_env)
         learner.fit_online(env, eval_env=eval_env, demos=demos)
     except KeyboardInterrupt:
         learner.close()
@@ -160,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"{cfg.method} on {len(data.sources)} bag(s), {args.obs} observations", out / "learning_curve.png")
     results = {
         "method": cfg.method, "obs": args.obs, "reward": reward_kind, "seed": cfg.seed,
+        "from_scratch": bool(args.from_scratch),
         "pretrain_updates": cfg.pretrain_updates, "online_steps": cfg.online_steps,
         "demonstrations": {"episodes": len(data.episodes), "transitions": data.transitions,
                            "mean_return": demo_return, "std_return": float(np.std(data.returns))},

@@ -1,0 +1,256 @@
+"""nac-repro: the paper's experiments on our track, cell by cell, then figures and tables.
+
+    nac-repro --preset quick --out runs/repro-quick            # whole grid, ~1 h on 2 cores
+    nac-repro --preset pixels --out runs/repro-pixels --experiments imperfect --conditions 30% \\
+              --methods nac,dqfd,bc
+    nac-repro --preset quick --out runs/repro-quick --report-only
+
+Every bag is one ``nac-demos`` command and every cell one ``nac-train`` command (their exact argv,
+config, seed and budget are written in the cell's folder), so a single cell can be rerun by hand.
+Running the same command again resumes: finished cells are kept, an interrupted cell continues from its
+last checkpoint (``nac-train --resume``), a half-written bag is made again. With Ray installed
+(``pip install -r requirements-ray.txt``) cells run in parallel on a local Ray instance, or on a
+cluster with ``--address`` (every node must see ``--out`` at the same path); without it they run one
+after the other.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from tqdm import tqdm
+
+from nac_ros.experiments import EXPERIMENTS, PRESETS, BagSpec, Cell, GridworldCell, build_grid
+
+BIN = Path(sys.executable).parent  # nac-demos / nac-train / nac-gridworld of this environment
+
+
+def _env() -> dict:
+    # one thread per cell: cells, not torch threads, use the cores
+    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def _run(cmd: list[str], log: Path) -> tuple[int, float]:
+    exe = BIN / cmd[0]
+    argv = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
+    t0 = time.perf_counter()
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
+        rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, env=_env()).returncode
+    return rc, time.perf_counter() - t0
+
+
+def make_bag(spec: BagSpec, root: Path) -> dict:
+    """The bag ``root/bags/<name>``; written under a temporary name and renamed, so it exists only whole."""
+    final = root / "bags" / spec.name
+    if (final / "metadata.yaml").exists():
+        return {"id": spec.name, "status": "cached"}
+    partial = root / "bags" / f".{spec.name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    log = root / "bags" / f"{spec.name}.log"
+    rc, wall = _run(spec.command(partial), log)
+    if rc != 0:
+        return {"id": spec.name, "status": "failed", "rc": rc, "log": str(log)}
+    partial.rename(final)
+    (root / "bags" / f"{spec.name}.json").write_text(json.dumps(
+        {"spec": asdict(spec), "command": spec.command(final), "wall_s": wall}, indent=2) + "\n")
+    return {"id": spec.name, "status": "done", "wall_s": wall}
+
+
+def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = None) -> dict:
+    """One cell: skipped if finished, resumed if it has a checkpoint, otherwise started afresh."""
+    out = root / "cells" / cell.id
+    if bag_status is not None and bag_status["status"] == "failed":
+        return {"id": cell.id, "status": "failed", "why": f"bag {bag_status['id']} failed"}
+    if (out / "cell.json").exists() and json.loads((out / "cell.json").read_text()).get("status") == "done":
+        return {"id": cell.id, "status": "cached"}
+    if isinstance(cell, GridworldCell):
+        shutil.rmtree(out, ignore_errors=True)  # a minute of tables: rerun rather than resume
+        cmd, resumed = cell.command(out), False
+    else:
+        cmd = cell.command(root / "bags" / cell.bag, out)
+        resumed = (out / "checkpoint.pt").exists()
+        if resumed:
+            cmd.append("--resume")
+        else:
+            shutil.rmtree(out, ignore_errors=True)  # died before its first checkpoint
+    out.mkdir(parents=True, exist_ok=True)
+    rc, wall = _run(cmd, out / "train.log")
+    status = "done" if rc == 0 else "failed"
+    record = {"id": cell.id, "status": status, "rc": rc, "wall_s": wall, "resumed": resumed, "command": cmd,
+              "cell": asdict(cell), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    (out / "cell.json").write_text(json.dumps(record, indent=2) + "\n")
+    return {"id": cell.id, "status": status, "rc": rc, "wall_s": wall, "log": str(out / "train.log")}
+
+
+def run_serial(bags: list[BagSpec], cells: list, root: Path, bar: tqdm) -> list[dict]:
+    results, bag_status = [], {}
+    for spec in bags:
+        bag_status[spec.name] = make_bag(spec, root)
+        results.append(bag_status[spec.name])
+        bar.update(1)
+    for cell in cells:
+        results.append(run_cell(cell, root, bag_status.get(getattr(cell, "bag", None))))
+        bar.set_postfix_str(f"{results[-1]['id']}: {results[-1]['status']}")
+        bar.update(1)
+    return results
+
+
+def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: str | None, jobs: int) -> list[dict]:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray's telemetry would leave this machine
+    import ray
+
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:  # a private local instance on the loopback interface
+        ray.init(num_cpus=jobs, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False)
+    try:
+        bag_task = ray.remote(num_cpus=1)(make_bag)
+        cell_task = ray.remote(num_cpus=1)(run_cell)
+        bag_refs = {b.name: bag_task.remote(b, root) for b in bags}
+        # a cell waits for its bag: Ray resolves the ObjectRef argument before starting it
+        refs = list(bag_refs.values()) + [cell_task.remote(c, root, bag_refs.get(getattr(c, "bag", None)))
+                                          for c in cells]
+        results, pending = [], refs
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            results.append(ray.get(done[0]))
+            bar.set_postfix_str(f"{results[-1]['id']}: {results[-1]['status']}")
+            bar.update(1)
+        return results
+    finally:
+        ray.shutdown()
+
+
+def _have_ray() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _split(s: str | None) -> tuple[str, ...] | None:
+    return None if s is None else tuple(v.strip() for v in s.split(",") if v.strip())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nac-repro", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    p.add_argument("--out", type=Path, required=True, help="run folder (bags/, cells/, report/)")
+    p.add_argument("--experiments", default=",".join(EXPERIMENTS), help="comma list")
+    p.add_argument("--conditions", default=None, help="keep only these conditions, e.g. '30%%,50%%'")
+    p.add_argument("--methods", default=None, help="keep only these methods, e.g. 'nac,dqfd,dqn (no demos)'")
+    p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the preset's)")
+    p.add_argument("--pretrain-steps", type=int, default=None, help="override the preset's budget")
+    p.add_argument("--online-steps", type=int, default=None, help="override the preset's budget")
+    p.add_argument("--demo-transitions", type=int, default=None, help="override the preset's demonstration size")
+    p.add_argument("--eval-interval", type=int, default=None, help="override the preset's evaluation interval")
+    p.add_argument("--eval-episodes", type=int, default=None, help="override the preset's evaluation episodes")
+    p.add_argument("--jobs", type=int, default=None, help="cells at once (default: CPU cores with Ray, else 1)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--dry-run", action="store_true", help="print the bags and cells with their commands")
+    p.add_argument("--report-only", action="store_true", help="only (re)write the figures and tables")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dataclasses import replace
+
+    args = build_parser().parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"nac-repro: error: {msg}", file=sys.stderr)
+        return 2
+
+    root: Path = args.out
+    overrides = {k: v for k, v in (("pretrain_updates", args.pretrain_steps), ("online_steps", args.online_steps),
+                                   ("demo_transitions", args.demo_transitions), ("eval_interval", args.eval_interval),
+                                   ("eval_episodes", args.eval_episodes)) if v is not None}
+    for k, v in overrides.items():
+        low = 0 if k in ("pretrain_updates", "online_steps") else 1
+        if v < low:
+            return fail(f"--{k.replace('_', '-')} must be >= {low}, got {v}")
+    if "demo_transitions" in overrides:  # the amounts scale with it
+        overrides["amounts"] = tuple(max(1, round(a * overrides["demo_transitions"] / PRESETS[args.preset].demo_transitions))
+                                     for a in PRESETS[args.preset].amounts)
+    preset = replace(PRESETS[args.preset], **overrides)
+    if args.seeds is not None and args.seeds < 1:
+        return fail(f"--seeds must be >= 1, got {args.seeds}")
+    try:
+        grid = build_grid(preset, _split(args.experiments), None if args.seeds is None else list(range(args.seeds)),
+                          _split(args.methods), _split(args.conditions))
+    except ValueError as exc:
+        return fail(str(exc))
+    cells: list = list(grid.cells) + ([grid.gridworld] if grid.gridworld else [])
+    if not cells:
+        return fail("no cells left after --experiments/--conditions/--methods")
+    plan = root / "grid.json"
+    if plan.exists():
+        old = json.loads(plan.read_text())
+        if old["preset"] != json.loads(json.dumps(preset.to_dict())):
+            return fail(f"{root} holds a run of a different preset or budget ({plan}); choose another --out")
+    if args.dry_run:
+        for b in grid.bags.values():
+            print(" ".join(b.command(root / "bags" / b.name)))
+        for c in cells:
+            print(" ".join(c.command(root / "cells" / c.id) if isinstance(c, GridworldCell)
+                           else c.command(root / "bags" / c.bag, root / "cells" / c.id)))
+        print(f"{len(grid.bags)} bags, {len(cells)} cells")
+        return 0
+    root.mkdir(parents=True, exist_ok=True)
+    failed: list[dict] = []
+    if not args.report_only:
+        plan.write_text(json.dumps({"preset": preset.to_dict(), "argv": sys.argv if argv is None else
+                                    ["nac-repro", *argv], "bags": [asdict(b) for b in grid.bags.values()],
+                                    "cells": [c.id for c in cells]}, indent=2) + "\n")
+        ray = _have_ray()
+        jobs = args.jobs or ((os.cpu_count() or 1) if ray else 1)
+        if (jobs > 1 or args.address) and not ray:
+            return fail("--jobs > 1 and --address need Ray: pip install -r requirements-ray.txt")
+        bags = list(grid.bags.values())
+        print(f"nac-repro {preset.name}: {len(bags)} bags, {len(cells)} cells, "
+              f"{'Ray ' + (args.address or f'local, {jobs} at once') if jobs > 1 or args.address else 'one at a time'}"
+              f" -> {root}")
+        bar = tqdm(total=len(bags) + len(cells), desc="cells", unit="cell", dynamic_ncols=True)
+        t0 = time.perf_counter()
+        try:
+            if jobs > 1 or args.address:
+                results = run_ray(bags, cells, root, bar, args.address, jobs)
+            else:
+                results = run_serial(bags, cells, root, bar)
+        except KeyboardInterrupt:
+            bar.close()
+            print(f"\nnac-repro: interrupted; finished cells are kept and the same command resumes the rest",
+                  file=sys.stderr)
+            return 130
+        bar.close()
+        failed = [r for r in results if r["status"] == "failed"]
+        print(f"ran {len(results)} bags and cells in {time.perf_counter() - t0:.0f} s: "
+              f"{sum(r['status'] == 'done' for r in results)} done, "
+              f"{sum(r['status'] == 'cached' for r in results)} already finished, {len(failed)} failed")
+        for r in failed:
+            print(f"  FAILED {r['id']}: {r.get('why') or 'exit ' + str(r.get('rc'))}, log {r.get('log')}",
+                  file=sys.stderr)
+    from nac_ros.report import load_cell, write_report
+
+    dirs = {c.id: root / "cells" / c.id for c in grid.cells}
+    results_by_id = {c.id: r for c in grid.cells
+                     if (r := load_cell(c, dirs[c.id], preset.pretrain_updates)) is not None}
+    report = write_report(grid, root, results_by_id, dirs, root / "report")
+    print(f"report: {report} ({len(results_by_id)}/{len(grid.cells)} training cells finished)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""The paper's experiments (sec. 5) as a grid of cells, each one ``nac-demos`` or ``nac-train`` command.
+
+A *bag* is a demonstration set made by ``nac-demos``; a *cell* is one ``nac-train`` run (method, bag,
+reward, seed, budget). An *experiment* groups cells under *conditions* (e.g. 30 % imperfect) and is what
+a figure and a table show. Identical cells shared by two experiments (the expert bag's NAC run is both
+"baselines" and "imperfect 0 %") run once. The budgets live in one place, :data:`PRESETS`.
+
+The demonstration bags are fixed per preset (seed 0), as in the paper where one set of demonstrations
+is used by every method and seed; the cell seed varies the network initialisation, the batches, the
+exploration and the evaluation episodes.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+# Which methods each experiment compares (the paper's figures).
+DEMO_METHODS = ("nac", "nac_is", "dqfd", "dqn", "soft_q", "bc", "pcl", "pcl_r")  # Fig. 3
+SCRATCH_METHODS = ("dqn", "soft_q", "pcl_r")  # Fig. 3: "Q / soft-Q / PCL-R w/o demo"
+IMPERFECT_LEVELS = (0.0, 0.3, 0.5, 0.8)  # Fig. 5 left + appendix
+SUPERVISED_COMPARISON = ("nac", "dqfd", "bc")  # Fig. 5 and appendix: NAC against the imitation-based methods
+WIDE_COMPARISON = ("nac", "dqfd", "bc", "dqn", "soft_q", "pcl")  # Fig. 4 right (human) and Fig. 6 (speed^2)
+EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft")
+
+
+@dataclass(frozen=True)
+class ReproPreset:
+    """Every budget of one reproduction preset."""
+
+    name: str
+    obs: str  # "state" (MLP) or "pixels" (Nature CNN on 4 stacked 84x84 frames)
+    train_preset: str  # nac-train --preset that supplies the network and optimiser settings
+    seeds: int  # cell seeds 0..seeds-1
+    pretrain_updates: int  # k: updates on the demonstrations
+    online_steps: int  # environment steps of fine-tuning
+    eval_interval: int  # updates / environment steps between greedy evaluations (the learning curves)
+    eval_episodes: int
+    demo_transitions: int  # the demonstration set of every experiment but "amount"
+    amounts: tuple[int, int, int]  # "amount": the paper's 10k / 150k / 300k, scaled
+    time_limit: int  # steps per episode, in the demonstrations and in the environment
+    gridworld_seeds: int
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    # state observations: the whole grid in about an hour on 2 CPU cores
+    "quick": ReproPreset("quick", obs="state", train_preset="quick", seeds=5, pretrain_updates=5000,
+                         online_steps=2000, eval_interval=1000, eval_episodes=5, demo_transitions=3000,
+                         amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=5,
+                         note="state observations (MLP), CPU budgets"),
+    # the camera: CPU budgets scaled to ~20 CNN updates/s; meant for a subset (--experiments/--conditions)
+    "pixels": ReproPreset("pixels", obs="pixels", train_preset="quick", seeds=3, pretrain_updates=3000,
+                          online_steps=1000, eval_interval=1000, eval_episodes=3, demo_transitions=3000,
+                          amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=5,
+                          note="84x84 camera (Nature CNN), scaled CPU budgets"),
+    # the paper's hyperparameters and data sizes (300k demonstrations, 10k/150k/300k): for GPU machines
+    "paper": ReproPreset("paper", obs="pixels", train_preset="paper", seeds=5, pretrain_updates=100_000,
+                         online_steps=1_000_000, eval_interval=10_000, eval_episodes=10,
+                         demo_transitions=300_000, amounts=(10_000, 150_000, 300_000), time_limit=1000,
+                         gridworld_seeds=10, note="the paper's hyperparameters; days per cell on a CPU"),
+}
+
+
+@dataclass(frozen=True)
+class BagSpec:
+    """One ``nac-demos`` demonstration set."""
+
+    name: str
+    corrupt: float = 0.0  # share of the demonstrator's worst action ("imperfect demonstrations")
+    style: str = "expert"  # or "human-like"
+    transitions: int = 3000
+    time_limit: int = 200
+    seed: int = 0
+
+    def command(self, out: Path) -> list[str]:
+        return ["nac-demos", "--out", str(out), "--corrupt", str(self.corrupt), "--style", self.style,
+                "--transitions", str(self.transitions), "--time-limit", str(self.time_limit),
+                "--seed", str(self.seed), "--no-progress"]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One ``nac-train`` run."""
+
+    method: str
+    bag: str  # BagSpec.name
+    seed: int
+    obs: str
+    reward: str = "bag"  # "bag", or recomputed: "lane" / "speed2"
+    from_scratch: bool = False  # no demonstrations: the bag only gives the track
+    train_preset: str = "quick"
+    pretrain_updates: int = 0
+    online_steps: int = 0
+    eval_interval: int = 0
+    eval_episodes: int = 0
+
+    @property
+    def id(self) -> str:
+        reward = "" if self.reward == "bag" else f"-{self.reward}"
+        scratch = "-scratch" if self.from_scratch else ""
+        return f"{self.bag}{reward}-{self.method}{scratch}-s{self.seed}"
+
+    @property
+    def label(self) -> str:
+        """The method as the figures name it."""
+        return f"{self.method} (no demos)" if self.from_scratch else self.method
+
+    def command(self, bag_dir: Path, out: Path) -> list[str]:
+        cmd = ["nac-train", "--bag", str(bag_dir), "--algo", self.method, "--obs", self.obs,
+               "--reward", self.reward, "--preset", self.train_preset, "--seed", str(self.seed),
+               "--online-steps", str(self.online_steps), "--eval-interval", str(self.eval_interval),
+               "--eval-episodes", str(self.eval_episodes), "--out", str(out), "--no-progress"]
+        return cmd + (["--from-scratch"] if self.from_scratch else ["--pretrain-steps", str(self.pretrain_updates)])
+
+
+@dataclass(frozen=True)
+class GridworldCell:
+    """The toy-Minecraft experiment: ``nac-gridworld`` (tabular NAC and DQfD, all seeds in one run)."""
+
+    seeds: int
+    id: str = "minecraft"
+
+    def command(self, out: Path) -> list[str]:
+        return ["nac-gridworld", "--seeds", str(self.seeds), "--jobs", "1", "--out", str(out)]
+
+
+@dataclass
+class Condition:
+    """One panel of an experiment's figure: its cells, by method label."""
+
+    name: str
+    cells: list[Cell] = field(default_factory=list)
+
+
+@dataclass
+class Experiment:
+    name: str
+    question: str  # the paper's question it answers
+    conditions: list[Condition] = field(default_factory=list)
+    gridworld: GridworldCell | None = None
+
+    @property
+    def cells(self) -> list[Cell]:
+        return [c for cond in self.conditions for c in cond.cells]
+
+
+@dataclass
+class Grid:
+    preset: ReproPreset
+    bags: dict[str, BagSpec]
+    experiments: list[Experiment]
+
+    @property
+    def cells(self) -> list[Cell]:
+        """Every distinct cell once, in a stable order."""
+        return list(dict.fromkeys(c for e in self.experiments for c in e.cells))
+
+    @property
+    def gridworld(self) -> GridworldCell | None:
+        return next((e.gridworld for e in self.experiments if e.gridworld is not None), None)
+
+
+def _percent(p: float) -> str:
+    return f"{round(p * 100)}%"
+
+
+def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, seeds: list[int] | None = None,
+               methods: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None) -> Grid:
+    """The cells of ``experiments`` under ``preset``; ``methods`` / ``conditions`` keep only those
+    (method names as in the figures, e.g. ``dqn (no demos)`` or ``dqn``; condition names such as ``30%``)."""
+    unknown = set(experiments) - set(EXPERIMENTS)
+    if unknown:
+        raise ValueError(f"unknown experiments {sorted(unknown)}; choose from {', '.join(EXPERIMENTS)}")
+    seeds = list(range(preset.seeds)) if seeds is None else list(seeds)
+    bags: dict[str, BagSpec] = {}
+
+    def bag(kind: str, n: int, corrupt: float = 0.0, style: str = "expert") -> str:
+        spec = BagSpec(f"{kind}_{n}", corrupt=corrupt, style=style, transitions=n, time_limit=preset.time_limit)
+        bags.setdefault(spec.name, spec)
+        return spec.name
+
+    def cells(bag_name: str, names: tuple[str, ...], scratch: tuple[str, ...] = (), reward: str = "bag") -> list[Cell]:
+        base = Cell("nac", bag_name, 0, preset.obs, reward=reward, train_preset=preset.train_preset,
+                    pretrain_updates=preset.pretrain_updates, online_steps=preset.online_steps,
+                    eval_interval=preset.eval_interval, eval_episodes=preset.eval_episodes)
+        out = [replace(base, method=m, seed=s) for m in names for s in seeds]
+        out += [replace(base, method=m, seed=s, from_scratch=True, pretrain_updates=0) for m in scratch for s in seeds]
+        return [c for c in out if methods is None or c.label in methods or c.method in methods]
+
+    n = preset.demo_transitions
+    out: list[Experiment] = []
+    for name in experiments:
+        if name == "baselines":
+            e = Experiment(name, "(1) Can NAC benefit from both demonstrations and rewards? (paper Fig. 3)",
+                           [Condition("expert demonstrations", cells(bag("expert", n), DEMO_METHODS, SCRATCH_METHODS))])
+        elif name == "imperfect":
+            e = Experiment(name, "(2) Is NAC robust to ill-behaved demonstrations? (paper Fig. 5 left, appendix)",
+                           [Condition(_percent(p), cells(bag("expert", n) if p == 0 else bag(f"p{round(p * 100)}", n, p),
+                                                         SUPERVISED_COMPARISON)) for p in IMPERFECT_LEVELS])
+        elif name == "amount":
+            e = Experiment(name, "(3) Can NAC learn with a limited amount of demonstrations? (Fig. 5 right, appendix)",
+                           [Condition(f"{a} transitions", cells(bag("expert", a), SUPERVISED_COMPARISON))
+                            for a in preset.amounts])
+        elif name == "reward":
+            e = Experiment(name, "Is NAC robust to a less informative reward, speed^2? (paper Fig. 6)",
+                           [Condition("speed^2 reward", cells(bag("expert", n), WIDE_COMPARISON, reward="speed2"))])
+        elif name == "human":
+            e = Experiment(name, "Diverse human-like demonstrations (paper Fig. 4 right)",
+                           [Condition("human-like demonstrations", cells(bag("human", n, style="human-like"),
+                                                                         WIDE_COMPARISON))])
+        else:  # minecraft
+            e = Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4)",
+                           gridworld=GridworldCell(preset.gridworld_seeds))
+        if conditions is not None:
+            e.conditions = [c for c in e.conditions if c.name in conditions]
+        e.conditions = [c for c in e.conditions if c.cells]
+        if e.conditions or (e.gridworld is not None and (methods is None and conditions is None)):
+            out.append(e)
+    used = {c.bag for e in out for c in e.cells}
+    return Grid(preset, {k: v for k, v in bags.items() if k in used}, out)

@@ -1,0 +1,212 @@
+"""Figures and tables of a reproduction run (``nac-repro``), read back from its cell folders.
+
+Learning curves follow the paper's figures: the mean greedy evaluation return over seeds, ±1 standard
+deviation shaded, x = updates on the demonstrations and then environment steps, with a vertical line
+where fine-tuning starts. Runs without demonstrations start at that line. Tables give the mean over
+seeds with a 95 % Student-t confidence interval, after the demonstrations and at the end.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nac_ros.experiments import Cell, Experiment, Grid
+from nac_ros.runlog import read_csv
+
+# Two-sided 95 % quantiles of Student's t by degrees of freedom (n seeds - 1); 1.96 beyond the table.
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def t95(df: int) -> float:
+    if df < 1:
+        return math.nan
+    keys = [k for k in _T95 if k <= df]
+    return _T95[max(keys)] if df <= 30 else 1.96  # the next smaller tabulated df: a slightly wider interval
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95 % confidence interval of the mean); the half-width is nan for one value."""
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan
+    if v.size == 1:
+        return float(v[0]), math.nan
+    return float(v.mean()), float(t95(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def fmt_ci(values: list[float]) -> str:
+    m, h = mean_ci(values)
+    if math.isnan(m):
+        return "–"
+    return f"{m:.1f}" if math.isnan(h) else f"{m:.1f} ± {h:.1f}"
+
+
+@dataclass
+class CellResult:
+    cell: Cell
+    curve_x: list[int]  # pretrain updates, then pretrain_updates + env steps
+    curve_y: list[float]
+    after_demos: float | None  # greedy return at the end of pretraining (None without demonstrations)
+    final: float  # final greedy evaluation (mean over its episodes)
+    demo_return: float
+    wall_s: float | None = None
+
+
+def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int) -> CellResult | None:
+    """The finished cell in ``cell_dir``, or None if it has not finished."""
+    res_path = cell_dir / "results.json"
+    if not res_path.exists():
+        return None
+    res = json.loads(res_path.read_text())
+    rows = [r for r in read_csv(cell_dir / "metrics.csv") if r["name"] == "charts/eval_return"]
+    xs, ys = [], []
+    for r in rows:
+        xs.append(int(r["update"]) if r["phase"] == "pretrain" else pretrain_offset + int(r["env_step"]))
+        ys.append(float(r["value"]))
+    pre = [float(r["value"]) for r in rows if r["phase"] == "pretrain" and int(r["update"]) == cell.pretrain_updates]
+    meta = cell_dir / "cell.json"
+    wall = json.loads(meta.read_text()).get("wall_s") if meta.exists() else None
+    return CellResult(cell, xs, ys, pre[-1] if pre else None, float(res["final_eval"]["mean_return"]),
+                      float(res["demonstrations"]["mean_return"]), wall)
+
+
+@dataclass
+class MethodSummary:
+    label: str
+    seeds: list[int] = field(default_factory=list)
+    after_demos: list[float] = field(default_factory=list)
+    final: list[float] = field(default_factory=list)
+    curves: list[tuple[list[int], list[float]]] = field(default_factory=list)
+    demo_return: float = math.nan
+
+
+def summarise(cells: list[Cell], results: dict[str, CellResult]) -> dict[str, MethodSummary]:
+    out: dict[str, MethodSummary] = {}
+    for c in cells:
+        s = out.setdefault(c.label, MethodSummary(c.label))
+        r = results.get(c.id)
+        if r is None:
+            continue
+        s.seeds.append(c.seed)
+        if r.after_demos is not None:
+            s.after_demos.append(r.after_demos)
+        s.final.append(r.final)
+        s.curves.append((r.curve_x, r.curve_y))
+        s.demo_return = r.demo_return
+    return out
+
+
+def mean_std_curve(curves: list[tuple[list[int], list[float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std over seeds at the x values every seed has."""
+    if not curves:
+        return np.array([]), np.array([]), np.array([])
+    common = sorted(set.intersection(*(set(x) for x, _ in curves)))
+    ys = np.array([[dict(zip(x, y))[v] for v in common] for x, y in curves])
+    return np.array(common), ys.mean(0), ys.std(0)
+
+
+def plot_experiment(exp: Experiment, results: dict[str, CellResult], pretrain_updates: int, path: Path,
+                    title_suffix: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(exp.conditions)
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.0), squeeze=False, sharey=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, cond in zip(axes[0], exp.conditions):
+        summaries = summarise(cond.cells, results)
+        for i, (label, s) in enumerate(summaries.items()):
+            x, m, sd = mean_std_curve(s.curves)
+            if x.size == 0:
+                continue
+            color = colors[i % len(colors)]
+            ls = "--" if "no demos" in label else "-"
+            ax.plot(x, m, ls, color=color, lw=1.6, label=f"{label} (n={len(s.curves)})")
+            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.15, lw=0)
+        demo = next((s.demo_return for s in summaries.values() if not math.isnan(s.demo_return)), math.nan)
+        if not math.isnan(demo):
+            ax.axhline(demo, color="gray", lw=1, ls=":", label="demonstrations")
+        ax.axvline(pretrain_updates, color="k", lw=1, ls="--")
+        ax.text(pretrain_updates, ax.get_ylim()[1], " fine-tuning starts", va="top", fontsize=7)
+        ax.set_title(f"{exp.name}: {cond.name}{title_suffix}", fontsize=10)
+        ax.set_xlabel("updates on demonstrations, then environment steps")
+        ax.set_ylabel("greedy evaluation return")
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def experiment_table(exp: Experiment, results: dict[str, CellResult]) -> str:
+    lines = ["| condition | method | after demonstrations | final (after fine-tuning) | seeds | demonstrations |",
+             "|---|---|---|---|---|---|"]
+    for cond in exp.conditions:
+        for label, s in summarise(cond.cells, results).items():
+            total = sum(1 for c in cond.cells if c.label == label)
+            after = fmt_ci(s.after_demos) if "no demos" not in label else "(no demonstrations)"
+            demo = "–" if math.isnan(s.demo_return) else f"{s.demo_return:.1f}"
+            lines.append(f"| {cond.name} | {label} | {after} | {fmt_ci(s.final)} | {len(s.final)}/{total} | {demo} |")
+    return "\n".join(lines)
+
+
+def gridworld_section(out: Path) -> str:
+    res = out / "results.json"
+    if not res.exists():
+        return "_not run yet_"
+    data = json.loads(res.read_text())
+    lines = [f"Short path {data['short_path']} steps, demonstrated long path {data['long_path']} steps.", "",
+             "| method | phase | reached goal | short path | long path |", "|---|---|---|---|---|"]
+    for method in dict.fromkeys(r["method"] for r in data["results"]):
+        rs = [r for r in data["results"] if r["method"] == method]
+        for key, phase in (("demos_only", "demonstrations only"), ("finetuned", "after fine-tuning")):
+            ph = [r[key] for r in rs]
+            lines.append(f"| {method} | {phase} | {sum(p['success'] for p in ph)}/{len(ph)} | "
+                         f"{sum(p['route'] == 'short' for p in ph)} | {sum(p['route'] == 'long' for p in ph)} |")
+    return "\n".join(lines)
+
+
+def write_report(grid: Grid, root: Path, results: dict[str, CellResult], cell_dirs: dict[str, Path],
+                 report_dir: Path) -> Path:
+    """``report_dir``: one PNG per experiment, report.md (tables + commands) and summary.json."""
+    report_dir.mkdir(parents=True, exist_ok=True)
+    p = grid.preset
+    md = [f"# nac-repro results: preset `{p.name}`", "",
+          f"{p.note}. Observations `{p.obs}`; per cell {p.pretrain_updates} updates on the demonstrations, then "
+          f"{p.online_steps} environment steps; greedy evaluation every {p.eval_interval} with "
+          f"{p.eval_episodes} episodes; demonstrations {p.demo_transitions} transitions, episodes of at most "
+          f"{p.time_limit} steps. Returns: mean over seeds ± 95 % t-interval; curves: mean ± 1 std.", ""]
+    summary: dict = {"preset": p.to_dict(), "experiments": {}}
+    for exp in grid.experiments:
+        md += [f"## {exp.name}", "", exp.question, ""]
+        if exp.gridworld is not None:
+            gdir = root / "cells" / exp.gridworld.id
+            md += [gridworld_section(gdir), ""]
+            if (gdir / "gridworld.png").exists():
+                (report_dir / "minecraft.png").write_bytes((gdir / "gridworld.png").read_bytes())
+                md += ["![minecraft](minecraft.png)", ""]
+            continue
+        png = report_dir / f"{exp.name}.png"
+        plot_experiment(exp, results, p.pretrain_updates, png, f" ({p.name})")
+        md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
+        summary["experiments"][exp.name] = {
+            cond.name: {label: {"seeds": s.seeds, "after_demos": s.after_demos, "final": s.final,
+                                "final_mean_ci95": mean_ci(s.final), "after_demos_mean_ci95": mean_ci(s.after_demos),
+                                "demo_return": s.demo_return}
+                        for label, s in summarise(cond.cells, results).items()}
+            for cond in exp.conditions}
+    md += ["## Commands", "", "Every cell's exact command is in its folder (`cell.json`, `command.json`, "
+           "`config.json`); one per kind:", ""]
+    cells = grid.cells
+    if cells:
+        c = cells[0]
+        md += ["```", " ".join(c.command(root / "bags" / c.bag, cell_dirs[c.id])), "```", ""]
+    (report_dir / "report.md").write_text("\n".join(md))
+    (report_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    return report_dir / "report.md"
