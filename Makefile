@@ -9,12 +9,14 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test bench bags sim-demo gridworld clean
+.PHONY: venv demo test bench bags sim-demo gridworld repro repro-pixels results clean
 
-$(BIN)/.installed: requirements.txt setup.py
+# The dev/test environment includes the optional Ray extra (requirements-ray.txt), so the tests cover
+# nac-repro's parallel path too; the package itself runs without it.
+$(BIN)/.installed: requirements.txt requirements-ray.txt setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -r requirements.txt
+	$(BIN)/python -m pip install -r requirements.txt -r requirements-ray.txt
 	$(BIN)/python -m pip install --no-deps --no-build-isolation -e .
 	touch $@
 
@@ -36,6 +38,21 @@ sim-demo: venv
 
 gridworld: venv
 	$(BIN)/nac-gridworld --seeds 5 --out runs/gridworld
+
+# The paper's experiments (docs/RESULTS.md): the whole grid on state observations (~1 h on 2 cores),
+# and the camera at scaled budgets for 30 % imperfect demonstrations. Rerunning resumes cell by cell.
+REPRO_SEEDS ?= 5
+repro: venv
+	$(BIN)/nac-repro --preset quick --seeds $(REPRO_SEEDS) --out runs/repro-quick
+
+repro-pixels: venv
+	$(BIN)/nac-repro --preset pixels --out runs/repro-pixels --experiments imperfect --conditions 30% \
+		--methods nac,dqfd,bc
+
+# Copies the reports' tables and figures into docs/results/ (committed; docs/RESULTS.md discusses them).
+results:
+	for p in quick pixels; do rm -rf docs/results/$$p; mkdir -p docs/results/$$p; \
+		cp runs/repro-$$p/report/*.md runs/repro-$$p/report/*.png runs/repro-$$p/report/*.json docs/results/$$p/; done
 
 test: venv
 	$(BIN)/python -m pytest -q test

@@ -159,6 +159,8 @@ class Learner:
                 bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'pretrain'):.3g}")
             if cfg.checkpoint_interval and self.updates % cfg.checkpoint_interval == 0:
                 self.save_checkpoint()
+        if eval_env is not None and cfg.eval_interval and self.updates % cfg.eval_interval != 0:
+            self._evaluate(eval_env, "pretrain")  # the curve always has the point where fine-tuning starts
         bar.close()
         self.save_checkpoint()
 

@@ -15,7 +15,7 @@ from nac_ros.bag_reader import read_bags
 from nac_ros.demos import STYLES, DemoConfig, record_demonstrations
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     d = DemoConfig()
     p = argparse.ArgumentParser(prog="nac-demos", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -32,7 +32,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-limit", type=int, default=d.time_limit, help="steps per episode")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default=d.storage)
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.out.exists():
         print(f"nac-demos: error: {args.out} already exists; refusing to overwrite it", file=sys.stderr)
         return 2

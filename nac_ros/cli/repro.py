@@ -107,12 +107,21 @@ def run_serial(bags: list[BagSpec], cells: list, root: Path, bar: tqdm) -> list[
 
 def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: str | None, jobs: int) -> list[dict]:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray's telemetry would leave this machine
+    if not address or address.rsplit(":", 1)[0] in ("127.0.0.1", "localhost", "[::1]"):
+        # Ray's single-machine switch: node IP 127.0.0.1, so its servers listen on the loopback interface
+        # only (by default they listen on every interface), and a driver finds a loopback-only head.
+        # Inherited by the workers it starts.
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    if address:
+        # Ray 2.60 clusters want a token (~/.ray/auth_token, or RAY_AUTH_TOKEN); a driver that only finds the
+        # file does not send it unless told to. RAY_AUTH_MODE=disabled for a cluster without tokens.
+        os.environ.setdefault("RAY_AUTH_MODE", "token")
     import ray
 
     if address:
         ray.init(address=address, log_to_driver=False)
     else:  # a private local instance on the loopback interface
-        ray.init(num_cpus=jobs, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False)
+        ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
     try:
         bag_task = ray.remote(num_cpus=1)(make_bag)
         cell_task = ray.remote(num_cpus=1)(run_cell)
@@ -132,11 +141,9 @@ def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: st
 
 
 def _have_ray() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None  # not imported: run_ray sets its environment first
 
 
 def _split(s: str | None) -> tuple[str, ...] | None:

@@ -1,0 +1,169 @@
+"""nac-repro: the experiment grid, its statistics, and real tiny runs (serial, resumed, through Ray)."""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nac_ros.cli import demos as demos_cli
+from nac_ros.cli import train as train_cli
+from nac_ros.experiments import EXPERIMENTS, PRESETS, build_grid
+from nac_ros.report import mean_ci, mean_std_curve, t95
+from rosgraph import ROOT
+
+TINY = ["--pretrain-steps", "150", "--online-steps", "120", "--demo-transitions", "120", "--eval-interval", "60",
+        "--eval-episodes", "1"]
+
+
+def nac_repro(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "nac_ros.cli.repro", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_quick_grid_covers_the_papers_experiments_once_per_cell(tmp_path):
+    grid = build_grid(PRESETS["quick"])
+    assert [e.name for e in grid.experiments] == list(EXPERIMENTS)
+    seeds = PRESETS["quick"].seeds
+    # 8 methods with demos + 3 without (Fig. 3); 3 methods x 3 more imperfection levels; 3 x 2 more amounts;
+    # 6 methods with speed^2; 6 with human-like demos: the expert bag's cells are shared, not repeated
+    assert len(grid.cells) == (11 + 9 + 6 + 6 + 6) * seeds
+    assert len({c.id for c in grid.cells}) == len(grid.cells)
+    shared = [e.name for e in grid.experiments if any(c.id == "expert_3000-nac-s0" for c in e.cells)]
+    assert shared == ["baselines", "imperfect", "amount"]
+    assert sorted(grid.bags) == ["expert_1500", "expert_300", "expert_3000", "human_3000", "p30_3000", "p50_3000",
+                                 "p80_3000"]
+    assert grid.bags["p80_3000"].corrupt == 0.8 and grid.bags["human_3000"].style == "human-like"
+    # every command is one the real CLIs accept, with the cell's budget and seed
+    for c in grid.cells:
+        args = train_cli.build_parser().parse_args(c.command(tmp_path / "bags" / c.bag, tmp_path / c.id)[1:])
+        assert args.seed == c.seed and args.online_steps == 2000 and args.obs == "state"
+        assert args.from_scratch == c.from_scratch
+        assert args.pretrain_steps == (None if c.from_scratch else 5000)
+        assert args.reward == ("speed2" if c.bag == "expert_3000" and c.reward == "speed2" else "bag")
+    for b in grid.bags.values():
+        args = demos_cli.build_parser().parse_args(b.command(tmp_path / b.name)[1:])
+        assert args.transitions == b.transitions and args.time_limit == 200
+    scratch = {c.label for c in grid.cells if c.from_scratch}
+    assert scratch == {"dqn (no demos)", "soft_q (no demos)", "pcl_r (no demos)"}
+
+
+def test_filters_and_errors():
+    grid = build_grid(PRESETS["pixels"], ("imperfect",), methods=("nac", "dqfd", "bc"), conditions=("30%",))
+    assert [c.id for c in grid.cells] == [f"p30_3000-{m}-s{s}" for m in ("nac", "dqfd", "bc") for s in range(3)]
+    assert all(c.obs == "pixels" for c in grid.cells) and list(grid.bags) == ["p30_3000"]
+    only_scratch = build_grid(PRESETS["quick"], ("baselines",), seeds=[0], methods=("dqn (no demos)",))
+    assert [c.id for c in only_scratch.cells] == ["expert_3000-dqn-scratch-s0"]
+    with pytest.raises(ValueError, match="unknown experiments"):
+        build_grid(PRESETS["quick"], ("fig9",))
+
+
+def test_confidence_interval_and_curves():
+    assert t95(2) == pytest.approx(4.303) and t95(100) == 1.96 and t95(25) == t95(20)
+    m, h = mean_ci([1.0, 2.0, 3.0])
+    assert m == 2.0 and h == pytest.approx(4.303 / math.sqrt(3))
+    assert math.isnan(mean_ci([5.0])[1])
+    x, mean, std = mean_std_curve([([0, 10, 20], [1.0, 2.0, 3.0]), ([0, 10], [3.0, 4.0])])
+    assert list(x) == [0, 10] and list(mean) == [2.0, 3.0] and list(std) == [1.0, 1.0]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro") / "serial"
+    args = ["--preset", "quick", "--out", out, "--experiments", "baselines", "--methods", "nac,dqn (no demos)",
+            "--seeds", "1", "--jobs", "1", *TINY]
+    res = nac_repro(*args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out, args, res
+
+
+def test_tiny_grid_runs_every_cell_and_writes_the_report(tiny_run):
+    out, _, res = tiny_run
+    assert "one at a time" in res.stdout and "3 done" in res.stdout  # the bag and two cells
+    for cid, scratch in (("expert_120-nac-s0", False), ("expert_120-dqn-scratch-s0", True)):
+        cell = json.loads((out / "cells" / cid / "cell.json").read_text())
+        assert cell["status"] == "done" and cell["cell"]["seed"] == 0 and cell["command"][0] == "nac-train"
+        assert ("--from-scratch" in cell["command"]) == scratch
+        cfg = json.loads((out / "cells" / cid / "config.json").read_text())
+        assert cfg["pretrain_updates"] == (0 if scratch else 150) and cfg["online_steps"] == 120
+        results = json.loads((out / "cells" / cid / "results.json").read_text())
+        assert results["from_scratch"] == scratch
+    bag = json.loads((out / "bags" / "expert_120.json").read_text())
+    assert bag["spec"]["transitions"] == 120 and bag["command"][0] == "nac-demos"
+    assert json.loads((out / "grid.json").read_text())["preset"]["pretrain_updates"] == 150
+    report = (out / "report" / "report.md").read_text()
+    assert "| expert demonstrations | nac |" in report and "| expert demonstrations | dqn (no demos) | (no " in report
+    assert (out / "report" / "baselines.png").stat().st_size > 10_000
+    summary = json.loads((out / "report" / "summary.json").read_text())
+    nac = summary["experiments"]["baselines"]["expert demonstrations"]["nac"]
+    final = json.loads((out / "cells" / "expert_120-nac-s0" / "results.json").read_text())["final_eval"]
+    assert nac["final"] == [final["mean_return"]] and len(nac["after_demos"]) == 1
+
+
+def test_rerun_keeps_finished_cells_and_resumes_an_interrupted_one(tiny_run):
+    out, args, _ = tiny_run
+    cell_dir = out / "cells" / "expert_120-nac-s0"
+    before = json.loads((cell_dir / "results.json").read_text())["final_eval"]
+    # as if killed after its last checkpoint but before finishing: the checkpoint stays, the results go
+    (cell_dir / "cell.json").unlink()
+    (cell_dir / "results.json").unlink()
+    res = nac_repro(*args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "1 done, 2 already finished" in res.stdout  # the bag and the other cell are kept
+    cell = json.loads((cell_dir / "cell.json").read_text())
+    assert cell["resumed"] and cell["command"][-1] == "--resume"
+    assert "resuming" in (cell_dir / "train.log").read_text()
+    assert json.loads((cell_dir / "results.json").read_text())["final_eval"] == before
+
+
+def test_bad_input_is_one_clear_line(tiny_run, tmp_path):
+    out, args, _ = tiny_run
+    res = nac_repro(*[a if a != "150" else "151" for a in args])  # a different budget in the same folder
+    assert res.returncode == 2 and "different preset or budget" in res.stderr and "Traceback" not in res.stderr
+    res = nac_repro("--out", tmp_path / "x", "--experiments", "fig9")
+    assert res.returncode == 2 and "unknown experiments ['fig9']" in res.stderr
+    res = nac_repro("--out", tmp_path / "x", "--conditions", "99%", "--experiments", "imperfect")
+    assert res.returncode == 2 and "no cells left" in res.stderr
+
+
+def test_ray_runs_cells_in_parallel_with_the_same_results(tiny_run, tmp_path):
+    pytest.importorskip("ray")
+    serial_out, args, _ = tiny_run
+    out = tmp_path / "ray"
+    ray_args = [str(out) if a == serial_out else a for a in args]
+    ray_args[ray_args.index("--jobs") + 1] = "2"
+    res = nac_repro(*ray_args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "Ray local, 2 at once" in res.stdout and "3 done" in res.stdout
+    for cid in ("expert_120-nac-s0", "expert_120-dqn-scratch-s0"):
+        a = json.loads((serial_out / "cells" / cid / "results.json").read_text())["final_eval"]
+        b = json.loads((out / "cells" / cid / "results.json").read_text())["final_eval"]
+        assert np.allclose(a["returns"], b["returns"]), cid  # seeded cells do not depend on where they ran
+
+
+def test_address_connects_to_a_running_ray_cluster(tiny_run, tmp_path):
+    """--address: the cells go to an existing Ray cluster (here a head on the loopback interface)."""
+    pytest.importorskip("ray")
+    head = subprocess.Popen([sys.executable, "-c", (
+        "import os, sys; os.environ['RAY_USAGE_STATS_ENABLED'] = '0'\n"
+        "os.environ['RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER'] = '0'  # a head on the loopback interface only\n"
+        "import ray\nctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)\n"
+        "print(ctx.address_info['gcs_address'], flush=True)\nsys.stdin.read()\nray.shutdown()")],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        address = head.stdout.readline().strip()
+        assert address.startswith("127.0.0.1:"), address
+        serial_out, args, _ = tiny_run
+        out = tmp_path / "cluster"
+        cluster_args = [str(out) if a == serial_out else a for a in args]
+        cluster_args[cluster_args.index("--jobs") + 1] = "2"
+        res = nac_repro(*cluster_args, "--address", address, "--methods", "dqn (no demos)", timeout=240)
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert f"Ray {address}" in res.stdout and "2 done" in res.stdout
+        a = json.loads((serial_out / "cells" / "expert_120-dqn-scratch-s0" / "results.json").read_text())
+        b = json.loads((out / "cells" / "expert_120-dqn-scratch-s0" / "results.json").read_text())
+        assert a["final_eval"]["returns"] == b["final_eval"]["returns"]
+    finally:
+        head.stdin.close()
+        head.wait(timeout=60)
