@@ -110,6 +110,20 @@ def mean_std_curve(curves: list[tuple[list[int], list[float]]]) -> tuple[np.ndar
     return np.array(common), ys.mean(0), ys.std(0)
 
 
+# One colour per method in every figure (the order of the paper's legend).
+METHOD_ORDER = ("nac", "nac_is", "dqfd", "dqn", "soft_q", "bc", "pcl", "pcl_r")
+
+
+def method_style(label: str) -> dict:
+    import matplotlib.pyplot as plt
+
+    colors = plt.get_cmap("tab10").colors
+    base = label.split(" ")[0]
+    i = METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER)
+    return {"color": colors[i % len(colors)], "ls": "--" if "no demos" in label else "-",
+            "lw": 2.2 if base == "nac" else 1.4}
+
+
 def plot_experiment(exp: Experiment, results: dict[str, CellResult], pretrain_updates: int, path: Path,
                     title_suffix: str = "") -> None:
     import matplotlib
@@ -118,28 +132,29 @@ def plot_experiment(exp: Experiment, results: dict[str, CellResult], pretrain_up
     import matplotlib.pyplot as plt
 
     n = len(exp.conditions)
-    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.0), squeeze=False, sharey=False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n + 2.2, 3.8), squeeze=False)
+    handles: dict[str, object] = {}
     for ax, cond in zip(axes[0], exp.conditions):
         summaries = summarise(cond.cells, results)
-        for i, (label, s) in enumerate(summaries.items()):
+        for label, s in summaries.items():
             x, m, sd = mean_std_curve(s.curves)
             if x.size == 0:
                 continue
-            color = colors[i % len(colors)]
-            ls = "--" if "no demos" in label else "-"
-            ax.plot(x, m, ls, color=color, lw=1.6, label=f"{label} (n={len(s.curves)})")
-            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.15, lw=0)
+            style = method_style(label)
+            (line,) = ax.plot(x, m, **style)
+            ax.fill_between(x, m - sd, m + sd, color=style["color"], alpha=0.13, lw=0)
+            handles.setdefault(label, line)
         demo = next((s.demo_return for s in summaries.values() if not math.isnan(s.demo_return)), math.nan)
         if not math.isnan(demo):
-            ax.axhline(demo, color="gray", lw=1, ls=":", label="demonstrations")
-        ax.axvline(pretrain_updates, color="k", lw=1, ls="--")
-        ax.text(pretrain_updates, ax.get_ylim()[1], " fine-tuning starts", va="top", fontsize=7)
-        ax.set_title(f"{exp.name}: {cond.name}{title_suffix}", fontsize=10)
-        ax.set_xlabel("updates on demonstrations, then environment steps")
-        ax.set_ylabel("greedy evaluation return")
-        ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
+            handles.setdefault("demonstrations", ax.axhline(demo, color="gray", lw=1, ls=":"))
+        handles.setdefault("fine-tuning starts", ax.axvline(pretrain_updates, color="k", lw=1, ls="-."))
+        seeds = max((len(s.curves) for s in summaries.values()), default=0)
+        ax.set_title(f"{exp.name}: {cond.name}{title_suffix}, {seeds} seeds", fontsize=10)
+        ax.set_xlabel("updates on demonstrations, then environment steps", fontsize=8)
+        ax.set_ylabel("greedy evaluation return", fontsize=8)
+        ax.tick_params(labelsize=8)
+    fig.legend(list(handles.values()), list(handles), loc="center right", fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1 - 2.0 / (4.6 * n + 2.2), 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 

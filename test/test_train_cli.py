@@ -162,3 +162,13 @@ def test_train_on_pixels_writes_a_cnn_policy(tmp_path, small_bag):
     assert policy.spec.mode == "pixels" and policy.spec.frame_stack == 4 and policy.spec.image_size == 84
     config = json.loads((run / "config.json").read_text())
     assert config["method"] == "dqfd" and config["network"] == "cnn"
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--device", "gpu"], "--device 'gpu' is not a torch device"),
+    (["--from-scratch", "--pretrain-steps", "10"], "--from-scratch has no demonstrations"),
+])
+def test_bad_option_is_one_clear_line(args, expected, tmp_path, small_bag):
+    out = nac_train("--bag", small_bag, "--obs", "state", "--out", tmp_path / "run", "--no-progress", *args)
+    assert out.returncode == 2 and expected in out.stderr and "Traceback" not in out.stderr, out.stderr
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()

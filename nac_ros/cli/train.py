@@ -46,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from-scratch", action="store_true",
                    help="no demonstrations: the bag only names the track and reward; no pretraining")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="torch device: auto (cuda when there is one), cpu, cuda, cuda:1")
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
@@ -58,6 +59,21 @@ def build_parser() -> argparse.ArgumentParser:
 def fail(msg: str) -> int:
     print(f"nac-train: error: {msg}", file=sys.stderr)
     return 2
+
+
+def resolve_device(name: str) -> str:
+    """--device: ``auto`` is cuda when torch sees a GPU; a named device must exist here."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except RuntimeError as exc:
+        raise ValueError(f"--device {name!r} is not a torch device ({exc})") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name!r}: torch sees no CUDA GPU on this machine")
+    return name
 
 
 def make_env(description: dict, obs: str, reward: str) -> TrackEnv:
@@ -132,7 +148,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")
     else:
         cfg = train_preset(args.preset, args.obs, method)
-        overrides = {"seed": args.seed, "progress": not args.no_progress}
+        try:
+            overrides = {"seed": args.seed, "progress": not args.no_progress, "device": resolve_device(args.device)}
+        except ValueError as exc:
+            return fail(str(exc))
         if args.pretrain_steps is not None:
             overrides["pretrain_updates"] = args.pretrain_steps
         if args.online_steps is not None:
@@ -163,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
               f"nac-train --bag ... --out {out} --resume", file=sys.stderr)
         return 130
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
-                     frame_stack=learner.frame_stack)
+                     frame_stack=learner.frame_stack, device=learner.device)
     learner.close()
     demo_return = float(np.mean(data.returns))
     metrics = read_csv(out / "metrics.csv")
