@@ -62,7 +62,8 @@ def make_bag(spec: BagSpec, root: Path) -> dict:
         return {"id": spec.name, "status": "failed", "rc": rc, "log": str(log)}
     partial.rename(final)
     (root / "bags" / f"{spec.name}.json").write_text(json.dumps(
-        {"spec": asdict(spec), "command": spec.command(final), "wall_s": wall}, indent=2) + "\n")
+        {"spec": asdict(spec), "command": spec.command(final), "written_as": str(partial), "wall_s": wall},
+        indent=2) + "\n")
     return {"id": spec.name, "status": "done", "wall_s": wall}
 
 
