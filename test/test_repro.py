@@ -167,3 +167,36 @@ def test_address_connects_to_a_running_ray_cluster(tiny_run, tmp_path):
     finally:
         head.stdin.close()
         head.wait(timeout=60)
+
+
+def test_ctrl_c_stops_running_cells_at_a_checkpoint_and_the_rerun_resumes_them(tmp_path):
+    """Ctrl-C (SIGINT to the terminal's process group) under Ray: the cell stops with a checkpoint
+    (Ray workers block SIGINT; nac-repro passes it on), the run exits 130, the same command resumes."""
+    pytest.importorskip("ray")
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "stopped"
+    args = ["--preset", "quick", "--out", out, "--experiments", "baselines", "--methods", "nac", "--seeds", "1",
+            "--jobs", "2", "--pretrain-steps", "4000", "--online-steps", "50", "--demo-transitions", "120",
+            "--eval-interval", "4000", "--eval-episodes", "1"]
+    proc = subprocess.Popen([sys.executable, "-m", "nac_ros.cli.repro", *map(str, args)], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    cell = out / "cells" / "expert_120-nac-s0"
+    deadline = time.time() + 120
+    while not (cell / "checkpoint.pt").exists() and time.time() < deadline:  # first checkpoint: update 1000
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stdout + stderr
+    assert "stopped with" in stderr and "resumes the rest" in stderr
+    record = json.loads((cell / "cell.json").read_text())
+    assert record["status"] == "stopped" and not (cell / "results.json").exists()
+    assert "nac-train: interrupted at update" in (cell / "train.log").read_text()
+    assert not (out / "STOP").exists()
+    res = nac_repro(*args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "resuming" in (cell / "train.log").read_text()
+    assert json.loads((cell / "cell.json").read_text())["status"] == "done"
+    assert json.loads((cell / "results.json").read_text())["pretrain_updates"] == 4000

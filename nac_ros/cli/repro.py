@@ -7,8 +7,10 @@
 
 Every bag is one ``nac-demos`` command and every cell one ``nac-train`` command (their exact argv,
 config, seed and budget are written in the cell's folder), so a single cell can be rerun by hand.
-Running the same command again resumes: finished cells are kept, an interrupted cell continues from its
-last checkpoint (``nac-train --resume``), a half-written bag is made again. With Ray installed
+Ctrl-C stops the running cells at once, each keeping its last checkpoint (a ``STOP`` file in ``--out``
+tells every worker, on every node); running the same command again resumes: finished cells are kept,
+a stopped cell continues from its last checkpoint (``nac-train --resume``), a half-written bag is made
+again. With Ray installed
 (``pip install -r requirements-ray.txt``) cells run in parallel on a local Ray instance, or on a
 cluster with ``--address`` (every node must see ``--out`` at the same path); without it they run one
 after the other.
@@ -19,6 +21,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -37,14 +40,35 @@ def _env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
-def _run(cmd: list[str], log: Path) -> tuple[int, float]:
+STOP_FILE = "STOP"  # in --out: asks every running cell, on any node, to stop at once (Ctrl-C writes it)
+
+
+def _default_sigint() -> None:
+    """In the child before exec: Ray workers ignore and block SIGINT, and a child inherits both."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _run(cmd: list[str], log: Path, stop: Path) -> tuple[int, float]:
+    """Run ``cmd`` with its output in ``log``; if ``stop`` appears, Ctrl-C it (nac-train keeps its last
+    checkpoint and exits 130) so that the next nac-repro resumes it."""
     exe = BIN / cmd[0]
     argv = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
     t0 = time.perf_counter()
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()
-        rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, env=_env()).returncode
+        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=_env(), preexec_fn=_default_sigint)
+        try:
+            while (rc := proc.poll()) is None:
+                if stop.exists():
+                    proc.send_signal(signal.SIGINT)
+                    rc = proc.wait(timeout=120)
+                    break
+                time.sleep(0.5)
+        except BaseException:  # the runner itself interrupted, or the wait above timed out
+            proc.kill()
+            raise
     return rc, time.perf_counter() - t0
 
 
@@ -57,9 +81,10 @@ def make_bag(spec: BagSpec, root: Path) -> dict:
     shutil.rmtree(partial, ignore_errors=True)
     partial.parent.mkdir(parents=True, exist_ok=True)
     log = root / "bags" / f"{spec.name}.log"
-    rc, wall = _run(spec.command(partial), log)
+    rc, wall = _run(spec.command(partial), log, root / STOP_FILE)
     if rc != 0:
-        return {"id": spec.name, "status": "failed", "rc": rc, "log": str(log)}
+        status = "stopped" if (root / STOP_FILE).exists() else "failed"
+        return {"id": spec.name, "status": status, "rc": rc, "log": str(log)}
     partial.rename(final)
     (root / "bags" / f"{spec.name}.json").write_text(json.dumps(
         {"spec": asdict(spec), "command": spec.command(final), "written_as": str(partial), "wall_s": wall},
@@ -70,8 +95,10 @@ def make_bag(spec: BagSpec, root: Path) -> dict:
 def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = None) -> dict:
     """One cell: skipped if finished, resumed if it has a checkpoint, otherwise started afresh."""
     out = root / "cells" / cell.id
-    if bag_status is not None and bag_status["status"] == "failed":
-        return {"id": cell.id, "status": "failed", "why": f"bag {bag_status['id']} failed"}
+    if bag_status is not None and bag_status["status"] != "done" and bag_status["status"] != "cached":
+        return {"id": cell.id, "status": bag_status["status"], "why": f"bag {bag_status['id']} {bag_status['status']}"}
+    if (root / STOP_FILE).exists():
+        return {"id": cell.id, "status": "stopped"}
     if (out / "cell.json").exists() and json.loads((out / "cell.json").read_text()).get("status") == "done":
         return {"id": cell.id, "status": "cached"}
     if isinstance(cell, GridworldCell):
@@ -85,8 +112,8 @@ def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = N
         else:
             shutil.rmtree(out, ignore_errors=True)  # died before its first checkpoint
     out.mkdir(parents=True, exist_ok=True)
-    rc, wall = _run(cmd, out / "train.log")
-    status = "done" if rc == 0 else "failed"
+    rc, wall = _run(cmd, out / "train.log", root / STOP_FILE)
+    status = "done" if rc == 0 else "stopped" if (root / STOP_FILE).exists() else "failed"
     record = {"id": cell.id, "status": status, "rc": rc, "wall_s": wall, "resumed": resumed, "command": cmd,
               "cell": asdict(cell), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     (out / "cell.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -132,10 +159,11 @@ def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: st
                                           for c in cells]
         results, pending = [], refs
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            results.append(ray.get(done[0]))
-            bar.set_postfix_str(f"{results[-1]['id']}: {results[-1]['status']}")
-            bar.update(1)
+            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)  # the timeout lets Ctrl-C in
+            for ref in done:
+                results.append(ray.get(ref))
+                bar.set_postfix_str(f"{results[-1]['id']}: {results[-1]['status']}")
+                bar.update(1)
         return results
     finally:
         ray.shutdown()
@@ -232,6 +260,16 @@ def main(argv: list[str] | None = None) -> int:
               f" -> {root}")
         bar = tqdm(total=len(bags) + len(cells), desc="cells", unit="cell", dynamic_ncols=True)
         t0 = time.perf_counter()
+        stop = root / STOP_FILE
+        stop.unlink(missing_ok=True)
+
+        def on_interrupt(signum, frame):  # first Ctrl-C: running cells checkpoint and stop, queued ones skip
+            stop.touch()
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # a second one stops at once
+            print("\nnac-repro: stopping: the running cells save a checkpoint (Ctrl-C again to abort)",
+                  file=sys.stderr)
+
+        signal.signal(signal.SIGINT, on_interrupt)
         try:
             if jobs > 1 or args.address:
                 results = run_ray(bags, cells, root, bar, args.address, jobs)
@@ -239,10 +277,17 @@ def main(argv: list[str] | None = None) -> int:
                 results = run_serial(bags, cells, root, bar)
         except KeyboardInterrupt:
             bar.close()
-            print(f"\nnac-repro: interrupted; finished cells are kept and the same command resumes the rest",
-                  file=sys.stderr)
+            print("nac-repro: aborted; finished cells are kept, the same command resumes the rest", file=sys.stderr)
             return 130
+        finally:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         bar.close()
+        if stop.exists():
+            stop.unlink()
+            done = sum(r["status"] in ("done", "cached") for r in results)
+            print(f"nac-repro: stopped with {done} of {len(results)} bags and cells finished; the same command "
+                  f"resumes the rest, each cell from its last checkpoint", file=sys.stderr)
+            return 130
         failed = [r for r in results if r["status"] == "failed"]
         print(f"ran {len(results)} bags and cells in {time.perf_counter() - t0:.0f} s: "
               f"{sum(r['status'] == 'done' for r in results)} done, "
