@@ -460,8 +460,10 @@ class ReplayBuffer:
         path = Path(path)
         meta = np.array([_FORMAT_VERSION, self.capacity, self.frame_stack, int(self.is_demo),
                          self._next_pos, int(self._episode_open), self._num_steps], dtype=np.int64)
+        used = min(self._next_pos, self.capacity)  # slots past it were never written: not saved
+        arrays = {k: a[:used] for k, a in self._arrays().items()}
         atomic_write(path, lambda f: np.savez(f, meta=meta, obs_shape=np.array(self.obs_shape, dtype=np.int64),
-                                              obs_dtype=np.array(self.obs_dtype.str), **self._arrays()))
+                                              obs_dtype=np.array(self.obs_dtype.str), **arrays))
 
     @classmethod
     def load(cls, path) -> "ReplayBuffer":
@@ -488,15 +490,20 @@ class ReplayBuffer:
                       frame_stack, is_demo=bool(is_demo))
         except (ValueError, TypeError) as e:
             raise ValueError(f"replay file {path} has invalid buffer settings: {e}") from e
-        for name, arr in buf._arrays().items():
-            if arrays[name].shape != arr.shape or arrays[name].dtype != arr.dtype:
-                raise ValueError(f"replay file {path}: array {name} has shape {arrays[name].shape} "
-                                 f"dtype {arrays[name].dtype}, expected {arr.shape} {arr.dtype}")
-            # Adopt the loaded array instead of copying it: no second multi-GB frame array in memory
-            # (the constructor's np.zeros pages were never touched).
-            setattr(buf, f"_{name}", arrays[name])
         if next_pos < 0:
             raise ValueError(f"replay file {path} has a negative write position {next_pos}")
+        used = min(next_pos, capacity)  # files hold the written slots only (older ones: all of them)
+        for name, arr in buf._arrays().items():
+            got = arrays[name]
+            if got.shape[:1] not in ((used,), (capacity,)) or got.shape[1:] != arr.shape[1:] or got.dtype != arr.dtype:
+                raise ValueError(f"replay file {path}: array {name} has shape {got.shape} dtype {got.dtype}, "
+                                 f"expected ({used} or {capacity}, ...) {arr.shape[1:]} {arr.dtype}")
+            if got.shape[0] == capacity:
+                # Adopt the loaded array instead of copying it: no second multi-GB frame array in memory
+                # (the constructor's np.zeros pages were never touched).
+                setattr(buf, f"_{name}", got)
+            else:
+                arr[:used] = got  # the rest of the lazily allocated zeros stays untouched
         buf._next_pos, buf._episode_open = next_pos, bool(episode_open)
         buf._num_steps = int(buf._has_step.sum())
         return buf

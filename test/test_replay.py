@@ -475,3 +475,23 @@ def test_stacks_match_gymnasium_frame_stack_observation():
     b = buf.all_transitions()
     assert np.array_equal(b.obs.numpy(), np.stack(expected_obs))
     assert np.array_equal(b.next_obs.numpy(), np.stack(expected_next))
+
+
+def test_save_writes_only_the_slots_in_use_and_reads_full_size_files_too(tmp_path):
+    big = ReplayBuffer(100_000, (84, 84), np.uint8, frame_stack=4)
+    obs = np.random.default_rng(0).integers(0, 255, (11, 84, 84), dtype=np.uint8)
+    big.add_episode(obs, list(range(10)), [1.0] * 10, terminated=True, truncated=False)
+    big.save(tmp_path / "partial.npz")
+    assert (tmp_path / "partial.npz").stat().st_size < 200_000  # 11 frames, not 100k (706 MB)
+    loaded = ReplayBuffer.load(tmp_path / "partial.npz")
+    assert loaded.capacity == 100_000 and len(loaded) == len(big)
+    r1, r2 = np.random.default_rng(1), np.random.default_rng(1)
+    assert torch.equal(big.sample(8, r1).obs, loaded.sample(8, r2).obs)
+    # a file written before this change holds every slot: it still loads
+    small = scalar_buffer(capacity=9, frame_stack=2)
+    add_steps(small, 1, 4, terminated=True)
+    meta = np.array([1, small.capacity, small.frame_stack, 0, small._next_pos, 0, small._num_steps], np.int64)
+    np.savez(tmp_path / "full.npz", meta=meta, obs_shape=np.array(small.obs_shape, np.int64),
+             obs_dtype=np.array(small.obs_dtype.str), **small._arrays())
+    again = ReplayBuffer.load(tmp_path / "full.npz")
+    assert again.all_transitions().obs.tolist() == small.all_transitions().obs.tolist()
