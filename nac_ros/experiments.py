@@ -108,6 +108,10 @@ class Cell:
         """The method as the figures name it."""
         return f"{self.method} (no demos)" if self.from_scratch else self.method
 
+    def argv(self, root: Path) -> list[str]:
+        """The command, for a run folder ``root`` (bags in root/bags, this cell in root/cells/<id>)."""
+        return self.command(root / "bags" / self.bag, root / "cells" / self.id)
+
     def command(self, bag_dir: Path, out: Path) -> list[str]:
         cmd = ["nac-train", "--bag", str(bag_dir), "--algo", self.method, "--obs", self.obs,
                "--reward", self.reward, "--preset", self.train_preset, "--seed", str(self.seed),
@@ -122,6 +126,9 @@ class GridworldCell:
 
     seeds: int
     id: str = "minecraft"
+
+    def argv(self, root: Path) -> list[str]:
+        return self.command(root / "cells" / self.id)
 
     def command(self, out: Path) -> list[str]:
         return ["nac-gridworld", "--seeds", str(self.seeds), "--jobs", "1", "--out", str(out)]

@@ -187,8 +187,7 @@ def gridworld_section(out: Path) -> str:
     return "\n".join(lines)
 
 
-def write_report(grid: Grid, root: Path, results: dict[str, CellResult], cell_dirs: dict[str, Path],
-                 report_dir: Path) -> Path:
+def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_dir: Path) -> Path:
     """``report_dir``: one PNG per experiment, report.md (tables + commands) and summary.json."""
     report_dir.mkdir(parents=True, exist_ok=True)
     p = grid.preset
@@ -218,10 +217,8 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], cell_di
             for cond in exp.conditions}
     md += ["## Commands", "", "Every cell's exact command is in its folder (`cell.json`, `command.json`, "
            "`config.json`); one per kind:", ""]
-    cells = grid.cells
-    if cells:
-        c = cells[0]
-        md += ["```", " ".join(c.command(root / "bags" / c.bag, cell_dirs[c.id])), "```", ""]
+    if grid.cells:
+        md += ["```", " ".join(grid.cells[0].argv(root)), "```", ""]
     (report_dir / "report.md").write_text("\n".join(md))
     (report_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     return report_dir / "report.md"

@@ -101,11 +101,11 @@ def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = N
         return {"id": cell.id, "status": "stopped"}
     if (out / "cell.json").exists() and json.loads((out / "cell.json").read_text()).get("status") == "done":
         return {"id": cell.id, "status": "cached"}
+    cmd = cell.argv(root)
     if isinstance(cell, GridworldCell):
         shutil.rmtree(out, ignore_errors=True)  # a minute of tables: rerun rather than resume
-        cmd, resumed = cell.command(out), False
+        resumed = False
     else:
-        cmd = cell.command(root / "bags" / cell.bag, out)
         resumed = (out / "checkpoint.pt").exists()
         if resumed:
             cmd.append("--resume")
@@ -240,8 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         for b in grid.bags.values():
             print(" ".join(b.command(root / "bags" / b.name)))
         for c in cells:
-            print(" ".join(c.command(root / "cells" / c.id) if isinstance(c, GridworldCell)
-                           else c.command(root / "bags" / c.bag, root / "cells" / c.id)))
+            print(" ".join(c.argv(root)))
         print(f"{len(grid.bags)} bags, {len(cells)} cells")
         return 0
     root.mkdir(parents=True, exist_ok=True)
@@ -297,10 +296,9 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
     from nac_ros.report import load_cell, write_report
 
-    dirs = {c.id: root / "cells" / c.id for c in grid.cells}
     results_by_id = {c.id: r for c in grid.cells
-                     if (r := load_cell(c, dirs[c.id], preset.pretrain_updates)) is not None}
-    report = write_report(grid, root, results_by_id, dirs, root / "report")
+                     if (r := load_cell(c, root / "cells" / c.id, preset.pretrain_updates)) is not None}
+    report = write_report(grid, root, results_by_id, root / "report")
     print(f"report: {report} ({len(results_by_id)}/{len(grid.cells)} training cells finished)")
     return 1 if failed else 0
 
