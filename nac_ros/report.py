@@ -54,7 +54,6 @@ class CellResult:
     after_demos: float | None  # greedy return at the end of pretraining (None without demonstrations)
     final: float  # final greedy evaluation (mean over its episodes)
     demo_return: float
-    wall_s: float | None = None
 
 
 def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int) -> CellResult | None:
@@ -69,10 +68,8 @@ def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int) -> CellResult | 
         xs.append(int(r["update"]) if r["phase"] == "pretrain" else pretrain_offset + int(r["env_step"]))
         ys.append(float(r["value"]))
     pre = [float(r["value"]) for r in rows if r["phase"] == "pretrain" and int(r["update"]) == cell.pretrain_updates]
-    meta = cell_dir / "cell.json"
-    wall = json.loads(meta.read_text()).get("wall_s") if meta.exists() else None
     return CellResult(cell, xs, ys, pre[-1] if pre else None, float(res["final_eval"]["mean_return"]),
-                      float(res["demonstrations"]["mean_return"]), wall)
+                      float(res["demonstrations"]["mean_return"]))
 
 
 @dataclass
@@ -175,15 +172,15 @@ def gridworld_section(out: Path) -> str:
     res = out / "results.json"
     if not res.exists():
         return "_not run yet_"
+    from nac_ros.cli.gridworld import load_results, phase_summary
+
     data = json.loads(res.read_text())
     lines = [f"Short path {data['short_path']} steps, demonstrated long path {data['long_path']} steps.", "",
              "| method | phase | reached goal | short path | long path |", "|---|---|---|---|---|"]
-    for method in dict.fromkeys(r["method"] for r in data["results"]):
-        rs = [r for r in data["results"] if r["method"] == method]
-        for key, phase in (("demos_only", "demonstrations only"), ("finetuned", "after fine-tuning")):
-            ph = [r[key] for r in rs]
-            lines.append(f"| {method} | {phase} | {sum(p['success'] for p in ph)}/{len(ph)} | "
-                         f"{sum(p['route'] == 'short' for p in ph)} | {sum(p['route'] == 'long' for p in ph)} |")
+    phase_names = {"demos only": "demonstrations only", "finetuned": "after fine-tuning"}
+    for row in phase_summary(load_results(data)):
+        lines.append(f"| {row['method']} | {phase_names[row['phase']]} | {row['success']}/{row['runs']} | {row['short']} | "
+                     f"{row['long']} |")
     return "\n".join(lines)
 
 

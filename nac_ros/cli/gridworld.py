@@ -102,14 +102,32 @@ def format_table(results: list[RunResult]) -> str:
         lines.append(f"{r.method:<7} {r.seed:>4}   {f'{d.route} ({d.length})':<18} {f'{f.route} ({f.length})':<18}")
     lines.append("")
     lines.append(f"{'method':<7} {'phase':<11} {'success':>8} {'short':>6} {'long':>6} {'mean length':>12}")
+    for row in phase_summary(results):
+        lines.append(f"{row['method']:<7} {row['phase']:<11} {row['success']:>5}/{row['runs']:<2} "
+                     f"{row['short']:>6} {row['long']:>6} {row['mean_length']:>12.1f}")
+    return "\n".join(lines)
+
+
+PHASES = (("demos only", "demos_only"), ("finetuned", "finetuned"))
+
+
+def phase_summary(results: list[RunResult]) -> list[dict]:
+    """Per method and phase: runs, successes, short / long routes and the mean greedy length."""
+    rows = []
     for method in dict.fromkeys(r.method for r in results):
         rs = [r for r in results if r.method == method]
-        for label, key in (("demos only", "demos_only"), ("finetuned", "finetuned")):
+        for label, key in PHASES:
             ph = [getattr(r, key) for r in rs]
-            lines.append(f"{method:<7} {label:<11} {sum(p.success for p in ph):>5}/{len(ph):<2} "
-                         f"{sum(p.route == 'short' for p in ph):>6} {sum(p.route == 'long' for p in ph):>6} "
-                         f"{np.mean([p.length for p in ph]):>12.1f}")
-    return "\n".join(lines)
+            rows.append({"method": method, "phase": label, "runs": len(ph), "success": sum(p.success for p in ph),
+                         "short": sum(p.route == "short" for p in ph), "long": sum(p.route == "long" for p in ph),
+                         "mean_length": float(np.mean([p.length for p in ph]))})
+    return rows
+
+
+def load_results(data: dict) -> list[RunResult]:
+    """The runs of a results.json written by main()."""
+    return [RunResult(r["method"], r["seed"], PhaseResult(**r["demos_only"]), PhaseResult(**r["finetuned"]),
+                      r["seconds"]) for r in data["results"]]
 
 
 def plot(results: list[RunResult], path: Path, short: int, long: int) -> None:
