@@ -68,8 +68,8 @@ def worker(mode: str, bag: Path) -> None:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    from nac_ros.bag_reader import read_bags
-    from nac_ros.replay import ReplayBuffer  # noqa: F401  (imported for the clock, used by to_replay)
+    from nac_ros.bags.reader import read_bags
+    from nac_ros.learning.replay import ReplayBuffer
 
     t0 = time.perf_counter()
     if mode == "bare":
@@ -82,7 +82,8 @@ def worker(mode: str, bag: Path) -> None:
         transitions = None
     else:
         data = read_bags([bag], obs=mode)
-        buf = data.to_replay(frame_stack=4 if mode == "pixels" else 1, release=True)
+        buf = ReplayBuffer.from_episodes(data.episodes, data.obs_shape, data.obs_dtype, 4 if mode == "pixels" else 1,
+                                         release=True)
         n, transitions = len(buf), data.transitions
     seconds = time.perf_counter() - t0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -1,8 +1,8 @@
 """Learner benchmark: Nature-CNN updates/s at batch 32 on 4 stacked 84×84 frames, side by side.
 
-* project: the real update path — a Batch sampled from nac_ros.replay (frame-stacked by index), then
-  nac_ros.learner.Learner.update: lr schedule, the method's loss from nac_ros.losses on
-  nac_ros.nets.NatureCNNQ, zero_grad, backward, gradient clip (cfg.grad_clip), Adam step.
+* project: the real update path — a Batch sampled from nac_ros.learning.replay (frame-stacked by index), then
+  nac_ros.learning.learner.Learner.update: lr schedule, the method's loss from nac_ros.learning.losses on
+  nac_ros.learning.nets.NatureCNNQ, zero_grad, backward, gradient clip (cfg.grad_clip), Adam step.
 * bare: a plain torch loop on a local copy of the Nature CNN doing the same forward/backward passes
   on a batch already in memory (no replay, no clip): DQN = online forward on s + target forward on s';
   NAC additionally a target forward on s (the entropy in V̂).
@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nac_ros.replay import ReplayBuffer
+from nac_ros.learning.replay import ReplayBuffer
 
 N_ACTIONS, K, SIZE, BATCH = 9, 4, 84, 32
 # Network passes of each method's online loss, mirrored by the bare loop: dqn/soft_q/bc (finetuned
@@ -116,10 +116,10 @@ def bare_update(passes: str, lr: float, gamma: float, alpha: float, b: dict) -> 
 
 def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) -> tuple[Callable[[], None], str]:
     """The project's update: replay sample → Learner.update (lr schedule, loss, backward, clip, Adam,
-    target sync) when nac_ros.learner is importable, else the same steps composed from nac_ros.losses."""
-    from nac_ros.config import LearnerConfig
-    from nac_ros.losses import method_spec
-    from nac_ros.nets import NatureCNNQ
+    target sync) when nac_ros.learning.learner is importable, else the same steps composed from nac_ros.learning.losses."""
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.losses import method_spec
+    from nac_ros.learning.nets import NatureCNNQ
 
     cfg = LearnerConfig(method=method, progress=False, tensorboard=False)
     spec = method_spec(method)
@@ -127,7 +127,7 @@ def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) 
     try:
         import gymnasium as gym
 
-        from nac_ros.learner import Learner
+        from nac_ros.learning.learner import Learner
     except ImportError:
         Learner = None
     if Learner is not None:
@@ -146,11 +146,11 @@ def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) 
         nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
 
-    return step, "losses + Adam (nac_ros.learner not importable)"
+    return step, "losses + Adam (nac_ros.learning.learner not importable)"
 
 
 def fallback_update(replay: ReplayBuffer, rng: np.random.Generator) -> Callable[[], None]:
-    """Until nac_ros.losses/nets exist: our replay + a plain DQN loss on the local Nature CNN."""
+    """Until nac_ros.learning.losses/nets exist: our replay + a plain DQN loss on the local Nature CNN."""
     net = BareNatureCNN()
     target = copy.deepcopy(net)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
@@ -241,12 +241,12 @@ def main() -> None:
     variants: dict[str, Callable[[], None]] = {}
     pairs: list[tuple[str, str]] = []  # (ours, reference) ratios to print
     try:
-        import nac_ros.losses  # noqa: F401  (the core engineer's module)
-        import nac_ros.nets  # noqa: F401
+        import nac_ros.learning.losses  # noqa: F401  (the core engineer's module)
+        import nac_ros.learning.nets  # noqa: F401
         have_losses = True
     except ImportError as e:
         have_losses = False
-        print(f"nac_ros.losses / nets not importable ({e}): timing our replay + a plain DQN loss instead")
+        print(f"nac_ros.learning.losses / nets not importable ({e}): timing our replay + a plain DQN loss instead")
     for method in args.methods.split(","):
         if method not in PASSES:
             raise SystemExit(f"--methods: {method!r} is not timed here; choose from {sorted(PASSES)} "

@@ -22,8 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def make_policy(path: Path) -> None:
     """A Nature-CNN policy with its initial weights: latency does not depend on training."""
-    from nac_ros.config import LearnerConfig
-    from nac_ros.learner import Learner, save_policy
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.policy import save_policy
     from sim.env import TrackEnv
 
     env = TrackEnv(obs_mode="pixels")
@@ -39,7 +40,7 @@ def percentiles(ms: list[float]) -> str:
 
 
 def bare_forward(path: Path, n: int) -> list[float]:
-    from nac_ros.policy import Policy
+    from nac_ros.learning.policy import Policy
 
     policy = Policy.from_checkpoint(path)
     frame = np.random.default_rng(0).integers(0, 256, (84, 84), dtype=np.uint8)
@@ -59,7 +60,7 @@ def across_processes(path: Path, n: int, env: dict) -> list[float]:
     from sensor_msgs.msg import Image
     from std_msgs.msg import UInt8
 
-    from nac_ros import topics
+    from nac_ros.bags import topics
     from nac_ros.nodes.qos import profile
 
     log = open(Path(tempfile.gettempdir()) / "bench_policy_node.log", "wb")

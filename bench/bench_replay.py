@@ -15,7 +15,7 @@ import time
 import numpy as np
 import torch
 
-from nac_ros.replay import ReplayBuffer
+from nac_ros.learning.replay import ReplayBuffer
 
 FRAME = (84, 84)
 K = 4

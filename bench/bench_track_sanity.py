@@ -15,10 +15,10 @@ import time
 import numpy as np
 import torch
 
-from nac_ros.config import track_state_config
-from nac_ros.evaluate import evaluate
-from nac_ros.learner import Learner
-from nac_ros.replay import ReplayBuffer
+from nac_ros.learning.config import track_state_config
+from nac_ros.learning.evaluate import evaluate
+from nac_ros.learning.learner import Learner
+from nac_ros.learning.replay import ReplayBuffer
 from sim.demonstrator import ScriptedExpert
 from sim.env import TrackEnv
 

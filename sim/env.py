@@ -4,7 +4,8 @@ Actions: ``Discrete(9)`` from sim/actions.py (``a = 3*steer + throttle``); ``ste
 action into a Twist set-point and calls :meth:`TrackEnv.step_twist`, which ROS users may call with any
 Twist. Observations: ``pixels`` (the forward camera, uint8 (H, W) mono8 or (H, W, 3) rgb8) or
 ``state`` (float32 vector, fields in :data:`STATE_FIELDS`, computed by :func:`state_observation`,
-a pure function of the track and the odometry). Frame stacking lives in sim/wrappers.py.
+a pure function of the track and the odometry). Frame stacking is the learner's
+(nac_ros/learning/policy.py ``FrameStacker``, the replay buffer), not the env's.
 
 Episode ends (TORCS practice, checked in this order after every step):
   terminated ``crash``      the car touched a wall or an obstacle during the step (damage = 1);

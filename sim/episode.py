@@ -1,4 +1,4 @@
-"""One recorded episode, in the shape ``nac_ros.replay.ReplayBuffer.add_episode`` takes."""
+"""One recorded episode, in the shape ``nac_ros.learning.replay.ReplayBuffer.add_episode`` takes."""
 from __future__ import annotations
 
 from dataclasses import dataclass

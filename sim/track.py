@@ -307,9 +307,6 @@ class Track:
     def lane_ratio(self, x: float, y: float) -> float:
         return self.query(x, y, 0.0).lane_ratio
 
-    def road_direction(self, x: float, y: float) -> float:
-        return self.frame(float(x), float(y)).road_yaw
-
     def heading_error(self, x: float, y: float, yaw: float) -> float:
         return self.query(x, y, yaw).heading_error
 

@@ -8,7 +8,7 @@ import rclpy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from nac_ros import topics
+from nac_ros.bags import topics
 from nac_ros.nodes.qos import profile
 
 parser = argparse.ArgumentParser()

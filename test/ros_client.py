@@ -18,7 +18,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import UInt8
 from std_srvs.srv import Trigger
 
-from nac_ros import topics
+from nac_ros.bags import topics
 from nac_ros.nodes.qos import profile
 
 

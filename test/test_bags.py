@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from nac_ros.bag_reader import BagError, read_bags
-from nac_ros.demos import DemoConfig, record_demonstrations
+from nac_ros.bags.reader import BagError, read_bags
+from nac_ros.bags.demos import DemoConfig, record_demonstrations
+from nac_ros.learning.replay import ReplayBuffer
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +58,7 @@ def test_summary_and_replay(demo_bag):
     data = read_bags(path, obs="pixels")
     text = data.summary()
     assert f"{data.transitions} transitions" in text and "straight+accelerate" in text
-    buf = data.to_replay(frame_stack=4)
+    buf = ReplayBuffer.from_episodes(data.episodes, data.obs_shape, data.obs_dtype, frame_stack=4)
     assert len(buf) == data.transitions
 
 
@@ -131,7 +132,7 @@ def test_topic_names_can_be_overridden(demo_bag, tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from nac_ros.bag_reader import BagTopics
+    from nac_ros.bags.reader import BagTopics
 
     path, rollout = demo_bag
     renamed = tmp_path / "renamed"
@@ -150,8 +151,9 @@ def test_release_moves_episodes_into_replay_keeping_statistics(demo_bag):
     path, _ = demo_bag
     data = read_bags([path], obs="pixels")
     n, mean_return, hist = data.transitions, data.returns.mean(), data.action_histogram().copy()
-    reference = read_bags([path], obs="pixels").to_replay(frame_stack=4)
-    buf = data.to_replay(frame_stack=4, release=True)
+    ref_data = read_bags([path], obs="pixels")
+    reference = ReplayBuffer.from_episodes(ref_data.episodes, ref_data.obs_shape, ref_data.obs_dtype, frame_stack=4)
+    buf = ReplayBuffer.from_episodes(data.episodes, data.obs_shape, data.obs_dtype, frame_stack=4, release=True)
     assert data.episodes == [] and len(buf) == len(reference) == n
     assert data.returns.mean() == mean_return and (data.action_histogram() == hist).all()
     batch, ref = buf.all_transitions(), reference.all_transitions()

@@ -8,9 +8,9 @@ import pytest
 import torch
 from torch import nn
 
-import nac_ros.checkpoint as ckpt
-from nac_ros.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from nac_ros.replay import ReplayBuffer
+import nac_ros.learning.checkpoint as ckpt
+from nac_ros.learning.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from nac_ros.learning.replay import ReplayBuffer
 
 
 def test_round_trip_network_optimizer_counters(tmp_path):

@@ -171,21 +171,31 @@ def test_step_twist_and_bad_input(state_env):
         state_env.reset(options={"lanes": 0})
 
 
-def test_frame_stack_wrapper_and_expert_under_it():
-    from sim.demonstrator import ScriptedExpert, rollout
-    from sim.wrappers import stack_frames
+def test_acting_frame_stack_matches_gymnasium_on_the_pixels_env():
+    """The one acting-side frame stack (nac_ros.learning.policy.FrameStacker) against Gymnasium's
+    FrameStackObservation(padding_type="reset") as the reference, on the real camera."""
+    from gymnasium.wrappers import FrameStackObservation
 
-    env = stack_frames(TrackEnv(obs_mode="pixels", time_limit=4), k=4)
+    from nac_ros.learning.policy import FrameStacker
+
+    reference = FrameStackObservation(TrackEnv(obs_mode="pixels", time_limit=4), 4, padding_type="reset")
+    env, stacker = TrackEnv(obs_mode="pixels", time_limit=4), FrameStacker(4)
+    want, _ = reference.reset(seed=0)
     obs, _ = env.reset(seed=0)
-    assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
-    assert all((obs[i] == obs[0]).all() for i in range(4))  # padded with the first frame
-    obs, *_ = env.step(STRAIGHT_ACCEL)
-    assert (obs[-1] != obs[0]).any()
-    stats = rollout(env, ScriptedExpert(seed=0), n_episodes=1, seed=0, record_poses=True)
-    assert stats[0]["length"] == 4 and len(stats[0]["poses"]) == 5
+    got = stacker.reset(obs)
+    assert got.shape == (4, 84, 84) and got.dtype == np.uint8
+    assert all((got[i] == got[0]).all() for i in range(4))  # padded with the first frame
+    assert (got == want).all()
+    for _ in range(3):
+        want, *_ = reference.step(STRAIGHT_ACCEL)
+        obs, *_ = env.step(STRAIGHT_ACCEL)
+        got = stacker.step(obs)
+        assert (got == want).all()
+    assert (got[-1] != got[0]).any()
     env.close()
+    reference.close()
     with pytest.raises(ValueError, match="k must be"):
-        stack_frames(TrackEnv(), k=0)
+        FrameStacker(0)
 
 
 def test_render_rgb_array_chase_view_shows_the_car():

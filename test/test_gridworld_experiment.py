@@ -2,7 +2,8 @@
 NAC takes the short path and DQfD keeps the long one — over several seeds."""
 import torch
 
-from nac_ros.cli import gridworld as X
+from nac_ros.cli import gridworld as cli
+from nac_ros.experiments import gridworld as X
 from sim import gridworld as G
 
 SEEDS = [0, 1, 2]
@@ -22,7 +23,7 @@ def test_nac_finds_the_short_path_dqfd_keeps_the_long_one():
 
 
 def test_cli_writes_table_png_and_configs(tmp_path, capsys):
-    rc = X.main(["--seeds", "1", "--out", str(tmp_path), "--online-steps", "200", "--jobs", "1"])
+    rc = cli.main(["--seeds", "1", "--out", str(tmp_path), "--online-steps", "200", "--jobs", "1"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "after finetuning" in out and "nac" in out and "dqfd" in out
@@ -34,7 +35,7 @@ def test_cli_rejects_a_map_without_a_path(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("SWG\n")
     try:
-        X.main(["--map", str(bad), "--out", str(tmp_path / "o")])
+        cli.main(["--map", str(bad), "--out", str(tmp_path / "o")])
     except SystemExit as e:
         assert e.code == 2
     assert "no path" in capsys.readouterr().err

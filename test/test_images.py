@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from nac_ros.images import ImageFormatError, convert_image, decode_image
+from nac_ros.bags.images import ImageFormatError, convert_image, decode_image
 from sim.camera import rgb_to_mono8
 
 

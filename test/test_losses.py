@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from nac_ros import config as C
-from nac_ros import losses as L
-from nac_ros import targets as T
-from nac_ros.batch import Batch, SequenceBatch
-from nac_ros.nets import TableQ
+from nac_ros.learning import config as C
+from nac_ros.learning import losses as L
+from nac_ros.learning import targets as T
+from nac_ros.learning.batch import Batch, SequenceBatch
+from nac_ros.learning.nets import TableQ
 
 ALPHA, GAMMA = 0.5, 0.9
 Q0 = np.array([[1.0, 0.5, 0.9], [0.2, -0.3, 0.4]])  # online table Q(s, a)
@@ -51,7 +51,7 @@ def grad(loss_fn, b, q=Q0, qt=QT, **kw):
     return net.table.grad.double().numpy(), {k: float(v.detach()) for k, v in terms.items()}
 
 
-# numpy reference formulas (independent of nac_ros.targets)
+# numpy reference formulas (independent of nac_ros.learning.targets)
 def v_np(q, alpha=ALPHA):
     m = q.max(-1, keepdims=True)
     return (m + alpha * np.log(np.exp((q - m) / alpha).sum(-1, keepdims=True)))[..., 0]

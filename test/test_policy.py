@@ -1,9 +1,9 @@
-"""nac_ros.policy: frame stacking like the replay buffer, greedy vs π_Q sampling."""
+"""nac_ros.learning.policy: frame stacking like the replay buffer, greedy vs π_Q sampling."""
 import numpy as np
 import torch
 
-from nac_ros.nets import MLPQ
-from nac_ros.policy import ObservationSpec, Policy
+from nac_ros.learning.nets import MLPQ
+from nac_ros.learning.policy import ObservationSpec, Policy
 
 
 class LastFrameMean(torch.nn.Module):

@@ -8,7 +8,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from rosgraph import log_has, ros_env, start_node, stop, wait_for
 
-from nac_ros.schema import stamp_ns
+from nac_ros.bags.schema import stamp_ns
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -16,9 +16,9 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 @pytest.fixture(scope="module")
 def pixel_policy(tmp_path_factory):
     """A Nature-CNN NAC policy pretrained briefly on an expert's pixel demonstrations."""
-    from nac_ros.config import LearnerConfig
-    from nac_ros.learner import Learner
-    from nac_ros.replay import ReplayBuffer
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.replay import ReplayBuffer
     from sim.demonstrator import ScriptedExpert
     from sim.env import TrackEnv
 
@@ -47,7 +47,7 @@ def pixel_policy(tmp_path_factory):
 
 
 def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pixel_policy):
-    from nac_ros.policy import Policy
+    from nac_ros.learning.policy import Policy
 
     env = ros_env()
     bag = tmp_path / "bag"

@@ -9,8 +9,8 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros import topics
-from nac_ros.bag_writer import spec_qos
+from nac_ros.bags import topics
+from nac_ros.bags.writer import spec_qos
 from rosgraph import ROOT, ros_env, start_node, stop, wait_for
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

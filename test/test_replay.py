@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from nac_ros.batch import Batch, SequenceBatch
-from nac_ros.replay import ReplayBuffer
+from nac_ros.learning.batch import Batch, SequenceBatch
+from nac_ros.learning.replay import ReplayBuffer
 
 
 def scalar_buffer(capacity=20, frame_stack=1, **kw) -> ReplayBuffer:

@@ -9,8 +9,8 @@ import pytest
 
 from nac_ros.cli import demos as demos_cli
 from nac_ros.cli import train as train_cli
-from nac_ros.experiments import EXPERIMENTS, PRESETS, build_grid
-from nac_ros.report import mean_ci, mean_std_curve, t95
+from nac_ros.experiments.grid import EXPERIMENTS, PRESETS, build_grid
+from nac_ros.experiments.report import mean_ci, mean_std_curve, t95
 from rosgraph import ROOT
 
 TINY = ["--pretrain-steps", "150", "--online-steps", "120", "--demo-transitions", "120", "--eval-interval", "60",

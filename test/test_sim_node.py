@@ -13,7 +13,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
 
-from nac_ros.schema import stamp_ns
+from nac_ros.bags.schema import stamp_ns
 from sim import actions
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

@@ -9,9 +9,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import bench_track_sanity as B  # noqa: E402  (the benchmark owns the demo recording and the random policy)
 
-from nac_ros.config import track_state_config  # noqa: E402
-from nac_ros.evaluate import evaluate  # noqa: E402
-from nac_ros.learner import Learner  # noqa: E402
+from nac_ros.learning.config import track_state_config  # noqa: E402
+from nac_ros.learning.evaluate import evaluate  # noqa: E402
+from nac_ros.learning.learner import Learner  # noqa: E402
 from sim.demonstrator import ScriptedExpert  # noqa: E402
 from sim.env import TrackEnv  # noqa: E402
 

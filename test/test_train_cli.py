@@ -9,7 +9,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.demos import DemoConfig, record_demonstrations
+from nac_ros.bags.demos import DemoConfig, record_demonstrations
 from rosgraph import ROOT, ros_env, start_node, stop
 
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -140,7 +140,7 @@ def test_train_then_policy_node_drives_the_sim(tmp_path, small_bag):
 WATCH_STEPS = """
 import json, time, rclpy
 from std_msgs.msg import String
-from nac_ros import topics
+from nac_ros.bags import topics
 from nac_ros.nodes.qos import profile
 rclpy.init(); node = rclpy.create_node("watch"); got = []
 node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: got.append(json.loads(m.data)), profile(topics.EPISODE_STEP))
@@ -152,7 +152,7 @@ print(json.dumps(got))
 
 
 def test_train_on_pixels_writes_a_cnn_policy(tmp_path, small_bag):
-    from nac_ros.policy import Policy
+    from nac_ros.learning.policy import Policy
 
     run = tmp_path / "px"
     out = nac_train("--bag", small_bag, "--obs", "pixels", "--algo", "dqfd", "--pretrain-steps", "20",

@@ -2,7 +2,7 @@
 
     nac-demos --out bags/expert_p30 --corrupt 0.3 --transitions 3000 --style expert --seed 0
 
-The bag has the schema recorder_node writes (nac_ros/demos.py), so nac-train and any rosbag2
+The bag has the schema recorder_node writes (nac_ros/bags/demos.py), so nac-train and any rosbag2
 reader treat it like a recording of sim_node driven by a human.
 """
 from __future__ import annotations
@@ -11,8 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from nac_ros.bag_reader import read_bags
-from nac_ros.demos import STYLES, DemoConfig, record_demonstrations
+from nac_ros.bags.reader import read_bags
+from nac_ros.bags.demos import STYLES, DemoConfig, record_demonstrations
 
 
 def build_parser() -> argparse.ArgumentParser:

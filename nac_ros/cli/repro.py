@@ -30,7 +30,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from nac_ros.experiments import EXPERIMENTS, PRESETS, BagSpec, Cell, GridworldCell, build_grid
+from nac_ros.experiments.grid import EXPERIMENTS, PRESETS, BagSpec, Cell, GridworldCell, build_grid
 
 BIN = Path(sys.executable).parent  # nac-demos / nac-train / nac-gridworld of this environment
 
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in failed:
             print(f"  FAILED {r['id']}: {r.get('why') or 'exit ' + str(r.get('rc'))}, log {r.get('log')}",
                   file=sys.stderr)
-    from nac_ros.report import load_cell, write_report
+    from nac_ros.experiments.report import load_cell, write_report
 
     results_by_id = {c.id: r for c in grid.cells
                      if (r := load_cell(c, root / "cells" / c.id, preset.pretrain_updates)) is not None}

@@ -14,16 +14,12 @@ import json
 import os
 import time
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # headless: files only
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
-
-from sim.demonstrator import ScriptedExpert, rollout  # noqa: E402
-from sim.env import TrackEnv  # noqa: E402
-from sim.track import Track, TrackConfig  # noqa: E402
+from nac_ros.experiments.figures import plot_topdown, save_frames
+from sim.demonstrator import ScriptedExpert, rollout
+from sim.env import TrackEnv
+from sim.track import Track, TrackConfig
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -43,43 +39,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.time_limit < 1 or args.frames < 1:
         ap.error("--time-limit and --frames must be >= 1")
     return args
-
-
-def plot_topdown(track: Track, trajectories: dict[str, list], path: str) -> None:
-    fig, ax = plt.subplots(figsize=(10, 5.2))
-    s = np.linspace(0, track.length, 400)
-    lines = ((track.wall_offset, "k", "-", 1.5), (-track.wall_offset, "k", "-", 1.5),  # walls
-             (track.config.lane_width, "0.5", "-", 0.8), (-track.config.lane_width, "0.5", "-", 0.8),  # edges
-             (0.0, "0.6", "--", 0.8))  # lane divider
-    for d, colour, ls, lw in lines:
-        pts = np.array([track.pose_at(si, d)[:2] for si in s] + [track.pose_at(0.0, d)[:2]])
-        ax.plot(pts[:, 0], pts[:, 1], color=colour, ls=ls, lw=lw)
-    for ob in track.obstacles:
-        ax.add_patch(Polygon(ob.corners(), closed=True, color="tab:orange"))
-    for label, poses in trajectories.items():
-        xy = np.array([q[:2] for q in poses])
-        ax.plot(xy[:, 0], xy[:, 1], lw=1.2, label=label)
-    ax.plot([0, 0], [-track.config.radius - track.config.lane_width, -track.config.radius + track.config.lane_width],
-            "r-", lw=2, label="start line")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"track seed {track.config.seed}: {track.length:.1f} m lap, {len(track.obstacles)} obstacles")
-    ax.legend(loc="center", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def save_frames(frames: list[np.ndarray], steps: list[int], path: str) -> None:
-    fig, axes = plt.subplots(1, len(frames), figsize=(1.6 * len(frames), 2.0))
-    for ax, img, k in zip(np.atleast_1d(axes), frames, steps):
-        ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
-        ax.set_title(f"t={k * 0.2:.1f}s", fontsize=8)
-        ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:

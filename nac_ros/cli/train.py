@@ -2,7 +2,7 @@
 
     nac-train --bag bags/demo_mixed --algo nac --obs state --out runs/demo
 
-Reads the bags (nac_ros/bag_reader.py), rebuilds the track they were recorded on from their
+Reads the bags (nac_ros/bags/reader.py), rebuilds the track they were recorded on from their
 ``track/description``, pretrains for ``--pretrain-steps`` updates on the demonstrations, fine-tunes
 for ``--online-steps`` environment steps in that track (paper Alg. 1), evaluates greedily against
 the demonstrations' own mean return, and leaves in ``--out``: ``policy.pt`` (for policy_node),
@@ -19,10 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nac_ros.bag_reader import BagError, BagTopics, read_bags
-from nac_ros.config import METHODS, TRAIN_PRESETS, train_preset
-from nac_ros.evaluate import evaluate
-from nac_ros.runlog import read_csv
+from nac_ros.bags.reader import BagError, BagTopics, read_bags
+from nac_ros.experiments.figures import plot_learning_curve
+from nac_ros.learning.config import METHODS, TRAIN_PRESETS, train_preset
+from nac_ros.learning.evaluate import evaluate
+from nac_ros.learning.runlog import read_csv
 from sim.env import TrackEnv
 from sim.track import Track, TrackConfig
 
@@ -88,31 +89,6 @@ def make_env(description: dict, obs: str, reward: str) -> TrackEnv:
                     image_size=int(camera.get("width", 84)))
 
 
-def plot_learning_curve(metrics: list[dict], pretrain_updates: int, demo_return: float, title: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [r for r in metrics if r["name"] == "charts/eval_return"]
-    x = [r["update"] if r["phase"] == "pretrain" else pretrain_updates + r["env_step"] for r in rows]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(x, [r["value"] for r in rows], marker="o", label="greedy evaluation (mean return)")
-    online = [r for r in metrics if r["name"] == "charts/episodic_return" and r["phase"] == "online"]
-    if online:
-        ax.plot([pretrain_updates + r["env_step"] for r in online], [r["value"] for r in online], ".", alpha=0.4,
-                label="fine-tuning episodes")
-    ax.axvline(pretrain_updates, color="k", lw=1, ls="--", label="fine-tuning starts")
-    ax.axhline(demo_return, color="tab:green", lw=1, ls=":", label="demonstrations (mean return)")
-    ax.set_xlabel("updates on demonstrations, then environment steps")
-    ax.set_ylabel("episode return")
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     method = ALGO_ALIASES.get(args.algo, args.algo)
@@ -140,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyError, TypeError, ValueError) as exc:
         return fail(f"{args.bag[0]}: track description cannot be used: {exc}")
 
-    from nac_ros.learner import Learner  # torch import after argument and bag checks
+    from nac_ros.learning.learner import Learner  # torch import after argument and bag checks
+    from nac_ros.learning.replay import ReplayBuffer
 
     if args.resume:
         learner = Learner.resume(out, env.observation_space, env.action_space.n)
@@ -170,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         (out / "command.json").write_text(json.dumps({"argv": sys.argv if argv is None else ["nac-train", *argv],
                                                       "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
         learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
-    demos = None if args.from_scratch else data.to_replay(frame_stack=learner.frame_stack, release=True)
+    demos = None if args.from_scratch else ReplayBuffer.from_episodes(
+        data.episodes, data.obs_shape, data.obs_dtype, learner.frame_stack, is_demo=True, release=True)
     try:
         if demos is not None:  # the bag is not held twice (release=True)
             learner.fit(demos, eval_env=eval_env)
@@ -192,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         "method": cfg.method, "obs": args.obs, "reward": reward_kind, "seed": cfg.seed,
         "from_scratch": bool(args.from_scratch),
         "pretrain_updates": cfg.pretrain_updates, "online_steps": cfg.online_steps,
-        "demonstrations": {"episodes": len(data.episodes), "transitions": data.transitions,
+        "demonstrations": {"episodes": len(data.returns), "transitions": data.transitions,
                            "mean_return": demo_return, "std_return": float(np.std(data.returns))},
         "final_eval": {"episodes": cfg.eval_episodes, "mean_return": final.mean_return,
                        "std_return": final.std_return, "mean_length": final.mean_length, "returns": final.returns},

@@ -29,13 +29,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String, UInt8
 
-from nac_ros import topics
-from nac_ros.checkpoint import CheckpointError
-from nac_ros.images import ImageFormatError, convert_image
+from nac_ros.bags import topics
+from nac_ros.learning.checkpoint import CheckpointError
+from nac_ros.bags.images import ImageFormatError, convert_image
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
-from nac_ros.policy import Policy
-from nac_ros.schema import stamp_ns
+from nac_ros.learning.policy import Policy
+from nac_ros.bags.schema import stamp_ns
 from sim import actions
 from sim.car import yaw_from_quaternion
 from sim.env import state_observation

@@ -1,4 +1,4 @@
-"""rclpy QoS profiles for the QoS kinds of ``nac_ros/topics.py`` and their rosbag2 form."""
+"""rclpy QoS profiles for the QoS kinds of ``nac_ros/bags/topics.py`` and their rosbag2 form."""
 from __future__ import annotations
 
 from rclpy.qos import (
@@ -10,7 +10,7 @@ from rclpy.qos import (
 )
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
-from nac_ros.topics import TopicSpec
+from nac_ros.bags.topics import TopicSpec
 
 
 def profile(spec: TopicSpec) -> QoSProfile:

@@ -2,7 +2,7 @@
 
 Serialized CDR is passed through untouched (raw subscriptions). Each topic is subscribed as soon as
 it appears in the graph, with a QoS compatible with all its publishers (like ``ros2 bag record``),
-and their offered QoS profiles are written to the bag. The project's own topics (nac_ros/topics.py)
+and their offered QoS profiles are written to the bag. The project's own topics (nac_ros/bags/topics.py)
 have fixed types and QoS, so they are subscribed at start-up, before any publisher appears. Messages are stamped with the node clock at
 receipt — sim time, since this node defaults to ``use_sim_time:=true`` (messages that arrive before
 the first ``/clock`` are stamped 0).
@@ -10,7 +10,7 @@ the first ``/clock`` are stamped 0).
 Parameters:
   output (string, required)   bag folder to create; an existing path is refused, never overwritten
   storage (string, "mcap")    "mcap" or "sqlite3"
-  topics (string[])           topics to record; default: everything training needs (nac_ros/topics.py)
+  topics (string[])           topics to record; default: everything training needs (nac_ros/bags/topics.py)
   discovery_period (double, 0.5)  seconds between graph scans for the topics not yet subscribed
 
 Ctrl-C or SIGTERM closes the bag, which then reads back with any rosbag2 reader.
@@ -25,8 +25,8 @@ from rclpy.node import Node
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros import topics
-from nac_ros.bag_writer import spec_qos
+from nac_ros.bags import topics
+from nac_ros.bags.writer import spec_qos
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile, subscription_profile, to_rosbag_qos
 
@@ -92,7 +92,7 @@ class RecorderNode(Node):
         for topic in sorted(set(self.wanted) - set(self.connections)):
             spec = self._known_spec(topic)
             if spec is not None:
-                # One of ours: type and QoS are fixed (nac_ros/topics.py), so subscribe at once and
+                # One of ours: type and QoS are fixed (nac_ros/bags/topics.py), so subscribe at once and
                 # miss nothing a publisher sends after it matches.
                 msgtype, offered, bag_qos = spec.msgtype, [profile(spec)], [spec_qos(spec)]
             else:

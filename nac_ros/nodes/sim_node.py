@@ -1,7 +1,7 @@
 """sim_node: the PyBullet track world (sim/env.py) on the ROS graph.
 
 Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
-``track/description`` (nac_ros/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
+``track/description`` (nac_ros/bags/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
 ``cmd_action``: an index received with a Twist that it matches is recorded in ``episode/step``
 as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule. In
 lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives first waits up to
@@ -40,7 +40,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32, String, UInt8
 from std_srvs.srv import Trigger
 
-from nac_ros import schema, topics
+from nac_ros.bags import schema, topics
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions

@@ -27,7 +27,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import UInt8
 
-from nac_ros import topics
+from nac_ros.bags import topics
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions

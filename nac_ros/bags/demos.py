@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from nac_ros import schema
-from nac_ros.bag_writer import DemoBagWriter
+from nac_ros.bags import schema
+from nac_ros.bags.writer import DemoBagWriter
 from sim import actions
 from sim.demonstrator import ScriptedExpert
 from sim.env import TrackEnv

@@ -58,7 +58,7 @@ def step_record(
     angular_z: float, reward: float, reward_kind: str, info: dict, terminated: bool, truncated: bool,
     behaviour_prob: float | None = None,
 ) -> dict:
-    """The ``episode/step`` JSON object (field list: ``nac_ros.topics.EPISODE_STEP_FIELDS``)."""
+    """The ``episode/step`` JSON object (field list: ``nac_ros.bags.topics.EPISODE_STEP_FIELDS``)."""
     if not 0 <= int(action) < actions.NUM_ACTIONS:
         raise ValueError(f"action must be 0..{actions.NUM_ACTIONS - 1}, got {action}")
     extra = {} if behaviour_prob is None else {"behaviour_prob": float(behaviour_prob)}

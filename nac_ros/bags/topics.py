@@ -34,6 +34,11 @@ class TopicSpec:
     qos: QosKind
     depth: int
 
+    @property
+    def absolute(self) -> str:
+        """The name as a bag recorded in the root namespace holds it (``/odom``)."""
+        return "/" + self.name.lstrip("/")
+
 
 IMAGE = TopicSpec("camera/image_raw", "sensor_msgs/msg/Image", "sensor_data", 5)
 ODOM = TopicSpec("odom", "nav_msgs/msg/Odometry", "reliable", 10)
@@ -67,9 +72,3 @@ EPISODE_STEP_FIELDS = (
     # demonstrator knows its policy); absent when a human or another policy drove
 )
 
-
-def by_name(name: str) -> TopicSpec:
-    for spec in ALL_TOPICS:
-        if spec.name == name:
-            return spec
-    raise KeyError(f"unknown nac_ros topic {name!r}; known: {[s.name for s in ALL_TOPICS]}")

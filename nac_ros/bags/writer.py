@@ -1,6 +1,6 @@
 """Write demonstration bags in-process (no DDS), in exactly the schema recorder_node records.
 
-Same topics, types and QoS (nac_ros/topics.py), same message contents (nac_ros/schema.py), and the
+Same topics, types and QoS (nac_ros/bags/topics.py), same message contents (nac_ros/bags/schema.py), and the
 timestamps the recorder would give them when it listens to the lock-step sim: each message is
 stamped with the sim time at which it is published — observation and commands at t, the step's
 reward and ``episode/step`` at t + 0.2 s, the latched track description at 0.
@@ -15,7 +15,7 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros import schema, topics
+from nac_ros.bags import schema, topics
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 _ZERO = QosTime(0, 0)
@@ -55,7 +55,7 @@ class DemoBagWriter:
         self._last_clock_ns = -1
         self.connections = {
             spec.name: self.writer.add_connection(
-                "/" + spec.name.lstrip("/"), spec.msgtype, typestore=self.typestore, offered_qos_profiles=[spec_qos(spec)]
+                spec.absolute, spec.msgtype, typestore=self.typestore, offered_qos_profiles=[spec_qos(spec)]
             )
             for spec in (topics.TRACK_DESCRIPTION, topics.CLOCK, topics.IMAGE, topics.ODOM, topics.CMD_ACTION,
                          topics.CMD_VEL, topics.REWARD, topics.EPISODE_STEP)

@@ -25,18 +25,16 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from nac_ros import checkpoint as ckpt
-from nac_ros import targets
-from nac_ros.batch import Batch, SequenceBatch
-from nac_ros.config import LearnerConfig, config_from_dict
-from nac_ros.evaluate import FrameStacker, evaluate, obs_tensor
-from nac_ros.losses import method_spec
-from nac_ros.nets import make_q_network
-from nac_ros.replay import ReplayBuffer
-from nac_ros.runlog import RunLogger, truncate_csv
-
-CHECKPOINT_FORMAT = 1
-
+from nac_ros.learning import checkpoint as ckpt
+from nac_ros.learning import targets
+from nac_ros.learning.batch import Batch, SequenceBatch
+from nac_ros.learning.config import LearnerConfig, config_from_dict
+from nac_ros.learning.evaluate import evaluate
+from nac_ros.learning.losses import method_spec
+from nac_ros.learning.nets import q_network_from_kwargs
+from nac_ros.learning.policy import CHECKPOINT_FORMAT, FrameStacker, obs_tensor, save_policy
+from nac_ros.learning.replay import ReplayBuffer
+from nac_ros.learning.runlog import RunLogger, truncate_csv
 
 def obs_spec(space: gym.Space) -> tuple[tuple, np.dtype, int | None]:
     """(obs_shape, obs_dtype, n_states) of one observation as the env returns it."""
@@ -68,7 +66,7 @@ class Learner:
         self.frame_stack = frame_stack
         self.net_kwargs = dict(network=cfg.network, obs_shape=list(self.obs_shape), n_actions=self.n_actions,
                                n_states=self.n_states, frame_stack=frame_stack, mlp_hidden=list(cfg.mlp_hidden))
-        self.q_net = _build(self.net_kwargs).to(self.device)
+        self.q_net = q_network_from_kwargs(self.net_kwargs).to(self.device)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
         params = self.q_net.parameters()
         if cfg.optimizer == "sgd":
@@ -305,27 +303,3 @@ class Learner:
 
     def close(self) -> None:
         self.logger.close()
-
-
-def _build(net_kwargs: dict) -> nn.Module:
-    kw = dict(net_kwargs)
-    return make_q_network(kw.pop("network"), tuple(kw.pop("obs_shape")), kw.pop("n_actions"),
-                          n_states=kw.pop("n_states"), frame_stack=kw.pop("frame_stack"),
-                          mlp_hidden=tuple(kw.pop("mlp_hidden")))
-
-
-def save_policy(path: str | Path, q_net: nn.Module, net_kwargs: dict, cfg: LearnerConfig) -> None:
-    """The network alone (what policy_node needs): weights, how to build it, and the run's config."""
-    ckpt.save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "net_kwargs": net_kwargs,
-                                "q_net": q_net.state_dict(), "config": cfg.to_dict()})
-
-
-def load_policy(path: str | Path, device: str = "cpu") -> tuple[nn.Module, LearnerConfig]:
-    """(Q network in eval mode, its LearnerConfig) from a ``policy.pt`` or ``checkpoint.pt``."""
-    state = ckpt.load_checkpoint(path, map_location=device)
-    missing = {"net_kwargs", "q_net", "config"} - set(state)
-    if missing:
-        raise ValueError(f"{path} is not a nac_ros policy (lacks {sorted(missing)})")
-    net = _build(state["net_kwargs"]).to(device)
-    net.load_state_dict(state["q_net"])
-    return net.eval(), config_from_dict(state["config"])

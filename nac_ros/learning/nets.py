@@ -85,3 +85,11 @@ def make_q_network(network: str, obs_shape: tuple, n_actions: int, *, n_states: 
             raise ValueError(f"network 'cnn' needs square (H, W) frames, got obs_shape {obs_shape}")
         return NatureCNNQ(frame_stack, n_actions, int(obs_shape[0]))
     raise ValueError(f"network must be 'cnn', 'mlp' or 'table', got {network!r}")
+
+
+def q_network_from_kwargs(net_kwargs: dict) -> nn.Module:
+    """The network of a checkpoint's ``net_kwargs`` (what :class:`nac_ros.learning.learner.Learner` records)."""
+    kw = dict(net_kwargs)
+    return make_q_network(kw.pop("network"), tuple(kw.pop("obs_shape")), kw.pop("n_actions"),
+                          n_states=kw.pop("n_states"), frame_stack=kw.pop("frame_stack"),
+                          mlp_hidden=tuple(kw.pop("mlp_hidden")))

@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nac_ros.batch import Batch, SequenceBatch
-from nac_ros.checkpoint import atomic_write
+from nac_ros.learning.batch import Batch, SequenceBatch
+from nac_ros.learning.checkpoint import atomic_write
 
 _FORMAT_VERSION = 1
 # Rejection sampling draws uniform slots and keeps sampleable ones; after this many rounds
@@ -98,18 +98,25 @@ class ReplayBuffer:
 
     @classmethod
     def from_episodes(cls, episodes, obs_shape: tuple, obs_dtype: np.dtype, frame_stack: int = 1,
-                      is_demo: bool = True) -> "ReplayBuffer":
-        """A buffer sized exactly for ``episodes`` (one slot per observation) holding all of them.
+                      is_demo: bool = True, release: bool = False) -> "ReplayBuffer":
+        """A buffer sized exactly for ``episodes`` (one slot per observation) holding all of them —
+        the one way episodes (of a bag, the grid world's demonstrator, ...) become a replay buffer.
 
         Each episode needs ``observations, actions, rewards, terminated, truncated`` and optionally
         ``behaviour_probs`` attributes (e.g. ``sim.episode.Episode``). Default: a demo buffer.
+        ``release=True`` empties the list ``episodes`` while it fills the buffer, so a large bag is not
+        held twice in memory.
         """
-        episodes = list(episodes)
+        if not release:
+            episodes = list(episodes)
+        elif not isinstance(episodes, list):
+            raise TypeError(f"release=True needs the list of episodes to empty, got {type(episodes).__name__}")
         if not episodes:
             raise ValueError("episodes is empty: a buffer needs at least one episode")
         capacity = sum(len(ep.observations) for ep in episodes)
         buf = cls(max(capacity, 2), obs_shape, obs_dtype, frame_stack, is_demo=is_demo)
-        for ep in episodes:
+        for k in range(len(episodes)):
+            ep = episodes.pop(0) if release else episodes[k]
             buf.add_episode(ep.observations, ep.actions, ep.rewards, bool(ep.terminated), bool(ep.truncated),
                             getattr(ep, "behaviour_probs", None))
         return buf

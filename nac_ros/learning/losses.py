@@ -1,6 +1,6 @@
 """One loss per method: ``loss(batch, q_net, target_net, cfg) -> {"loss": total, <named terms>...}``.
 
-All targets come from :mod:`nac_ros.targets`. Squared errors are ``1/2 (x - target)^2`` so that the
+All targets come from :mod:`nac_ros.learning.targets`. Squared errors are ``1/2 (x - target)^2`` so that the
 autograd gradient is exactly the paper's ``grad Q (Q - Q̂)``; the gradient clip (10) bounds big steps.
 Which loss a method uses in each phase, how it explores and how it uses demonstrations after
 pretraining is the :data:`METHODS` table at the bottom.
@@ -14,9 +14,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nac_ros import targets
-from nac_ros.batch import Batch, SequenceBatch
-from nac_ros.config import LearnerConfig
+from nac_ros.learning import targets
+from nac_ros.learning.batch import Batch, SequenceBatch
+from nac_ros.learning.config import LearnerConfig
 
 Terms = dict[str, torch.Tensor]
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from nac_ros.batch import Batch
+from nac_ros.learning.batch import Batch
 
 
 def soft_value(q: torch.Tensor, alpha: float) -> torch.Tensor:

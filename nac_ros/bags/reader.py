@@ -39,8 +39,9 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.images import ImageFormatError, convert_image
-from nac_ros.schema import stamp_ns
+from nac_ros.bags import topics
+from nac_ros.bags.images import ImageFormatError, convert_image
+from nac_ros.bags.schema import stamp_ns
 from sim import actions
 from sim.car import yaw_from_quaternion
 from sim.env import state_observation
@@ -58,32 +59,37 @@ class BagError(ValueError):
     """A bag that cannot be turned into demonstrations; the message names the file and the problem."""
 
 
+# What a bag is read from: each BagTopics field is one of topics.py's topics (name and type fixed there).
+READ_TOPICS = {
+    "image": topics.IMAGE,
+    "odom": topics.ODOM,
+    "cmd_vel": topics.CMD_VEL,
+    "cmd_action": topics.CMD_ACTION,
+    "reward": topics.REWARD,
+    "episode_step": topics.EPISODE_STEP,
+    "track": topics.TRACK_DESCRIPTION,
+}
+EXPECTED_TYPES = {key: spec.msgtype for key, spec in READ_TOPICS.items()}
+
+
 @dataclass(frozen=True)
 class BagTopics:
     """Topic names to read (override for bags recorded under other names or namespaces)."""
 
-    image: str = "/camera/image_raw"
-    odom: str = "/odom"
-    cmd_vel: str = "/cmd_vel"
-    cmd_action: str = "/cmd_action"
-    reward: str = "/reward"
-    episode_step: str = "/episode/step"
-    track: str = "/track/description"
-
-
-EXPECTED_TYPES = {
-    "image": "sensor_msgs/msg/Image",
-    "odom": "nav_msgs/msg/Odometry",
-    "cmd_vel": "geometry_msgs/msg/Twist",
-    "cmd_action": "std_msgs/msg/UInt8",
-    "reward": "std_msgs/msg/Float32",
-    "episode_step": "std_msgs/msg/String",
-    "track": "std_msgs/msg/String",
-}
+    image: str = topics.IMAGE.absolute
+    odom: str = topics.ODOM.absolute
+    cmd_vel: str = topics.CMD_VEL.absolute
+    cmd_action: str = topics.CMD_ACTION.absolute
+    reward: str = topics.REWARD.absolute
+    episode_step: str = topics.EPISODE_STEP.absolute
+    track: str = topics.TRACK_DESCRIPTION.absolute
 
 
 @dataclass
 class DemoDataset:
+    """The episodes of one or more bags, with statistics taken when it was read: they stay valid when
+    the episodes are moved into a replay buffer (``ReplayBuffer.from_episodes(..., release=True)``)."""
+
     episodes: list[Episode]
     obs_mode: str
     obs_shape: tuple[int, ...]
@@ -91,55 +97,36 @@ class DemoDataset:
     reward: str  # "bag" or the recomputed kind
     track_description: dict | None
     sources: list[str] = field(default_factory=list)
+    transitions: int = field(init=False)
+    returns: np.ndarray = field(init=False, repr=False)
+    episode_lengths: np.ndarray = field(init=False, repr=False)
+    episode_ends: dict[str, int] = field(init=False)
+    actions: np.ndarray = field(init=False, repr=False)  # histogram over the 9 actions
 
-    # (transitions, returns, action histogram) once the episodes were moved into a replay buffer
-    _stats: tuple | None = field(default=None, init=False, repr=False)
-
-    @property
-    def transitions(self) -> int:
-        return self._stats[0] if self._stats else sum(len(ep) for ep in self.episodes)
-
-    @property
-    def returns(self) -> np.ndarray:
-        return self._stats[1] if self._stats else np.array([ep.episode_return for ep in self.episodes])
+    def __post_init__(self) -> None:
+        self.episode_lengths = np.array([len(ep) for ep in self.episodes])
+        self.transitions = int(self.episode_lengths.sum())
+        self.returns = np.array([ep.episode_return for ep in self.episodes])
+        self.episode_ends = dict(Counter("terminated" if ep.terminated else "truncated" for ep in self.episodes))
+        self.actions = np.zeros(actions.NUM_ACTIONS, dtype=np.int64)
+        for ep in self.episodes:
+            self.actions += np.bincount(ep.actions, minlength=actions.NUM_ACTIONS)
 
     def action_histogram(self) -> np.ndarray:
-        if self._stats:
-            return self._stats[2]
-        counts = np.zeros(actions.NUM_ACTIONS, dtype=np.int64)
-        for ep in self.episodes:
-            counts += np.bincount(ep.actions, minlength=actions.NUM_ACTIONS)
-        return counts
+        return self.actions
 
     def summary(self) -> str:
-        ret = self.returns
-        ends = Counter("terminated" if ep.terminated else "truncated" for ep in self.episodes)
-        hist = self.action_histogram()
+        ret, hist = self.returns, self.actions
         total = max(int(hist.sum()), 1)
         lines = [
-            f"dataset: {len(self.sources)} bag(s), {len(self.episodes)} episodes, {self.transitions} transitions, "
+            f"dataset: {len(self.sources)} bag(s), {len(self.returns)} episodes, {self.transitions} transitions, "
             f"obs={self.obs_mode} {self.obs_shape}, reward={self.reward}",
-            f"  episode ends: {dict(ends)}",
+            f"  episode ends: {self.episode_ends}",
             f"  return: mean {ret.mean():.2f}  std {ret.std():.2f}  min {ret.min():.2f}  max {ret.max():.2f}",
-            f"  episode length: mean {np.mean([len(e) for e in self.episodes]):.1f}",
+            f"  episode length: mean {self.episode_lengths.mean():.1f}",
             "  actions: " + "  ".join(f"{actions.ACTION_NAMES[a]} {100 * hist[a] / total:.1f}%" for a in range(len(hist))),
         ]
         return "\n".join(lines)
-
-    def to_replay(self, frame_stack: int = 1, release: bool = False):
-        """A demonstration replay buffer holding exactly these episodes. ``release=True`` moves them
-        (the dataset keeps only its statistics), so a large bag is not held twice in memory."""
-        from nac_ros.replay import ReplayBuffer
-
-        if not release:
-            return ReplayBuffer.from_episodes(self.episodes, self.obs_shape, self.obs_dtype, frame_stack, is_demo=True)
-        self._stats = (self.transitions, self.returns, self.action_histogram())
-        buf = ReplayBuffer(max(sum(len(ep.observations) for ep in self.episodes), 2), self.obs_shape, self.obs_dtype,
-                           frame_stack, is_demo=True)
-        while self.episodes:
-            ep = self.episodes.pop(0)
-            buf.add_episode(ep.observations, ep.actions, ep.rewards, ep.terminated, ep.truncated, ep.behaviour_probs)
-        return buf
 
 
 @dataclass

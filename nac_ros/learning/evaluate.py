@@ -1,44 +1,13 @@
-"""Greedy evaluation: mean return of argmax_a Q(s, a) over N episodes, plus the acting-side frame stack."""
+"""Greedy evaluation: mean return of argmax_a Q(s, a) over N episodes."""
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import nn
 
-
-class FrameStacker:
-    """The last ``k`` observations for acting, stacked like the replay buffer does (the first frame of
-    an episode repeated at its start). With ``k == 1`` observations pass through unchanged."""
-
-    def __init__(self, k: int):
-        if k < 1:
-            raise ValueError(f"frame stack k must be >= 1, got {k}")
-        self.k = k
-        self._frames: deque = deque(maxlen=k)
-
-    def reset(self, obs) -> np.ndarray:
-        self._frames.clear()
-        for _ in range(self.k):
-            self._frames.append(np.asarray(obs))
-        return self.current()
-
-    def step(self, obs) -> np.ndarray:
-        self._frames.append(np.asarray(obs))
-        return self.current()
-
-    def current(self) -> np.ndarray:
-        return self._frames[-1] if self.k == 1 else np.stack(self._frames)
-
-
-def obs_tensor(obs: np.ndarray, device: str | torch.device = "cpu") -> torch.Tensor:
-    """One observation -> a batch of one, keeping its dtype (int cells stay int64)."""
-    arr = np.asarray(obs)
-    if arr.dtype.kind in "iu" and arr.ndim == 0:
-        arr = arr.astype(np.int64)
-    return torch.as_tensor(arr, device=device).unsqueeze(0)
+from nac_ros.learning.policy import FrameStacker, obs_tensor
 
 
 @torch.no_grad()

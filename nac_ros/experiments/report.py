@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from nac_ros.experiments import Cell, Experiment, Grid
-from nac_ros.runlog import read_csv
+from nac_ros.experiments.figures import pyplot
+from nac_ros.experiments.gridworld import load_results, phase_summary
+from nac_ros.experiments.grid import Cell, Experiment, Grid
+from nac_ros.learning.runlog import read_csv
 
 # Two-sided 95 % quantiles of Student's t by degrees of freedom (n seeds - 1); 1.96 beyond the table.
 _T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
@@ -112,8 +114,7 @@ METHOD_ORDER = ("nac", "nac_is", "dqfd", "dqn", "soft_q", "bc", "pcl", "pcl_r")
 
 
 def method_style(label: str) -> dict:
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     colors = plt.get_cmap("tab10").colors
     base = label.split(" ")[0]
     i = METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER)
@@ -123,11 +124,7 @@ def method_style(label: str) -> dict:
 
 def plot_experiment(exp: Experiment, results: dict[str, CellResult], pretrain_updates: int, path: Path,
                     title_suffix: str = "") -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     n = len(exp.conditions)
     fig, axes = plt.subplots(1, n, figsize=(4.6 * n + 2.2, 3.8), squeeze=False)
     handles: dict[str, object] = {}
@@ -172,8 +169,6 @@ def gridworld_section(out: Path) -> str:
     res = out / "results.json"
     if not res.exists():
         return "_not run yet_"
-    from nac_ros.cli.gridworld import load_results, phase_summary
-
     data = json.loads(res.read_text())
     lines = [f"Short path {data['short_path']} steps, demonstrated long path {data['long_path']} steps.", "",
              "| method | phase | reached goal | short path | long path |", "|---|---|---|---|---|"]
