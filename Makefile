@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# DDS stays on this machine (shared/DESIGN.md); tests pick their own ROS_DOMAIN_ID per process.
+# DDS stays on this machine (docs/ARCHITECTURE.md); tests pick their own ROS_DOMAIN_ID per process.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= 42
 

@@ -1,7 +1,7 @@
 """The 9 discrete actions and their Twist semantics — the one module that owns them.
 
 Index ``a = 3*steer + throttle`` with steer 0=left, 1=straight, 2=right and
-throttle 0=accelerate, 1=hold, 2=brake (shared/DESIGN.md).
+throttle 0=accelerate, 1=hold, 2=brake (docs/ARCHITECTURE.md).
 
 Twist semantics (REP-103): ``linear.x`` is the desired forward speed in m/s (a set-point),
 ``angular.z`` the desired yaw rate in rad/s, positive = left. Accelerate/brake move the speed

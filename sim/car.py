@@ -4,7 +4,7 @@ Scale: the world is built around pybullet_data's ``racecar/racecar.urdf`` at its
 1/10-scale RC car (0.46 m long, 0.29 m wide, wheelbase 0.325 m, wheel radius 0.05 m) — so all track
 dimensions are real metres for that car (lanes 0.8 m wide) and no ``globalScaling`` is needed.
 
-Drive controller (tracks a Twist set-point, shared/DESIGN.md): the commanded wheel speed ramps
+Drive controller (tracks a Twist set-point, docs/ARCHITECTURE.md): the commanded wheel speed ramps
 towards ``linear_x`` with at most ``max_accel`` (speeding up) or ``max_brake`` (slowing down) m/s²
 and is applied to the two rear wheel joints as velocity motors (rear-wheel drive; the front wheels
 roll freely: braking them too would cost the steering its grip); the steering hinges get the bicycle-model

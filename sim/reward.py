@@ -1,4 +1,4 @@
-"""The two driving rewards, as pure functions (shared/DESIGN.md), so a recorded bag can be re-rewarded.
+"""The two driving rewards, as pure functions (docs/ARCHITECTURE.md), so a recorded bag can be re-rewarded.
 
 * ``lane`` (the paper's TORCS reward, footnote in Sec. 5.1):
   ``r = (1 − d)·(cos θ − |sin θ| − lane_ratio)·speed + d·(−10)``

@@ -1,4 +1,4 @@
-"""Reward values at hand-computed inputs and poses (shared/DESIGN.md formulas)."""
+"""Reward values at hand-computed inputs and poses (docs/ARCHITECTURE.md formulas)."""
 import math
 
 import pytest

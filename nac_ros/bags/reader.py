@@ -171,6 +171,21 @@ def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topi
 
 
 def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int):
+    present = _check_topics(reader, path, obs, reward, names)
+    decoded = _collect(reader, path, names, names.episode_step in present, image_size)
+    ctx = _Context(path, obs, reward, decoded.images, decoded.odoms, _track_of(decoded.description, path))
+    if decoded.records:
+        episodes = _lossless(ctx, decoded.records)
+    else:
+        episodes = _by_arrival(ctx, sorted(decoded.arrivals, key=lambda a: a[0]))
+    if not episodes:
+        raise BagError(f"{path}: no complete transition in the bag")
+    return episodes, decoded.description
+
+
+def _check_topics(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics) -> dict[str, str]:
+    """The bag's topics (name -> type), after checking that the ones this read needs are there, with
+    the expected types, and that the observation topic is not empty (before decoding anything)."""
     present = {c.topic: c.msgtype for c in reader.connections}
     listing = ", ".join(f"{t} [{m}]" for t, m in sorted(present.items())) or "no topics"
     for key, msgtype in EXPECTED_TYPES.items():
@@ -181,7 +196,7 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
     need = [obs_topic] + ([names.odom, names.track] if obs == "state" else [])
     if reward != "bag":
         need += [names.odom, names.track]
-    if names.episode_step not in present:
+    if names.episode_step not in present:  # by arrival: commands and rewards come from their own topics
         if names.cmd_vel not in present and names.cmd_action not in present:
             need.append(f"{names.cmd_vel} or {names.cmd_action}")
         if reward == "bag" and names.reward not in present:
@@ -191,71 +206,86 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
         raise BagError(f"{path}: required topic(s) missing: {', '.join(missing)}; the bag has: {listing}")
     if sum(c.msgcount for c in reader.connections if c.topic == obs_topic) == 0:
         raise BagError(f"{path}: topic {obs_topic} has no messages (empty bag?)")
+    return present
 
+
+@dataclass
+class _Decoded:
+    """What one pass over a bag's messages gives: observations by header stamp (a repeated stamp keeps
+    its first message), arrivals in message order for the by-arrival rule, step records, description."""
+
+    images: dict[int, np.ndarray] = field(default_factory=dict)
+    odoms: dict[int, _Odom] = field(default_factory=dict)
+    arrivals: list[tuple[int, str, object]] = field(default_factory=list)  # (bag time, kind, value)
+    records: list[dict] = field(default_factory=list)
+    description: dict | None = None
+    image_format: tuple[int, int, str] | None = None  # (width, height, encoding) of the first image
+
+    def add_image(self, path: Path, msg, t: int, image_size: int) -> None:
+        fmt = (msg.width, msg.height, msg.encoding)
+        if self.image_format is None:
+            self.image_format = fmt
+        elif fmt != self.image_format:
+            first = self.image_format
+            raise BagError(f"{path}: images of inconsistent size: {first[0]}x{first[1]} "
+                           f"{first[2]} first, then {fmt[0]}x{fmt[1]} {fmt[2]} at {t} ns")
+        stamp = stamp_ns(msg.header)
+        if stamp not in self.images:  # decode each frame once, however often it was sent
+            try:
+                self.images[stamp] = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data,
+                                                   size=image_size, target="mono8")
+            except ImageFormatError as exc:
+                raise BagError(f"{path}: image at {t} ns: {exc}") from exc
+        self.arrivals.append((t, "obs_image", stamp))
+
+    def add_odom(self, msg, t: int) -> None:
+        stamp = stamp_ns(msg.header)
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        self.odoms.setdefault(stamp, _Odom(p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x))
+        self.arrivals.append((t, "obs_odom", stamp))
+
+
+def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, image_size: int) -> _Decoded:
+    """Decode the topics this read uses, in one pass in bag order."""
     wanted = {getattr(names, k) for k in EXPECTED_TYPES}
-    if names.episode_step in present:  # lossless rule: commands and rewards are in the records
+    if lossless:  # lossless rule: commands and rewards are in the records
         wanted -= {names.cmd_vel, names.cmd_action, names.reward}
-    images: dict[int, np.ndarray] = {}
-    odoms: dict[int, _Odom] = {}
-    arrivals: list[tuple[int, str, object]] = []  # (bag time, topic, decoded) for the by-arrival rule
-    records: list[dict] = []
-    description = None
-    image_format = None
+    got = _Decoded()
     connections = [c for c in reader.connections if c.topic in wanted]
     for conn, t, raw in reader.messages(connections=connections):
         msg = reader.deserialize(raw, conn.msgtype)
         topic = conn.topic
         if topic == names.image:
-            fmt = (msg.width, msg.height, msg.encoding)
-            if image_format is None:
-                image_format = fmt
-            elif fmt != image_format:
-                raise BagError(f"{path}: images of inconsistent size: {image_format[0]}x{image_format[1]} "
-                               f"{image_format[2]} first, then {fmt[0]}x{fmt[1]} {fmt[2]} at {t} ns")
-            stamp = stamp_ns(msg.header)
-            if stamp not in images:
-                try:
-                    images[stamp] = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data,
-                                                  size=image_size, target="mono8")
-                except ImageFormatError as exc:
-                    raise BagError(f"{path}: image at {t} ns: {exc}") from exc
-            arrivals.append((t, "obs_image", stamp))
+            got.add_image(path, msg, t, image_size)
         elif topic == names.odom:
-            stamp = stamp_ns(msg.header)
-            p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            odoms.setdefault(stamp, _Odom(p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x))
-            arrivals.append((t, "obs_odom", stamp))
+            got.add_odom(msg, t)
         elif topic == names.episode_step:
-            try:
-                records.append(json.loads(msg.data))
-            except json.JSONDecodeError as exc:
-                raise BagError(f"{path}: {topic} message at {t} ns is not JSON: {exc}") from exc
+            got.records.append(_json(path, f"{topic} message at {t} ns", msg.data))
         elif topic == names.track:
-            try:
-                description = json.loads(msg.data)
-            except json.JSONDecodeError as exc:
-                raise BagError(f"{path}: {topic} is not JSON: {exc}") from exc
+            got.description = _json(path, topic, msg.data)
         elif topic == names.cmd_vel:
-            arrivals.append((t, "cmd_vel", (msg.linear.x, msg.angular.z)))
+            got.arrivals.append((t, "cmd_vel", (msg.linear.x, msg.angular.z)))
         elif topic == names.cmd_action:
-            arrivals.append((t, "cmd_action", int(msg.data)))
+            got.arrivals.append((t, "cmd_action", int(msg.data)))
         elif topic == names.reward:
-            arrivals.append((t, "reward", float(msg.data)))
+            got.arrivals.append((t, "reward", float(msg.data)))
+    return got
 
-    track = None
-    if description is not None:
-        try:
-            track = Track.from_description(description)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise BagError(f"{path}: track description cannot be used: {exc}") from exc
-    ctx = _Context(path, obs, reward, images, odoms, track)
-    if records:
-        episodes = _lossless(ctx, records)
-    else:
-        episodes = _by_arrival(ctx, sorted(arrivals, key=lambda a: a[0]))
-    if not episodes:
-        raise BagError(f"{path}: no complete transition in the bag")
-    return episodes, description
+
+def _json(path: Path, what: str, text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise BagError(f"{path}: {what} is not JSON: {exc}") from exc
+
+
+def _track_of(description: dict | None, path: Path) -> Track | None:
+    if description is None:
+        return None
+    try:
+        return Track.from_description(description)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BagError(f"{path}: track description cannot be used: {exc}") from exc
 
 
 @dataclass
@@ -352,99 +382,154 @@ def _lossless(ctx: _Context, records: list[dict]) -> list[Episode]:
 
 def _by_arrival(ctx: _Context, arrivals: list[tuple[int, str, object]]) -> list[Episode]:
     """``arrivals`` in bag order: (bag time, kind, value); positions in this list order events."""
-    obs_kind = "obs_image" if ctx.obs == "pixels" else "obs_odom"
-    obs_pos = [i for i, (_, k, _) in enumerate(arrivals) if k == obs_kind]
-    odom_pos = [i for i, (_, k, _) in enumerate(arrivals) if k == "obs_odom"]
-    reward_pos = [i for i, (_, k, _) in enumerate(arrivals) if k == "reward"]
-    twists = [i for i, (_, k, _) in enumerate(arrivals) if k == "cmd_vel"]
-    indices = [i for i, (_, k, _) in enumerate(arrivals) if k == "cmd_action"]
-    if not twists and not indices:
+    index = _ArrivalIndex(ctx, arrivals)
+    _check_arrivals(ctx, index)
+    commands = _pair_commands(arrivals, index)
+    ep = _EpisodeBuilder(ctx)
+    for k, (pos, twist, action) in enumerate(commands):
+        hi = commands[k + 1][0] if k + 1 < len(commands) else None
+        latest = index.last_before(index.obs_kind, pos)
+        nxt = index.first_between(index.obs_kind, pos, hi)  # the observation this command produced
+        if latest is None or nxt is None:
+            ep.close()  # no observation before it, or none before the next command: skipped, the episode ends
+            continue
+        if ep.chain is not None and latest != ep.chain and _reset_between(index, ep.chain, latest):
+            ep.close()  # the car jumped: the sim was reset between the two commands
+        if ep.chain is None:
+            ep.open(ctx.observation(arrivals[latest][2], 0.0))
+        action, linear_x = _command_action(twist, action, ep.prev_linear)
+        ep.prev_linear = linear_x
+        next_obs = ctx.observation(arrivals[nxt][2], min(max(float(linear_x), 0.0), actions.MAX_SPEED))
+        ep.add(nxt, next_obs, action, _arrival_reward(ctx, index, pos, hi, nxt))
+    ep.close()
+    return ep.episodes
+
+
+class _ArrivalIndex:
+    """The positions (in bag order) of each kind of arrival, and the look-ups the by-arrival rule makes."""
+
+    def __init__(self, ctx: _Context, arrivals: list[tuple[int, str, object]]) -> None:
+        self.ctx, self.arrivals = ctx, arrivals
+        self.obs_kind = "obs_image" if ctx.obs == "pixels" else "obs_odom"
+        self.positions: dict[str, list[int]] = {}
+        for i, (_, kind, _) in enumerate(arrivals):
+            self.positions.setdefault(kind, []).append(i)
+        self.odom_times = [arrivals[i][0] for i in self.of("obs_odom")]
+
+    def of(self, kind: str) -> list[int]:
+        return self.positions.get(kind, [])
+
+    def last_before(self, kind: str, pos: int) -> int | None:
+        positions = self.of(kind)
+        k = bisect.bisect_left(positions, pos) - 1
+        return positions[k] if k >= 0 else None
+
+    def first_between(self, kind: str, lo: int, hi: int | None) -> int | None:
+        """The first position of ``kind`` after ``lo`` and before ``hi`` (None: no upper bound)."""
+        positions = self.of(kind)
+        k = bisect.bisect_right(positions, lo)
+        return positions[k] if k < len(positions) and (hi is None or positions[k] < hi) else None
+
+    def odom_stamp_of(self, obs_position: int) -> int | None:
+        """The stamp of an observation's odometry: the same header stamp, else the nearest in bag time."""
+        stamp, t = self.arrivals[obs_position][2], self.arrivals[obs_position][0]
+        if self.ctx.obs == "state" or stamp in self.ctx.odoms:
+            return stamp
+        odom_pos = self.of("obs_odom")
+        if not odom_pos:
+            return None
+        k = bisect.bisect_left(self.odom_times, t)
+        near = [i for i in (k - 1, k) if 0 <= i < len(odom_pos)]
+        _, best = min((abs(self.odom_times[i] - t), i) for i in near)  # a tie keeps the earlier one
+        return self.arrivals[odom_pos[best]][2]
+
+    def pose_of(self, obs_position: int) -> _Odom | None:
+        stamp = self.odom_stamp_of(obs_position)
+        return None if stamp is None else self.ctx.odoms[stamp]
+
+
+def _check_arrivals(ctx: _Context, index: _ArrivalIndex) -> None:
+    if not index.of("cmd_vel") and not index.of("cmd_action"):
         raise BagError(f"{ctx.path}: no commands (cmd_vel / cmd_action messages) in the bag")
-    if ctx.reward == "bag" and not reward_pos:
+    if ctx.reward == "bag" and not index.of("reward"):
         raise BagError(f"{ctx.path}: no reward messages; pass a reward kind (lane|speed2) to recompute rewards")
     if (ctx.reward != "bag" or ctx.obs == "state") and ctx.track is None:
         raise BagError(f"{ctx.path}: the track description topic is missing (needed for rewards / state)")
 
-    # A command: a Twist plus the index sent within ACTION_MATCH_NS of it, or a lone index.
-    commands: list[tuple[int, tuple[float, float] | None, int | None]] = []  # (position, twist, index)
-    free = list(indices)
+
+def _pair_commands(arrivals: list[tuple[int, str, object]],
+                   index: _ArrivalIndex) -> list[tuple[int, tuple[float, float] | None, int | None]]:
+    """The commands as (position, twist, action index): each Twist with the nearest index sent within
+    ACTION_MATCH_NS of it and not taken by an earlier Twist (else None); lone indices if no Twist."""
+    twists, free = index.of("cmd_vel"), list(index.of("cmd_action"))
+    if not twists:
+        return [(i, None, arrivals[i][2]) for i in free]
+    commands = []
     for i in twists:
         t = arrivals[i][0]
-        near = [j for j in free if abs(arrivals[j][0] - t) <= ACTION_MATCH_NS]
-        j = min(near, key=lambda j: abs(arrivals[j][0] - t)) if near else None
+        near = [(abs(arrivals[j][0] - t), j) for j in free if abs(arrivals[j][0] - t) <= ACTION_MATCH_NS]
+        j = min(near)[1] if near else None  # free is in bag order: a tie keeps the earlier index
         if j is not None:
             free.remove(j)
         commands.append((i, arrivals[i][2], None if j is None else arrivals[j][2]))
-    if not twists:
-        commands = [(i, None, arrivals[i][2]) for i in indices]
+    return commands
 
-    def last_before(positions, pos):
-        k = bisect.bisect_left(positions, pos) - 1
-        return positions[k] if k >= 0 else None
 
-    def first_between(positions, lo, hi):
-        k = bisect.bisect_right(positions, lo)
-        return positions[k] if k < len(positions) and (hi is None or positions[k] < hi) else None
+def _reset_between(index: _ArrivalIndex, a_pos: int, b_pos: int) -> bool:
+    """Whether the car's odometry moved more than RESET_JUMP_M between two observations."""
+    a, b = index.pose_of(a_pos), index.pose_of(b_pos)
+    return a is not None and b is not None and math.hypot(b.x - a.x, b.y - a.y) > RESET_JUMP_M
 
-    odom_times = [arrivals[i][0] for i in odom_pos]
 
-    def odom_with(obs_position) -> int | None:
-        """Position of the odometry of an observation: same header stamp, else nearest in bag time."""
-        stamp = arrivals[obs_position][2]
-        if ctx.obs == "state" or stamp in ctx.odoms:
-            return stamp
-        if not odom_pos:
-            return None
-        k = bisect.bisect_left(odom_times, arrivals[obs_position][0])
-        near = [i for i in (k - 1, k) if 0 <= i < len(odom_pos)]
-        best = min(near, key=lambda i: abs(odom_times[i] - arrivals[obs_position][0]))
-        return arrivals[odom_pos[best]][2]
+def _command_action(twist: tuple[float, float] | None, action: int | None, prev_linear: float) -> tuple[int, float]:
+    """A command's action index (sent with it, else decoded from the Twist) and its linear speed (the
+    Twist's, else what the index commands from the previous set-point)."""
+    if action is None:
+        action = actions.twist_to_action(twist[0], twist[1], prev_linear)
+    linear_x = twist[0] if twist is not None else actions.action_to_twist(action, prev_linear).linear_x
+    return action, linear_x
 
-    def pose_of(obs_position):
-        stamp = odom_with(obs_position)
-        return None if stamp is None else ctx.odoms[stamp]
 
-    episodes: list[Episode] = []
-    obs, acts, rews, mus = [], [], [], []
-    prev_linear, chain = 0.0, None  # chain: position of the previous step's next observation
+def _arrival_reward(ctx: _Context, index: _ArrivalIndex, pos: int, hi: int | None, nxt: int) -> float:
+    """The reward of the command at ``pos``: the first reward message before the next command
+    (``hi``), or recomputed from the odometry of its next observation (damage unknown: 0)."""
+    if ctx.reward != "bag":
+        return ctx.recomputed_reward(index.odom_stamp_of(nxt), 0.0)
+    r = index.first_between("reward", pos, hi)
+    if r is None:
+        raise BagError(f"{ctx.path}: no reward message between the command at {index.arrivals[pos][0]} ns and the next")
+    return index.arrivals[r][2]
 
-    def close() -> None:
-        nonlocal obs, acts, rews, mus, chain
-        if acts:  # the bag cannot tell a terminal: every episode ends truncated
-            episodes.append(_episode(ctx, obs, acts, rews, mus, False, True))
-        obs, acts, rews, mus, chain = [], [], [], [], None
 
-    for k, (pos, twist, index) in enumerate(commands):
-        hi = commands[k + 1][0] if k + 1 < len(commands) else None
-        latest = last_before(obs_pos, pos)
-        nxt = first_between(obs_pos, pos, hi)  # the observation this command produced
-        if latest is None or nxt is None:
-            close()
-            continue
-        if chain is not None and latest != chain:
-            a, b = pose_of(chain), pose_of(latest)
-            if a is not None and b is not None and math.hypot(b.x - a.x, b.y - a.y) > RESET_JUMP_M:
-                close()  # the car jumped: the sim was reset between the two commands
-        if chain is None:
-            prev_linear = 0.0
-            obs.append(ctx.observation(arrivals[latest][2], 0.0))
-        if index is None:
-            index = actions.twist_to_action(twist[0], twist[1], prev_linear)
-        linear_x = twist[0] if twist is not None else actions.action_to_twist(index, prev_linear).linear_x
-        prev_linear = linear_x
-        obs.append(ctx.observation(arrivals[nxt][2], min(max(float(linear_x), 0.0), actions.MAX_SPEED)))
-        acts.append(int(index))
-        if ctx.reward == "bag":
-            r = first_between(reward_pos, pos, hi)
-            if r is None:
-                raise BagError(f"{ctx.path}: no reward message between the command at {arrivals[pos][0]} ns and the next")
-            rews.append(arrivals[r][2])
-        else:
-            rews.append(ctx.recomputed_reward(odom_with(nxt), 0.0))
-        mus.append(float("nan"))
-        chain = nxt
-    close()
-    return episodes
+@dataclass
+class _EpisodeBuilder:
+    """The episode being read by arrival and those already closed. ``chain`` is the position of the
+    last step's next observation (the next step's observation); None while no episode is open."""
+
+    ctx: _Context
+    episodes: list[Episode] = field(default_factory=list)
+    obs: list = field(default_factory=list)
+    acts: list = field(default_factory=list)
+    rews: list = field(default_factory=list)
+    mus: list = field(default_factory=list)
+    chain: int | None = None
+    prev_linear: float = 0.0  # the previous command's speed, for decoding Twists and set-points
+
+    def open(self, first_obs: np.ndarray) -> None:
+        self.prev_linear = 0.0
+        self.obs.append(first_obs)
+
+    def add(self, next_position: int, next_obs: np.ndarray, action: int, reward: float) -> None:
+        self.obs.append(next_obs)
+        self.acts.append(int(action))
+        self.rews.append(reward)
+        self.mus.append(float("nan"))  # no behaviour probabilities without episode/step
+        self.chain = next_position
+
+    def close(self) -> None:
+        if self.acts:  # the bag cannot tell a terminal: every episode ends truncated
+            self.episodes.append(_episode(self.ctx, self.obs, self.acts, self.rews, self.mus, False, True))
+        self.obs, self.acts, self.rews, self.mus, self.chain = [], [], [], [], None
 
 
 def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),

@@ -11,7 +11,7 @@ import numpy as np
 
 from sim import actions
 
-CONTROL_PERIOD_NS = 200_000_000  # 5 Hz (DESIGN.md); a reset also takes one period of sim time
+CONTROL_PERIOD_NS = 200_000_000  # 5 Hz (docs/ARCHITECTURE.md, control rate); a reset also takes one period of sim time
 CAMERA_FRAME = "camera"
 ODOM_FRAME = "odom"
 BASE_FRAME = "base_link"

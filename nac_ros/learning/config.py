@@ -28,7 +28,7 @@ class LearnerConfig:
     mlp_hidden: tuple[int, ...] = (256, 256)
     frame_stack: int = 4
     # --- optimisation (paper appendix): lr 1e-4 annealed linearly to 5e-5 over the first tenth, clip 10
-    optimizer: str = "adam"  # the paper does not name one; "sgd" for tables (DESIGN.md, Adam-on-a-table pitfall)
+    optimizer: str = "adam"  # the paper does not name one; "sgd" for tables (docs/ARCHITECTURE.md, Adam-on-a-table pitfall)
     lr_start: float = 1e-4
     lr_end: float = 5e-5
     lr_anneal_fraction: float = 0.1  # of all updates (pretraining + finetuning)

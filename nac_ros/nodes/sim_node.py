@@ -55,44 +55,55 @@ def _stamp(msg_stamp, t_ns: int) -> None:
     msg_stamp.sec, msg_stamp.nanosec = schema.split_ns(t_ns)
 
 
+# Parameters with their defaults (the module docstring says what each means).
+PARAMETERS = {
+    "seed": 0, "mode": "realtime", "rate_hz": 5.0, "image_size": 84, "image_encoding": "mono8",
+    "reward": "lane", "n_obstacles": -1, "time_limit": 0, "command_timeout": 1.0,
+    "camera_frame": schema.CAMERA_FRAME, "republish_period": 0.5,
+}  # fmt: skip
+
+
+def make_env(p: dict) -> TrackEnv:
+    """The pixels env the parameters describe; a bad value is a NodeConfigError naming it."""
+    track_kwargs = {"seed": int(p["seed"])}
+    if int(p["n_obstacles"]) >= 0:
+        track_kwargs["n_obstacles"] = int(p["n_obstacles"])
+    env_kwargs = {"time_limit": int(p["time_limit"])} if int(p["time_limit"]) > 0 else {}
+    try:
+        return TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=p["reward"],
+                        image_size=int(p["image_size"]), image_encoding=p["image_encoding"], **env_kwargs)
+    except ValueError as exc:
+        raise NodeConfigError(f"sim_node: {exc}") from exc
+
+
 class SimNode(Node):
     def __init__(self) -> None:
         super().__init__("sim_node")
-        defaults = {
-            "seed": 0, "mode": "realtime", "rate_hz": 5.0, "image_size": 84, "image_encoding": "mono8",
-            "reward": "lane", "n_obstacles": -1, "time_limit": 0, "command_timeout": 1.0,
-            "camera_frame": schema.CAMERA_FRAME, "republish_period": 0.5,
-        }  # fmt: skip
-        for name, default in defaults.items():
+        p = self._read_parameters()
+        self.mode = p["mode"]
+        self.camera_frame = p["camera_frame"]
+        self.command_timeout = float(p["command_timeout"])
+        self.seed = int(p["seed"])
+        self.reward_kind = p["reward"]
+        self.env = make_env(p)
+        self._create_interfaces()
+        self._init_state()
+        self.pub_track.publish(String(data=json.dumps(self.env.description(), sort_keys=True)))
+        self._reset_episode()
+        self._start_timers(float(p["rate_hz"]), float(p["republish_period"]))
+        self.get_logger().info(f"sim_node ready: mode={self.mode}, seed={self.seed}, reward={self.reward_kind}")
+
+    def _read_parameters(self) -> dict:
+        for name, default in PARAMETERS.items():
             self.declare_parameter(name, default)
-        p = {name: self.get_parameter(name).value for name in defaults}
+        p = {name: self.get_parameter(name).value for name in PARAMETERS}
         if p["mode"] not in MODES:
             raise NodeConfigError(f"sim_node: parameter 'mode' must be one of {MODES}, got {p['mode']!r}")
         if p["rate_hz"] <= 0 or p["command_timeout"] <= 0:
             raise NodeConfigError("sim_node: parameters 'rate_hz' and 'command_timeout' must be > 0")
-        self.mode = p["mode"]
-        self.camera_frame = p["camera_frame"]
-        self.command_timeout = float(p["command_timeout"])
-        track_kwargs = {"seed": int(p["seed"])}
-        if int(p["n_obstacles"]) >= 0:
-            track_kwargs["n_obstacles"] = int(p["n_obstacles"])
-        env_kwargs = {}
-        if int(p["time_limit"]) > 0:
-            env_kwargs["time_limit"] = int(p["time_limit"])
-        try:
-            self.env = TrackEnv(
-                obs_mode="pixels",
-                track_config=TrackConfig(**track_kwargs),
-                reward=p["reward"],
-                image_size=int(p["image_size"]),
-                image_encoding=p["image_encoding"],
-                **env_kwargs,
-            )
-        except ValueError as exc:
-            raise NodeConfigError(f"sim_node: {exc}") from exc
-        self.seed = int(p["seed"])
-        self.reward_kind = p["reward"]
+        return p
 
+    def _create_interfaces(self) -> None:
         self.pub_image = self.create_publisher(Image, topics.IMAGE.name, profile(topics.IMAGE))
         self.pub_odom = self.create_publisher(Odometry, topics.ODOM.name, profile(topics.ODOM))
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK.name, profile(topics.CLOCK))
@@ -105,6 +116,7 @@ class SimNode(Node):
         self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, profile(topics.CMD_VEL))
         self.create_service(Trigger, "reset", self._on_reset)
 
+    def _init_state(self) -> None:
         self.episode = -1
         self.time_offset_ns = 0  # sim time of earlier episodes, so /clock never goes back
         self.last_twist: tuple[float, float] | None = None
@@ -115,17 +127,16 @@ class SimNode(Node):
         self.last_observation = None
         self.last_clock_ns = -1
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.pub_track.publish(String(data=json.dumps(self.env.description(), sort_keys=True)))
-        self._reset_episode()
+
+    def _start_timers(self, rate_hz: float, republish_period: float) -> None:
         if self.mode == "realtime":
-            self.create_timer(1.0 / float(p["rate_hz"]), self._on_realtime_tick, clock=self.steady)
-        else:
-            # Lock-step waits for a command after each observation; a subscriber that joined after it
-            # was sent would wait forever, so while idle the same observation (same stamps) is sent again.
-            self.steps_at_last_check = -1
-            self.create_timer(float(p["republish_period"]), self._on_idle_check, clock=self.steady)
-            self.create_timer(INDEX_WAIT_S / 2, self._on_index_wait, clock=self.steady)
-        self.get_logger().info(f"sim_node ready: mode={self.mode}, seed={self.seed}, reward={self.reward_kind}")
+            self.create_timer(1.0 / rate_hz, self._on_realtime_tick, clock=self.steady)
+            return
+        # Lock-step waits for a command after each observation; a subscriber that joined after it
+        # was sent would wait forever, so while idle the same observation (same stamps) is sent again.
+        self.steps_at_last_check = -1
+        self.create_timer(republish_period, self._on_idle_check, clock=self.steady)
+        self.create_timer(INDEX_WAIT_S / 2, self._on_index_wait, clock=self.steady)
 
     # --- time and publishing -------------------------------------------------------------
     def now_ns(self) -> int:
