@@ -191,3 +191,65 @@ def test_missing_record_splits_the_episode_and_a_late_start_keeps_the_set_point(
     np.testing.assert_allclose(after.observations, want.observations[cut + 1 :], atol=1e-6)
     assert after.actions.tolist() == want.actions[cut + 1 :].tolist()
     assert after.terminated == want.terminated
+
+
+def _copy_without(src, dst, drop):
+    """``src`` rewritten to ``dst`` without the messages for which ``drop(topic, header_stamp_ns)``."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from nac_ros.bags.schema import stamp_ns
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([src], default_typestore=ts) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
+        for c, t, raw in reader.messages():
+            if c.topic in ("/camera/image_raw", "/odom"):
+                if drop(c.topic, stamp_ns(reader.deserialize(raw, c.msgtype).header)):
+                    continue
+            w.write(conns[c.id], t, raw)
+
+
+@pytest.mark.parametrize("obs, topic", [("pixels", "/camera/image_raw"), ("state", "/odom")])
+def test_steps_without_their_observation_are_dropped_and_counted(demo_bag, tmp_path, obs, topic):
+    """A recording that starts after the first step's observation, loses one mid-episode and ends
+    before the last step's next observation still trains: those steps are dropped, the episode is
+    split or truncated there, and the summary says how many and why."""
+    import json as _json
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from nac_ros.bags import reader as R
+
+    path, rollout = demo_bag
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as rd:
+        records = [_json.loads(rd.deserialize(raw, c.msgtype).data)
+                   for c, _, raw in rd.messages() if c.topic == "/episode/step"]
+    eps = rollout.state_episodes
+    long_ep = max(range(1, len(eps) - 1), key=lambda i: len(eps[i]))  # neither the first nor the last
+    assert len(eps[long_ep]) > 8
+    middle = next(r for r in records if r["episode"] == long_ep and r["step"] == 4)
+    missing = {records[0]["obs_stamp_ns"], middle["next_obs_stamp_ns"], records[-1]["next_obs_stamp_ns"]}
+    cut = tmp_path / "cut"
+    _copy_without(path, cut, lambda t, stamp: t == topic and stamp in missing)
+    data = read_bags([cut], obs=obs)
+    assert data.dropped == {R.DROP_START: 1, R.DROP_LOST: 2, R.DROP_END: 1}
+    assert data.transitions == sum(len(e) for e in rollout.state_episodes) - 4
+    assert "dropped 4 step records without their observations" in data.summary()
+    assert len(data.episodes) == len(rollout.state_episodes) + 1  # the long episode split in two
+    first, last = data.episodes[0], data.episodes[-1]
+    assert len(first) == len(eps[0]) - 1 and first.actions.tolist() == eps[0].actions[1:].tolist()  # from step 1
+    assert last.truncated and not last.terminated  # ends before its last step
+    before = data.episodes[long_ep]
+    assert len(before) == 4 and before.truncated  # steps 0-3; steps 4 and 5 lack the frame between them
+    assert data.episodes[long_ep + 1].actions.tolist() == eps[long_ep].actions[6:].tolist()
+
+
+def test_a_bag_whose_every_step_lacks_its_observation_says_why(demo_bag, tmp_path):
+    path, _ = demo_bag
+    cut = tmp_path / "noimages"
+    _copy_without(path, cut, lambda t, stamp: t == "/camera/image_raw" and stamp % 400_000_000 == 0)
+    with pytest.raises(BagError, match=r"no complete transition in the bag \(dropped \d+ step records without"):
+        read_bags([cut], obs="pixels")

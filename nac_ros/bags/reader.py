@@ -97,6 +97,7 @@ class DemoDataset:
     reward: str  # "bag" or the recomputed kind
     track_description: dict | None
     sources: list[str] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=dict)  # step records dropped, by reason (reader.DROP_*)
     transitions: int = field(init=False)
     returns: np.ndarray = field(init=False, repr=False)
     episode_lengths: np.ndarray = field(init=False, repr=False)
@@ -122,6 +123,7 @@ class DemoDataset:
             f"dataset: {len(self.sources)} bag(s), {len(self.returns)} episodes, {self.transitions} transitions, "
             f"obs={self.obs_mode} {self.obs_shape}, reward={self.reward}",
             f"  episode ends: {self.episode_ends}",
+            *([f"  {_dropped_text(self.dropped)}"] if self.dropped else []),
             f"  return: mean {ret.mean():.2f}  std {ret.std():.2f}  min {ret.min():.2f}  max {ret.max():.2f}",
             f"  episode length: mean {self.episode_lengths.mean():.1f}",
             "  actions: " + "  ".join(f"{actions.ACTION_NAMES[a]} {100 * hist[a] / total:.1f}%" for a in range(len(hist))),
@@ -152,8 +154,9 @@ def _open(path: Path) -> AnyReader:
 
 
 def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),
-             image_size: int = 84) -> tuple[list[Episode], dict | None]:
-    """Episodes of one bag, and its track description (or None)."""
+             image_size: int = 84) -> tuple[list[Episode], dict | None, dict[str, int]]:
+    """Episodes of one bag, its track description (or None), and how many step records were dropped
+    for want of their observation, by reason."""
     path = Path(path)
     if obs not in OBS_MODES:
         raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
@@ -179,8 +182,15 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
     else:
         episodes = _by_arrival(ctx, sorted(decoded.arrivals, key=lambda a: a[0]))
     if not episodes:
-        raise BagError(f"{path}: no complete transition in the bag")
-    return episodes, decoded.description
+        why = f" ({_dropped_text(ctx.dropped)})" if ctx.dropped else ""
+        raise BagError(f"{path}: no complete transition in the bag{why}")
+    return episodes, decoded.description, dict(ctx.dropped)
+
+
+def _dropped_text(dropped: dict[str, int]) -> str:
+    total = sum(dropped.values())
+    reasons = "; ".join(f"{n}: {why}" for why, n in dropped.items())
+    return f"dropped {total} step record{'s' if total != 1 else ''} without their observations ({reasons})"
 
 
 def _check_topics(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics) -> dict[str, str]:
@@ -296,6 +306,14 @@ class _Context:
     images: dict[int, np.ndarray]
     odoms: dict[int, _Odom]
     track: Track | None
+    dropped: Counter = field(default_factory=Counter)  # step records dropped, by reason
+
+    def has_observation(self, stamp: int, after_step: bool) -> bool:
+        """Whether the bag holds what a step needs at ``stamp``: the image or odometry it observes, and
+        after the step the odometry a recomputed reward is computed from."""
+        if (stamp not in self.images) if self.obs == "pixels" else (stamp not in self.odoms):
+            return False
+        return not (after_step and self.reward != "bag" and stamp not in self.odoms)
 
     def observation(self, stamp: int, setpoint: float) -> np.ndarray:
         if self.obs == "pixels":
@@ -329,20 +347,60 @@ def _setpoint_before(record: dict) -> float:
     return min(max(before, 0.0), actions.MAX_SPEED)
 
 
+# Why a step record was dropped (DemoDataset.dropped counts them): its observation before or after the
+# step is not in the bag. A real recording starts and ends mid-step, and best-effort images get lost.
+DROP_START = "the bag starts after its observation"
+DROP_END = "the bag ends before its next observation"
+DROP_LOST = "its observation was lost mid-bag"
+
+
 def _lossless(ctx: _Context, records: list[dict]) -> list[Episode]:
     """Episodes from ``episode/step`` records. A recording that starts or stops mid-episode gives a
     partial episode (ended truncated unless its last step terminated); a gap in the records (a lost
-    message) splits an episode into two such segments."""
+    message, or a record dropped because its observation is missing) splits an episode into two such
+    segments."""
     try:
         records = sorted(records, key=lambda r: (int(r["episode"]), int(r["step"]), int(r["obs_stamp_ns"])))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise BagError(f"{ctx.path}: episode/step records lack episode/step indices: {exc}") from exc
+        records = _observed(ctx, _without_repeats(records))
+    except KeyError as exc:
+        raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
+    except (TypeError, ValueError) as exc:
+        raise BagError(f"{ctx.path}: episode/step records lack episode/step indices or stamps: {exc}") from exc
+    return [_lossless_episode(ctx, steps) for steps in _segments(records)]
+
+
+def _without_repeats(records: list[dict]) -> list[dict]:
+    """Sorted records without the same record twice (recorded from two sources)."""
+    kept: list[dict] = []
+    for r in records:
+        prev = kept[-1] if kept else None
+        if (prev is not None and int(prev["episode"]) == int(r["episode"])
+                and int(r["step"]) == int(prev["step"]) and int(r["obs_stamp_ns"]) == int(prev["obs_stamp_ns"])):
+            continue
+        kept.append(r)
+    return kept
+
+
+def _observed(ctx: _Context, records: list[dict]) -> list[dict]:
+    """The records whose observations before and after the step are in the bag; the others are
+    counted in ``ctx.dropped`` by reason."""
+    kept = []
+    for i, r in enumerate(records):
+        if not ctx.has_observation(int(r["obs_stamp_ns"]), after_step=False):
+            ctx.dropped[DROP_START if i == 0 else DROP_LOST] += 1
+        elif not ctx.has_observation(int(r["next_obs_stamp_ns"]), after_step=True):
+            ctx.dropped[DROP_END if i == len(records) - 1 else DROP_LOST] += 1
+        else:
+            kept.append(r)
+    return kept
+
+
+def _segments(records: list[dict]) -> list[list[dict]]:
+    """Runs of records that follow each other: same episode, next step, from the previous step's next
+    observation."""
     segments: list[list[dict]] = []
     for r in records:
         prev = segments[-1][-1] if segments else None
-        if (prev is not None and int(prev["episode"]) == int(r["episode"])
-                and int(r["step"]) == int(prev["step"]) and int(r["obs_stamp_ns"]) == int(prev["obs_stamp_ns"])):
-            continue  # the same record twice (recorded from two sources)
         continues = (prev is not None and int(prev["episode"]) == int(r["episode"])
                      and int(r["step"]) == int(prev["step"]) + 1
                      and int(r["obs_stamp_ns"]) == int(prev["next_obs_stamp_ns"]))
@@ -350,34 +408,35 @@ def _lossless(ctx: _Context, records: list[dict]) -> list[Episode]:
             segments[-1].append(r)
         else:
             segments.append([r])
-    episodes = []
-    for steps in segments:
-        obs, acts, rews, mus = [], [], [], []
-        try:
-            first = steps[0]
-            setpoint = 0.0 if int(first["step"]) == 0 else _setpoint_before(first)
-            obs.append(ctx.observation(int(first["obs_stamp_ns"]), setpoint))
-            for r in steps:
-                a = int(r["action"])
-                if not 0 <= a < actions.NUM_ACTIONS:
-                    raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']}: action {a} is not 0..8")
-                setpoint = min(max(float(r["linear_x"]), 0.0), actions.MAX_SPEED)
-                obs.append(ctx.observation(int(r["next_obs_stamp_ns"]), setpoint))
-                acts.append(a)
-                rews.append(float(r["reward"]) if ctx.reward == "bag" else
-                            ctx.recomputed_reward(int(r["next_obs_stamp_ns"]), float(r.get("damage", 0.0))))
-                mus.append(float(r.get("behaviour_prob", float("nan"))))
-        except KeyError as exc:
-            raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
-        except (TypeError, ValueError) as exc:
-            raise BagError(f"{ctx.path}: a malformed episode/step record: {exc}") from exc
-        if ctx.obs == "pixels":  # each frame belongs to one episode: free the decoded copy now
-            for r in steps:
-                ctx.images.pop(int(r["obs_stamp_ns"]), None)
-            ctx.images.pop(int(steps[-1]["next_obs_stamp_ns"]), None)
-        terminated = bool(steps[-1].get("terminated", False))
-        episodes.append(_episode(ctx, obs, acts, rews, mus, terminated, not terminated))
-    return episodes
+    return segments
+
+
+def _lossless_episode(ctx: _Context, steps: list[dict]) -> Episode:
+    obs, acts, rews, mus = [], [], [], []
+    try:
+        first = steps[0]
+        setpoint = 0.0 if int(first["step"]) == 0 else _setpoint_before(first)
+        obs.append(ctx.observation(int(first["obs_stamp_ns"]), setpoint))
+        for r in steps:
+            a = int(r["action"])
+            if not 0 <= a < actions.NUM_ACTIONS:
+                raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']}: action {a} is not 0..8")
+            setpoint = min(max(float(r["linear_x"]), 0.0), actions.MAX_SPEED)
+            obs.append(ctx.observation(int(r["next_obs_stamp_ns"]), setpoint))
+            acts.append(a)
+            rews.append(float(r["reward"]) if ctx.reward == "bag" else
+                        ctx.recomputed_reward(int(r["next_obs_stamp_ns"]), float(r.get("damage", 0.0))))
+            mus.append(float(r.get("behaviour_prob", float("nan"))))
+    except KeyError as exc:
+        raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
+    except (TypeError, ValueError) as exc:
+        raise BagError(f"{ctx.path}: a malformed episode/step record: {exc}") from exc
+    if ctx.obs == "pixels":  # each frame belongs to one episode: free the decoded copy now
+        for r in steps:
+            ctx.images.pop(int(r["obs_stamp_ns"]), None)
+        ctx.images.pop(int(steps[-1]["next_obs_stamp_ns"]), None)
+    terminated = bool(steps[-1].get("terminated", False))
+    return _episode(ctx, obs, acts, rews, mus, terminated, not terminated)
 
 
 def _by_arrival(ctx: _Context, arrivals: list[tuple[int, str, object]]) -> list[Episode]:
@@ -538,11 +597,12 @@ def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTop
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise BagError("no bag given")
-    episodes, description = [], None
+    episodes, description, dropped = [], None, Counter()
     for path in paths:
-        eps, desc = read_bag(path, obs=obs, reward=reward, topics=topics, image_size=image_size)
+        eps, desc, drops = read_bag(path, obs=obs, reward=reward, topics=topics, image_size=image_size)
         episodes += eps
         description = description if description is not None else desc
+        dropped.update(drops)
     obs_shape = tuple(episodes[0].observations.shape[1:])
     return DemoDataset(episodes, obs, obs_shape, episodes[0].observations.dtype, reward, description,
-                       [str(p) for p in paths])
+                       [str(p) for p in paths], dict(dropped))
