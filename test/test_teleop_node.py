@@ -66,3 +66,44 @@ def test_keys_drive_actions_and_timeout_returns_to_hold(tmp_path):
     assert n_accel >= 3
     assert max(speeds) == pytest.approx(min(n_accel * actions.SPEED_STEP, actions.MAX_SPEED))
     assert any(t.angular.z == pytest.approx(actions.YAW_RATE) for t in twists)
+
+
+def test_set_point_restarts_with_each_episode_and_the_status_line_says_why_it_ended(tmp_path):
+    """Holding accelerate through an episode end: the next episode starts from rest (its first
+    command is one SPEED_STEP), not at the old speed; the status line shows episode, return, reason."""
+    import json
+
+    from rosgraph import log_has
+
+    env = ros_env()
+    bag = tmp_path / "bag"
+    rec = start_node("recorder_node", f"output:={bag}", env=env, log=tmp_path / "rec.log")
+    sim = start_node("sim_node", "mode:=lockstep", "time_limit:=12", env=env, log=tmp_path / "sim.log")
+    session = f"teleop_ep{env['ROS_DOMAIN_ID']}_{int(time.time())}"
+    exports = " ".join(f"{k}={shlex.quote(env[k])}" for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "PATH"))
+    cmd = f"env {exports} {shlex.quote(sys.executable)} -m nac_ros.nodes.teleop_node --ros-args -p wait_for_subscribers:=2"
+    try:
+        wait_for(lambda: log_has(tmp_path / "sim.log", "sim_node ready"), 60, "sim start")
+        wait_for(lambda: log_has(tmp_path / "rec.log", "subscribed /cmd_action"), 30, "recorder")
+        tmux("new-session", "-d", "-s", session, "-x", "200", "-y", "10", "-c", str(ROOT), cmd)
+        wait_for(lambda: "set-point" in tmux("capture-pane", "-p", "-t", session), 30, "teleop status line")
+        deadline = time.monotonic() + 8.0  # 12 steps at 5 Hz = 2.4 s per episode: about three episodes
+        while time.monotonic() < deadline:
+            tmux("send-keys", "-t", session, "w")
+            time.sleep(0.1)
+        screen = tmux("capture-pane", "-p", "-t", session)
+        assert "episode" in screen and "(time_limit)" in screen, screen
+        tmux("send-keys", "-t", session, "q")
+        wait_for(lambda: session not in subprocess.run(["tmux", "ls"], capture_output=True, text=True).stdout, 15, "teleop exit")
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+        stop(sim, signal.SIGINT)
+        stop(rec, signal.SIGINT)
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        records = [json.loads(reader.deserialize(raw, c.msgtype).data)
+                   for c, _, raw in reader.messages() if c.topic == "/episode/step"]
+    starts = [r for r in records if r["step"] == 0 and r["episode"] >= 1]
+    assert len(starts) >= 2, [(r["episode"], r["step"]) for r in records]
+    # every later episode's first command starts from rest: accelerate from 0 is one SPEED_STEP
+    assert all(r["linear_x"] == pytest.approx(actions.SPEED_STEP) for r in starts), [r["linear_x"] for r in starts]
+    assert max(r["linear_x"] for r in records) >= 3 * actions.SPEED_STEP  # it did speed up within episodes

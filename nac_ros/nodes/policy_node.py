@@ -24,6 +24,7 @@ from collections import deque
 
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import Image
@@ -194,8 +195,14 @@ class PolicyNode(Node):
         self.setpoint = twist.linear_x
         cmd = Twist()
         cmd.linear.x, cmd.angular.z = float(twist.linear_x), float(twist.angular_z)
-        self.pub_action.publish(UInt8(data=action))  # the index first: the sim pairs it with the Twist
-        self.pub_twist.publish(cmd)
+        try:
+            self.pub_action.publish(UInt8(data=action))  # the index first: the sim pairs it with the Twist
+            self.pub_twist.publish(cmd)
+        except RCLError:
+            if self.context.ok():
+                raise
+            # Ctrl-C / SIGTERM shut the context down while this callback ran: nothing left to command
+
 
 
 def main(args=None) -> int:

@@ -3,17 +3,22 @@
 Keys: arrows or WASD — up/w accelerate, down/s brake, left/a and right/d steer; space brakes and
 centres the wheel; q or Ctrl-C quits. Terminals report key presses but no releases, so each key
 holds its effect for ``key_timeout`` seconds (key auto-repeat keeps it alive while held), after which
-steering returns to straight and throttle to hold.
+steering returns to straight and throttle to hold. A tap always acts for at least one control tick.
+The browser cockpit (cockpit_node) has real key releases and a gamepad; this is for SSH sessions.
 
 Every control tick publishes ``cmd_vel`` (Twist: linear.x = speed set-point, angular.z = yaw rate,
 see sim/actions.py) and ``cmd_action`` (UInt8 index), and redraws one status line with the action,
-the set-point and the measured speed from ``odom``.
+the set-point, the measured speed from ``odom``, and from ``episode/step`` the episode, its return so
+far and why the last one ended. The set-point restarts at 0 with every episode (the car does), so a
+new episode does not start at the old speed.
 
-Parameters: rate_hz (double, 5.0), key_timeout (double, 0.5 s), wait_for_subscribers (int, 1):
-commands start once ``cmd_vel`` has that many subscribers (the sim, a recorder), so none is lost.
+Parameters: rate_hz (double, 5.0), key_timeout (double, 0.3 s: a tap turns 1–2 ticks, ≈ 0.24–0.48 rad),
+wait_for_subscribers (int, 1): commands start once ``cmd_vel`` has that many subscribers (the sim, a
+recorder), so none is lost.
 """
 from __future__ import annotations
 
+import json
 import os
 import select
 import sys
@@ -25,7 +30,7 @@ from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from std_msgs.msg import UInt8
+from std_msgs.msg import String, UInt8
 
 from nac_ros.bags import topics
 from nac_ros.nodes.common import NodeConfigError, run_node
@@ -56,11 +61,45 @@ def split_keys(data: bytes) -> list[bytes]:
     return keys
 
 
+class EpisodeStatus:
+    """The episode as ``episode/step`` records tell it: index, return so far, why the last one ended."""
+
+    def __init__(self) -> None:
+        self.index: int | None = None
+        self.ret = 0.0
+        self.last_end: str | None = None
+        self.last_return: float | None = None
+
+    def update(self, data: str) -> bool:
+        """Take one record (JSON); True when it ended an episode or is the first of a new one (the sim
+        was reset, e.g. by its service, without an end record)."""
+        try:
+            record = json.loads(data)
+            index, reward = int(record["episode"]), float(record["reward"])
+            ended = bool(record.get("terminated")) or bool(record.get("truncated"))
+        except (ValueError, TypeError, KeyError, RecursionError):
+            return False
+        restarted = self.index is not None and index != self.index
+        if index != self.index:
+            self.index, self.ret = index, 0.0
+        self.ret += reward
+        if ended:
+            self.last_end, self.last_return = str(record.get("termination_reason") or "ended"), self.ret
+            self.index, self.ret = index + 1, 0.0
+        return ended or restarted
+
+    def status(self) -> str:
+        if self.index is None:
+            return "episode -"
+        last = "" if self.last_end is None else f", last {self.last_return:.1f} ({self.last_end})"
+        return f"episode {self.index} return {self.ret:.1f}{last}"
+
+
 class TeleopNode(Node):
     def __init__(self) -> None:
         super().__init__("teleop_node")
         self.declare_parameter("rate_hz", 5.0)
-        self.declare_parameter("key_timeout", 0.5)
+        self.declare_parameter("key_timeout", 0.3)
         self.declare_parameter("wait_for_subscribers", 1)
         rate = float(self.get_parameter("rate_hz").value)
         self.key_timeout = float(self.get_parameter("key_timeout").value)
@@ -73,10 +112,12 @@ class TeleopNode(Node):
         self.cmd_vel = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
         self.cmd_action = self.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
         self.create_subscription(Odometry, topics.ODOM.name, self._on_odom, profile(topics.ODOM))
+        self.create_subscription(String, topics.EPISODE_STEP.name, self._on_episode_step, profile(topics.EPISODE_STEP))
         self.speed_setpoint = 0.0
         self.measured_speed = float("nan")
-        self.steer, self.steer_until = 1, 0.0
-        self.throttle, self.throttle_until = 1, 0.0
+        self.episode = EpisodeStatus()
+        self.steer, self.steer_until, self.steer_ticks = 1, 0.0, 0
+        self.throttle, self.throttle_until, self.throttle_ticks = 1, 0.0, 0
         self.quit_requested = False
 
         self._fd = sys.stdin.fileno()
@@ -91,6 +132,10 @@ class TeleopNode(Node):
     def _on_odom(self, msg: Odometry) -> None:
         self.measured_speed = msg.twist.twist.linear.x
 
+    def _on_episode_step(self, msg: String) -> None:
+        if self.episode.update(msg.data):
+            self.speed_setpoint = 0.0  # the sim resets the car at rest: so does the set-point
+
     def _read_keys(self) -> None:
         if not select.select([self._fd], [], [], 0)[0]:
             return
@@ -100,19 +145,21 @@ class TeleopNode(Node):
                 self.quit_requested = True
                 raise KeyboardInterrupt
             if key == b" ":
-                self.steer, self.steer_until = 1, now + self.key_timeout
-                self.throttle, self.throttle_until = 2, now + self.key_timeout
+                self.steer, self.steer_until, self.steer_ticks = 1, now + self.key_timeout, 1
+                self.throttle, self.throttle_until, self.throttle_ticks = 2, now + self.key_timeout, 1
             elif key in KEYMAP:
                 kind, index = KEYMAP[key]
                 if kind == "steer":
-                    self.steer, self.steer_until = index, now + self.key_timeout
+                    self.steer, self.steer_until, self.steer_ticks = index, now + self.key_timeout, 1
                 else:
-                    self.throttle, self.throttle_until = index, now + self.key_timeout
+                    self.throttle, self.throttle_until, self.throttle_ticks = index, now + self.key_timeout, 1
 
     def current_action(self) -> int:
+        """The held keys' action; a key pressed since the last tick counts even if its hold is over."""
         now = time.monotonic()
-        steer = self.steer if now < self.steer_until else 1
-        throttle = self.throttle if now < self.throttle_until else 1
+        steer = self.steer if now < self.steer_until or self.steer_ticks else 1
+        throttle = self.throttle if now < self.throttle_until or self.throttle_ticks else 1
+        self.steer_ticks = self.throttle_ticks = 0
         return actions.action_index(steer, throttle)
 
     def _tick(self) -> None:
@@ -131,7 +178,7 @@ class TeleopNode(Node):
         self.cmd_vel.publish(msg)
         sys.stdout.write(
             f"\r\x1b[Kaction {action} {actions.ACTION_NAMES[action]:<18} set-point {self.speed_setpoint:4.1f} m/s"
-            f"  speed {self.measured_speed:4.1f} m/s  ({HELP})"
+            f"  speed {self.measured_speed:4.1f} m/s  {self.episode.status()}  ({HELP})"
         )
         sys.stdout.flush()
 
