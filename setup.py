@@ -31,6 +31,7 @@ setup(
             "nac-demos = nac_ros.cli.demos:main",
             "nac-train = nac_ros.cli.train:main",
             "nac-repro = nac_ros.cli.repro:main",
+            "nac-loop = nac_ros.cli.loop:main",
             # ROS 2 nodes: `ros2 run nac_ros <name>` finds these in lib/nac_ros/
             "sim_node = nac_ros.nodes.sim_node:main",
             "policy_node = nac_ros.nodes.policy_node:main",

@@ -133,6 +133,21 @@ class TrackEnv(gym.Env):
                                                                  self.termination.wrong_way_steps) + 1)
         self._built = False
 
+    @classmethod
+    def from_description(cls, description: dict, obs_mode: str, reward: str) -> TrackEnv:
+        """The track a :meth:`description` (a bag's ``track/description``) was made on, with its time limit
+        and camera size, observed as ``obs_mode`` and rewarded by ``reward``. ValueError if its obstacles
+        are not the ones its track config generates (the env rebuilds them from the config); KeyError or
+        TypeError if the description lacks or garbles a field."""
+        recorded = Track.from_description(description)
+        config = TrackConfig(**description["config"])
+        if Track(config).description()["obstacles"] != recorded.description()["obstacles"]:
+            raise ValueError("the bag's obstacles differ from those its track config generates")
+        camera = description.get("camera", {})
+        time_limit = int(description.get("termination", {}).get("time_limit", 1000))
+        return cls(obs_mode=obs_mode, track_config=config, reward=reward, time_limit=time_limit,
+                   image_size=int(camera.get("width", 84)))
+
     # ----- Gymnasium API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start at the start line; ``options`` may set ``lane`` (0 inner, 1 outer), ``s`` (m),

@@ -8,16 +8,18 @@ reader treat it like a recording of sim_node driven by a human.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from nac_ros.bags.reader import read_bags
 from nac_ros.bags.demos import STYLES, DemoConfig, record_demonstrations
+from nac_ros.cli.common import fail
+
+PROG = "nac-demos"
 
 
 def build_parser() -> argparse.ArgumentParser:
     d = DemoConfig()
-    p = argparse.ArgumentParser(prog="nac-demos", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="bag folder to create (must not exist)")
     p.add_argument("--corrupt", default="0", help="p: probability of the worst action; a comma list "
@@ -38,21 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.out.exists():
-        print(f"nac-demos: error: {args.out} already exists; refusing to overwrite it", file=sys.stderr)
-        return 2
+        return fail(PROG, f"{args.out} already exists; refusing to overwrite it")
     try:
         corrupt = tuple(float(v) for v in args.corrupt.split(","))
     except ValueError:
-        print(f"nac-demos: error: --corrupt must be numbers separated by commas, got {args.corrupt!r}", file=sys.stderr)
-        return 2
+        return fail(PROG, f"--corrupt must be numbers separated by commas, got {args.corrupt!r}")
     cfg = DemoConfig(transitions=args.transitions, corrupt=corrupt, epsilon=args.epsilon, style=args.style,
                      seed=args.seed, track_seed=args.track_seed, n_obstacles=args.n_obstacles, reward=args.reward,
                      time_limit=args.time_limit, storage=args.storage)
     try:
         cfg.validate()
     except ValueError as exc:
-        print(f"nac-demos: error: {exc}", file=sys.stderr)
-        return 2
+        return fail(PROG, str(exc))
     record_demonstrations(args.out, cfg, progress=not args.no_progress)
     print(read_bags([args.out], obs="state").summary())
     size = sum(f.stat().st_size for f in args.out.rglob("*") if f.is_file())

@@ -25,12 +25,16 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from tqdm import tqdm
 
-from nac_ros.experiments.grid import EXPERIMENTS, PRESETS, BagSpec, Cell, GridworldCell, build_grid
+from nac_ros.cli.common import fail
+from nac_ros.experiments.grid import (EXPERIMENTS, PRESETS, BagSpec, Cell, Grid, GridworldCell, ReproPreset,
+                                       build_grid)
+
+PROG = "nac-repro"
 
 BIN = Path(sys.executable).parent  # nac-demos / nac-train / nac-gridworld of this environment
 
@@ -180,7 +184,7 @@ def _split(s: str | None) -> tuple[str, ...] | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nac-repro", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick")
     p.add_argument("--out", type=Path, required=True, help="run folder (bags/, cells/, report/)")
@@ -200,106 +204,158 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from dataclasses import replace
-
-    args = build_parser().parse_args(argv)
-
-    def fail(msg: str) -> int:
-        print(f"nac-repro: error: {msg}", file=sys.stderr)
-        return 2
-
-    root: Path = args.out
-    overrides = {k: v for k, v in (("pretrain_updates", args.pretrain_steps), ("online_steps", args.online_steps),
-                                   ("demo_transitions", args.demo_transitions), ("eval_interval", args.eval_interval),
-                                   ("eval_episodes", args.eval_episodes)) if v is not None}
-    for k, v in overrides.items():
+def check_args(args: argparse.Namespace) -> str | None:
+    """What is wrong with the budget overrides and --seeds, or None."""
+    for k, v in budget_overrides(args).items():
         low = 0 if k in ("pretrain_updates", "online_steps") else 1
         if v < low:
-            return fail(f"--{k.replace('_', '-')} must be >= {low}, got {v}")
+            flag = "pretrain-steps" if k == "pretrain_updates" else k.replace("_", "-")  # the option's own name
+            return f"--{flag} must be >= {low}, got {v}"
+    if args.seeds is not None and args.seeds < 1:
+        return f"--seeds must be >= 1, got {args.seeds}"
+    return None
+
+
+def budget_overrides(args: argparse.Namespace) -> dict[str, int]:
+    return {k: v for k, v in (("pretrain_updates", args.pretrain_steps), ("online_steps", args.online_steps),
+                              ("demo_transitions", args.demo_transitions), ("eval_interval", args.eval_interval),
+                              ("eval_episodes", args.eval_episodes)) if v is not None}
+
+
+def preset_from_args(args: argparse.Namespace) -> ReproPreset:
+    """--preset with the command line's budgets."""
+    overrides: dict = budget_overrides(args)
     if "demo_transitions" in overrides:  # the amounts scale with it
         overrides["amounts"] = tuple(max(1, round(a * overrides["demo_transitions"] / PRESETS[args.preset].demo_transitions))
                                      for a in PRESETS[args.preset].amounts)
-    preset = replace(PRESETS[args.preset], **overrides)
-    if args.seeds is not None and args.seeds < 1:
-        return fail(f"--seeds must be >= 1, got {args.seeds}")
-    try:
-        grid = build_grid(preset, _split(args.experiments), None if args.seeds is None else list(range(args.seeds)),
-                          _split(args.methods), _split(args.conditions))
-    except ValueError as exc:
-        return fail(str(exc))
+    return replace(PRESETS[args.preset], **overrides)
+
+
+def grid_from_args(args: argparse.Namespace, preset: ReproPreset) -> tuple[Grid, list]:
+    """The grid narrowed by --experiments/--conditions/--methods/--seeds and its cells (the grid-world
+    one last); ValueError if none is left."""
+    grid = build_grid(preset, _split(args.experiments), None if args.seeds is None else list(range(args.seeds)),
+                      _split(args.methods), _split(args.conditions))
     cells: list = list(grid.cells) + ([grid.gridworld] if grid.gridworld else [])
     if not cells:
-        return fail("no cells left after --experiments/--conditions/--methods")
+        raise ValueError("no cells left after --experiments/--conditions/--methods")
+    return grid, cells
+
+
+def check_plan(root: Path, preset: ReproPreset) -> str | None:
+    """A folder that holds a run of another preset or budget is not mixed with this one."""
     plan = root / "grid.json"
     if plan.exists():
         old = json.loads(plan.read_text())
         if old["preset"] != json.loads(json.dumps(preset.to_dict())):
-            return fail(f"{root} holds a run of a different preset or budget ({plan}); choose another --out")
-    if args.dry_run:
-        for b in grid.bags.values():
-            print(" ".join(b.command(root / "bags" / b.name)))
-        for c in cells:
-            print(" ".join(c.argv(root)))
-        print(f"{len(grid.bags)} bags, {len(cells)} cells")
-        return 0
-    root.mkdir(parents=True, exist_ok=True)
-    failed: list[dict] = []
-    if not args.report_only:
-        plan.write_text(json.dumps({"preset": preset.to_dict(), "argv": sys.argv if argv is None else
-                                    ["nac-repro", *argv], "bags": [asdict(b) for b in grid.bags.values()],
-                                    "cells": [c.id for c in cells]}, indent=2) + "\n")
-        ray = _have_ray()
-        jobs = args.jobs or ((os.cpu_count() or 1) if ray else 1)
-        if (jobs > 1 or args.address) and not ray:
-            return fail("--jobs > 1 and --address need Ray: pip install -r requirements-ray.txt")
-        bags = list(grid.bags.values())
-        print(f"nac-repro {preset.name}: {len(bags)} bags, {len(cells)} cells, "
-              f"{'Ray ' + (args.address or f'local, {jobs} at once') if jobs > 1 or args.address else 'one at a time'}"
-              f" -> {root}")
-        bar = tqdm(total=len(bags) + len(cells), desc="cells", unit="cell", dynamic_ncols=True)
-        t0 = time.perf_counter()
-        stop = root / STOP_FILE
-        stop.unlink(missing_ok=True)
+            return f"{root} holds a run of a different preset or budget ({plan}); choose another --out"
+    return None
 
-        def on_interrupt(signum, frame):  # first Ctrl-C: running cells checkpoint and stop, queued ones skip
-            stop.touch()
-            signal.signal(signal.SIGINT, signal.default_int_handler)  # a second one stops at once
-            print("\nnac-repro: stopping: the running cells save a checkpoint (Ctrl-C again to abort)",
-                  file=sys.stderr)
 
-        signal.signal(signal.SIGINT, on_interrupt)
-        try:
-            if jobs > 1 or args.address:
-                results = run_ray(bags, cells, root, bar, args.address, jobs)
-            else:
-                results = run_serial(bags, cells, root, bar)
-        except KeyboardInterrupt:
-            bar.close()
-            print("nac-repro: aborted; finished cells are kept, the same command resumes the rest", file=sys.stderr)
-            return 130
-        finally:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+def print_dry_run(grid: Grid, cells: list, root: Path) -> None:
+    for b in grid.bags.values():
+        print(" ".join(b.command(root / "bags" / b.name)))
+    for c in cells:
+        print(" ".join(c.argv(root)))
+    print(f"{len(grid.bags)} bags, {len(cells)} cells")
+
+
+def write_plan(root: Path, grid: Grid, cells: list, preset: ReproPreset, argv: list[str] | None) -> None:
+    """``grid.json``: the preset, the command and what it runs (check_plan compares the next run's preset)."""
+    (root / "grid.json").write_text(json.dumps({"preset": preset.to_dict(), "argv": sys.argv if argv is None else
+                                                ["nac-repro", *argv], "bags": [asdict(b) for b in grid.bags.values()],
+                                                "cells": [c.id for c in cells]}, indent=2) + "\n")
+
+
+def run_cells(args: argparse.Namespace, grid: Grid, cells: list, root: Path, preset: ReproPreset,
+              argv: list[str] | None) -> tuple[int | None, list[dict]]:
+    """Make the bags and run the cells (with Ray when there is more than one at once); the exit code if
+    nac-repro must stop here (no Ray, or Ctrl-C: 130) else None, and the cells that failed."""
+    write_plan(root, grid, cells, preset, argv)
+    ray = _have_ray()
+    jobs = args.jobs or ((os.cpu_count() or 1) if ray else 1)
+    if (jobs > 1 or args.address) and not ray:
+        return fail(PROG, "--jobs > 1 and --address need Ray: pip install -r requirements-ray.txt"), []
+    bags = list(grid.bags.values())
+    print(f"nac-repro {preset.name}: {len(bags)} bags, {len(cells)} cells, "
+          f"{'Ray ' + (args.address or f'local, {jobs} at once') if jobs > 1 or args.address else 'one at a time'}"
+          f" -> {root}")
+    bar = tqdm(total=len(bags) + len(cells), desc="cells", unit="cell", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    stop = root / STOP_FILE
+    stop.unlink(missing_ok=True)
+
+    def on_interrupt(signum, frame):  # first Ctrl-C: running cells checkpoint and stop, queued ones skip
+        stop.touch()
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second one stops at once
+        print("\nnac-repro: stopping: the running cells save a checkpoint (Ctrl-C again to abort)",
+              file=sys.stderr)
+
+    signal.signal(signal.SIGINT, on_interrupt)
+    try:
+        if jobs > 1 or args.address:
+            results = run_ray(bags, cells, root, bar, args.address, jobs)
+        else:
+            results = run_serial(bags, cells, root, bar)
+    except KeyboardInterrupt:
         bar.close()
-        if stop.exists():
-            stop.unlink()
-            done = sum(r["status"] in ("done", "cached") for r in results)
-            print(f"nac-repro: stopped with {done} of {len(results)} bags and cells finished; the same command "
-                  f"resumes the rest, each cell from its last checkpoint", file=sys.stderr)
-            return 130
-        failed = [r for r in results if r["status"] == "failed"]
-        print(f"ran {len(results)} bags and cells in {time.perf_counter() - t0:.0f} s: "
-              f"{sum(r['status'] == 'done' for r in results)} done, "
-              f"{sum(r['status'] == 'cached' for r in results)} already finished, {len(failed)} failed")
-        for r in failed:
-            print(f"  FAILED {r['id']}: {r.get('why') or 'exit ' + str(r.get('rc'))}, log {r.get('log')}",
-                  file=sys.stderr)
+        print("nac-repro: aborted; finished cells are kept, the same command resumes the rest", file=sys.stderr)
+        return 130, []
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    bar.close()
+    if stop.exists():
+        stop.unlink()
+        done = sum(r["status"] in ("done", "cached") for r in results)
+        print(f"nac-repro: stopped with {done} of {len(results)} bags and cells finished; the same command "
+              f"resumes the rest, each cell from its last checkpoint", file=sys.stderr)
+        return 130, []
+    failed = [r for r in results if r["status"] == "failed"]
+    print_outcome(results, failed, time.perf_counter() - t0)
+    return None, failed
+
+
+def print_outcome(results: list[dict], failed: list[dict], wall: float) -> None:
+    print(f"ran {len(results)} bags and cells in {wall:.0f} s: "
+          f"{sum(r['status'] == 'done' for r in results)} done, "
+          f"{sum(r['status'] == 'cached' for r in results)} already finished, {len(failed)} failed")
+    for r in failed:
+        print(f"  FAILED {r['id']}: {r.get('why') or 'exit ' + str(r.get('rc'))}, log {r.get('log')}",
+              file=sys.stderr)
+
+
+def write_report_for(grid: Grid, root: Path, preset: ReproPreset) -> None:
+    """Figures and tables in ``root/report`` from the training cells finished so far."""
     from nac_ros.experiments.report import load_cell, write_report
 
     results_by_id = {c.id: r for c in grid.cells
                      if (r := load_cell(c, root / "cells" / c.id, preset.pretrain_updates)) is not None}
     report = write_report(grid, root, results_by_id, root / "report")
     print(f"report: {report} ({len(results_by_id)}/{len(grid.cells)} training cells finished)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    root: Path = args.out
+    if (problem := check_args(args)) is not None:
+        return fail(PROG, problem)
+    preset = preset_from_args(args)
+    try:
+        grid, cells = grid_from_args(args, preset)
+    except ValueError as exc:
+        return fail(PROG, str(exc))
+    if (problem := check_plan(root, preset)) is not None:
+        return fail(PROG, problem)
+    if args.dry_run:
+        print_dry_run(grid, cells, root)
+        return 0
+    root.mkdir(parents=True, exist_ok=True)
+    failed: list[dict] = []
+    if not args.report_only:
+        rc, failed = run_cells(args, grid, cells, root, preset, argv)
+        if rc is not None:
+            return rc
+    write_report_for(grid, root, preset)
     return 1 if failed else 0
 
 

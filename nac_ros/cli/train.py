@@ -16,22 +16,28 @@ import json
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from nac_ros.bags.reader import BagError, BagTopics, read_bags
+from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
+from nac_ros.cli.common import fail
 from nac_ros.experiments.figures import plot_learning_curve
-from nac_ros.learning.config import METHODS, TRAIN_PRESETS, train_preset
-from nac_ros.learning.evaluate import evaluate
+from nac_ros.learning.config import METHODS, TRAIN_PRESETS, LearnerConfig, train_preset
+from nac_ros.learning.evaluate import EvalResult, evaluate
 from nac_ros.learning.runlog import read_csv
 from sim.env import TrackEnv
-from sim.track import Track, TrackConfig
 
+if TYPE_CHECKING:  # imported in start_learner, after the argument and bag checks
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.replay import ReplayBuffer
+
+PROG = "nac-train"
 ALGO_ALIASES = {"softq": "soft_q", "bc_q": "bc", "pclr": "pcl_r"}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nac-train", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--bag", action="append", required=True, type=Path, help="demonstration bag (repeatable)")
     p.add_argument("--algo", default="nac", help=f"one of {', '.join(METHODS)} (softq = soft_q)")
@@ -57,11 +63,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def fail(msg: str) -> int:
-    print(f"nac-train: error: {msg}", file=sys.stderr)
-    return 2
-
-
 def resolve_device(name: str) -> str:
     """--device: ``auto`` is cuda when torch sees a GPU; a named device must exist here."""
     import torch
@@ -77,91 +78,102 @@ def resolve_device(name: str) -> str:
     return name
 
 
-def make_env(description: dict, obs: str, reward: str) -> TrackEnv:
-    """The track the bag was recorded on, with its reward, time limit and camera."""
-    recorded = Track.from_description(description)
-    config = TrackConfig(**description["config"])
-    if Track(config).description()["obstacles"] != recorded.description()["obstacles"]:
-        raise ValueError("the bag's obstacles differ from those its track config generates")
-    camera = description.get("camera", {})
-    time_limit = int(description.get("termination", {}).get("time_limit", 1000))
-    return TrackEnv(obs_mode=obs, track_config=config, reward=reward, time_limit=time_limit,
-                    image_size=int(camera.get("width", 84)))
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    method = ALGO_ALIASES.get(args.algo, args.algo)
+def check_args(args: argparse.Namespace, method: str) -> str | None:
+    """What is wrong with the arguments and --out before any bag is read, or None."""
     if method not in METHODS:
-        return fail(f"--algo must be one of {', '.join(METHODS)} (or softq), got {args.algo!r}")
+        return f"--algo must be one of {', '.join(METHODS)} (or softq), got {args.algo!r}"
     if args.from_scratch and args.pretrain_steps:
-        return fail("--from-scratch has no demonstrations to pretrain on; drop --pretrain-steps")
-    out: Path = args.out
-    if (out / "checkpoint.pt").exists() and not args.resume:
-        return fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    if args.resume and not (out / "checkpoint.pt").exists():
-        return fail(f"--resume: no checkpoint.pt in {out}")
-    topics = BagTopics(**{f: getattr(args, f"topic_{f}") for f in BagTopics.__dataclass_fields__})
-    try:
-        data = read_bags(args.bag, obs=args.obs, reward=args.reward, topics=topics)
-    except (BagError, ValueError) as exc:
-        return fail(str(exc))
-    print(data.summary())
-    if data.track_description is None:
-        return fail(f"{args.bag[0]}: no {topics.track} message: the track to fine-tune on is unknown")
-    reward_kind = args.reward if args.reward != "bag" else data.track_description.get("reward", {}).get("kind", "lane")
-    try:
-        env = make_env(data.track_description, args.obs, reward_kind)
-        eval_env = make_env(data.track_description, args.obs, reward_kind)
-    except (KeyError, TypeError, ValueError) as exc:
-        return fail(f"{args.bag[0]}: track description cannot be used: {exc}")
+        return "--from-scratch has no demonstrations to pretrain on; drop --pretrain-steps"
+    if (args.out / "checkpoint.pt").exists() and not args.resume:
+        return f"{args.out} already holds a run; pass --resume to continue it or choose another --out"
+    if args.resume and not (args.out / "checkpoint.pt").exists():
+        return f"--resume: no checkpoint.pt in {args.out}"
+    return None
 
+
+def bag_topics(args: argparse.Namespace) -> BagTopics:
+    return BagTopics(**{f: getattr(args, f"topic_{f}") for f in BagTopics.__dataclass_fields__})
+
+
+def track_envs(args: argparse.Namespace, data: DemoDataset) -> tuple[str, TrackEnv, TrackEnv]:
+    """The reward kind and the training and evaluation envs on the track the bags were recorded on;
+    KeyError, TypeError or ValueError if their track description cannot be used."""
+    reward_kind = args.reward if args.reward != "bag" else data.track_description.get("reward", {}).get("kind", "lane")
+    env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
+    eval_env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
+    return reward_kind, env, eval_env
+
+
+def new_config(args: argparse.Namespace, method: str) -> LearnerConfig:
+    """The --preset's config with the command line's overrides; ValueError names a bad one."""
+    cfg = train_preset(args.preset, args.obs, method)
+    overrides = {"seed": args.seed, "progress": not args.no_progress, "device": resolve_device(args.device)}
+    if args.pretrain_steps is not None:
+        overrides["pretrain_updates"] = args.pretrain_steps
+    if args.online_steps is not None:
+        overrides["online_steps"] = args.online_steps
+    if args.eval_episodes is not None:
+        overrides["eval_episodes"] = args.eval_episodes
+    if args.eval_interval is not None:
+        overrides["eval_interval"] = args.eval_interval
+    if args.from_scratch:
+        overrides["pretrain_updates"] = 0
+    return replace(cfg, **overrides)
+
+
+def start_learner(args: argparse.Namespace, cfg: LearnerConfig | None, data: DemoDataset, env: TrackEnv,
+                  argv: list[str] | None) -> tuple[Learner, ReplayBuffer | None]:
+    """The learner resumed from --out's checkpoint (``cfg`` None) or new on ``cfg`` (``command.json``
+    written), and the demonstrations in a replay buffer (None with --from-scratch)."""
     from nac_ros.learning.learner import Learner  # torch import after argument and bag checks
     from nac_ros.learning.replay import ReplayBuffer
 
-    if args.resume:
+    out: Path = args.out
+    if cfg is None:
         learner = Learner.resume(out, env.observation_space, env.action_space.n)
-        cfg = learner.cfg
         print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")
     else:
-        cfg = train_preset(args.preset, args.obs, method)
-        try:
-            overrides = {"seed": args.seed, "progress": not args.no_progress, "device": resolve_device(args.device)}
-        except ValueError as exc:
-            return fail(str(exc))
-        if args.pretrain_steps is not None:
-            overrides["pretrain_updates"] = args.pretrain_steps
-        if args.online_steps is not None:
-            overrides["online_steps"] = args.online_steps
-        if args.eval_episodes is not None:
-            overrides["eval_episodes"] = args.eval_episodes
-        if args.eval_interval is not None:
-            overrides["eval_interval"] = args.eval_interval
-        if args.from_scratch:
-            overrides["pretrain_updates"] = 0
-        try:
-            cfg = replace(cfg, **overrides)
-        except ValueError as exc:
-            return fail(str(exc))
         out.mkdir(parents=True, exist_ok=True)
         (out / "command.json").write_text(json.dumps({"argv": sys.argv if argv is None else ["nac-train", *argv],
                                                       "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
         learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
     demos = None if args.from_scratch else ReplayBuffer.from_episodes(
         data.episodes, data.obs_shape, data.obs_dtype, learner.frame_stack, is_demo=True, release=True)
+    return learner, demos
+
+
+def train(learner: Learner, demos: ReplayBuffer | None, env: TrackEnv, eval_env: TrackEnv) -> bool:
+    """Pretrain on the demonstrations (if any), then fine-tune online (Alg. 1); False if Ctrl-C stopped it
+    (the learner is closed then, its last checkpoint kept)."""
     try:
         if demos is not None:  # the bag is not held twice (release=True)
             learner.fit(demos, eval_env=eval_env)
         learner.fit_online(env, eval_env=eval_env, demos=demos)
     except KeyboardInterrupt:
         learner.close()
-        print(f"\nnac-train: interrupted at update {learner.updates}, env step {learner.env_steps}; the last "
-              f"checkpoint in {out} (every {cfg.checkpoint_interval or 'end of phase'}) continues with: "
-              f"nac-train --bag ... --out {out} --resume", file=sys.stderr)
-        return 130
+        return False
+    return True
+
+
+def print_interrupted(learner: Learner, out: Path) -> None:
+    print(f"\nnac-train: interrupted at update {learner.updates}, env step {learner.env_steps}; the last "
+          f"checkpoint in {out} (every {learner.cfg.checkpoint_interval or 'end of phase'}) continues with: "
+          f"nac-train --bag ... --out {out} --resume", file=sys.stderr)
+
+
+def final_evaluation(learner: Learner, eval_env: TrackEnv) -> EvalResult:
+    """Greedy episodes on seeds apart from those of the evaluations during training; closes the learner."""
+    cfg = learner.cfg
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
                      frame_stack=learner.frame_stack, device=learner.device)
     learner.close()
+    return final
+
+
+def write_results(args: argparse.Namespace, cfg: LearnerConfig, data: DemoDataset, reward_kind: str,
+                  final: EvalResult) -> list[dict]:
+    """``learning_curve.png`` and ``results.json`` in --out; the rows of ``metrics.csv``."""
+    out: Path = args.out
     demo_return = float(np.mean(data.returns))
     metrics = read_csv(out / "metrics.csv")
     plot_learning_curve(metrics, cfg.pretrain_updates, demo_return,
@@ -176,6 +188,11 @@ def main(argv: list[str] | None = None) -> int:
                        "std_return": final.std_return, "mean_length": final.mean_length, "returns": final.returns},
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    return metrics
+
+
+def print_summary(out: Path, cfg: LearnerConfig, metrics: list[dict], demo_return: float, final: EvalResult) -> None:
+    """The evaluations during training, the final one against the demonstrations, and where the files are."""
     evals = [r for r in metrics if r["name"] == "charts/eval_return"]
     if evals:
         print("\ngreedy evaluations during training (mean return over "
@@ -189,6 +206,36 @@ def main(argv: list[str] | None = None) -> int:
     print(f"policy:         {out / 'policy.pt'}   (ros2 run nac_ros policy_node --ros-args -p checkpoint:={out / 'policy.pt'})")
     print(f"learning curve: {out / 'learning_curve.png'}")
     print(f"results:        {out / 'results.json'}   config: {out / 'config.json'}   logs: {out / 'metrics.csv'}, {out / 'tb'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    method = ALGO_ALIASES.get(args.algo, args.algo)
+    if (problem := check_args(args, method)) is not None:
+        return fail(PROG, problem)
+    topics = bag_topics(args)
+    try:
+        data = read_bags(args.bag, obs=args.obs, reward=args.reward, topics=topics)
+    except (BagError, ValueError) as exc:
+        return fail(PROG, str(exc))
+    print(data.summary())
+    if data.track_description is None:
+        return fail(PROG, f"{args.bag[0]}: no {topics.track} message: the track to fine-tune on is unknown")
+    try:
+        reward_kind, env, eval_env = track_envs(args, data)
+    except (KeyError, TypeError, ValueError) as exc:
+        return fail(PROG, f"{args.bag[0]}: track description cannot be used: {exc}")
+    try:
+        cfg = None if args.resume else new_config(args, method)  # a resumed run keeps its own config
+    except ValueError as exc:
+        return fail(PROG, str(exc))
+    learner, demos = start_learner(args, cfg, data, env, argv)
+    if not train(learner, demos, env, eval_env):
+        print_interrupted(learner, args.out)
+        return 130
+    final = final_evaluation(learner, eval_env)
+    metrics = write_results(args, learner.cfg, data, reward_kind, final)
+    print_summary(args.out, learner.cfg, metrics, float(np.mean(data.returns)), final)
     env.close()
     eval_env.close()
     return 0

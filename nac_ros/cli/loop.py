@@ -1,0 +1,113 @@
+"""nac-loop: bring the driving loop up with one command, and down with Ctrl-C.
+
+    nac-loop teleop                                  # real-time sim + browser cockpit (drive, record)
+    nac-loop drive --checkpoint runs/x/policy.pt     # sim + policy_node, the cockpit to watch
+
+``teleop`` starts sim_node in real time and cockpit_node, and prints the page's address: drive with
+the keyboard or a gamepad, start and stop recordings there (bags land in ``--bag-dir``). ``drive``
+starts sim_node and policy_node with a trained policy, the cockpit watching (``--no-cockpit`` to
+leave it out) and, with ``--record BAG``, recorder_node. Ctrl-C (or SIGTERM) stops every node, the
+recorders first, so their bags are closed. The nodes' own output is shown prefixed with their name.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from nac_ros.cli.common import fail
+from nac_ros.nodes.launch import Launcher, NodeSpec, run_until_interrupted
+
+PROG = "nac-loop"
+READY = {"sim_node": "sim_node ready", "policy_node": "policy_node ready", "cockpit_node": "cockpit_node ready",
+         "recorder_node": "recording"}
+START_TIMEOUT_S = 120.0  # a cold start imports torch and PyBullet on a busy machine
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sub = p.add_subparsers(dest="mode", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--seed", type=int, default=0, help="track seed")
+    common.add_argument("--reward", choices=("lane", "speed2"), default="lane")
+    common.add_argument("--host", default="127.0.0.1", help="address the cockpit listens on")
+    common.add_argument("--port", type=int, default=8765, help="the cockpit's port")
+    teleop = sub.add_parser("teleop", parents=[common], help="drive in the browser and record demonstrations",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    teleop.add_argument("--bag-dir", type=Path, default=Path("bags"), help="where the cockpit writes recordings")
+    teleop.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    drive = sub.add_parser("drive", parents=[common], help="a trained policy drives",
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    drive.add_argument("--checkpoint", type=Path, required=True, help="policy.pt from nac-train")
+    drive.add_argument("--sample", action="store_true", help="sample π_Q instead of the greedy action")
+    drive.add_argument("--lockstep", action="store_true",
+                       help="one sim step per command, as fast as the policy acts (default: real time, 5 Hz)")
+    drive.add_argument("--record", type=Path, default=None, help="also record the drive to this bag folder")
+    drive.add_argument("--no-cockpit", action="store_true", help="no browser page")
+    return p
+
+
+def plan(args: argparse.Namespace) -> list[NodeSpec]:
+    """The nodes to start, in order (they stop in reverse)."""
+    sim = {"mode": "lockstep" if getattr(args, "lockstep", False) else "realtime", "seed": args.seed,
+           "reward": args.reward}
+    cockpit = {"host": args.host, "port": args.port}
+    if args.mode == "teleop":
+        return [NodeSpec("sim_node", sim),
+                NodeSpec("cockpit_node", {**cockpit, "bag_dir": str(args.bag_dir), "storage": args.storage})]
+    nodes = [NodeSpec("sim_node", sim)]
+    if args.record is not None:
+        nodes.insert(0, NodeSpec("recorder_node", {"output": str(args.record)}))  # before the sim: misses nothing
+    nodes.append(NodeSpec("policy_node", {"checkpoint": str(args.checkpoint), "sample": args.sample}))
+    if not args.no_cockpit:
+        nodes.append(NodeSpec("cockpit_node", {**cockpit, "drive": False}))
+    return nodes
+
+
+def check(args: argparse.Namespace) -> str | None:
+    if not 0 < args.port < 65536:
+        return f"--port must be 1..65535, got {args.port}"
+    if args.mode == "drive":
+        if not args.checkpoint.is_file():
+            return f"--checkpoint {args.checkpoint}: no such file (train one with nac-train)"
+        if args.record is not None and args.record.exists():
+            return f"--record {args.record} already exists; refusing to overwrite it"
+    return None
+
+
+def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
+    """Start the nodes one by one (each must say it is ready), then run until Ctrl-C or a node dies."""
+    try:
+        for spec in plan(args):
+            launcher.start(spec)
+            if not launcher.wait_for_line(spec.name, READY[spec.name], START_TIMEOUT_S):
+                launcher.say(f"{PROG}: {spec.name} did not start; stopping the others")
+                return 1
+    except KeyboardInterrupt:
+        launcher.say(f"{PROG}: interrupted while starting")
+        return 130
+    if args.mode == "teleop" or not args.no_cockpit:
+        launcher.say(f"{PROG} {args.mode}: open http://{args.host}:{args.port}/ in a browser; Ctrl-C stops every node")
+    else:
+        launcher.say(f"{PROG} {args.mode}: the policy drives; Ctrl-C stops every node")
+    return run_until_interrupted(launcher)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    problem = check(args)
+    if problem:
+        return fail(PROG, problem)
+    launcher = Launcher()
+    try:
+        rc = start_and_run(args, launcher)
+    finally:
+        launcher.say(f"{PROG}: stopping")
+        for name, code in launcher.stop_all():
+            launcher.say(f"{PROG}: {name} stopped (exit {code})")
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

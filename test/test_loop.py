@@ -1,0 +1,82 @@
+"""nac-loop brings the loop up with one command and down with Ctrl-C, leaving closed bags (real
+processes: nac-loop starts the nodes itself)."""
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from rosgraph import ROOT, ros_env, wait_for
+
+from nac_ros.bags.reader import read_bags
+
+
+@pytest.fixture(scope="module")
+def state_policy(tmp_path_factory):
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.policy import save_policy
+    from sim.env import TrackEnv
+
+    path = tmp_path_factory.mktemp("policy") / "policy.pt"
+    env = TrackEnv(obs_mode="state")
+    cfg = LearnerConfig(method="nac", network="mlp", frame_stack=1, progress=False, tensorboard=False)
+    learner = Learner(cfg, env.observation_space, 9)
+    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
+    env.close()
+    return path
+
+
+def start_loop(args, log):
+    out = open(log, "w")
+    return subprocess.Popen([sys.executable, "-m", "nac_ros.cli.loop", *map(str, args)], cwd=ROOT, env=ros_env(),
+                            stdout=out, stderr=subprocess.STDOUT, text=True)
+
+
+def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_policy):
+    bag, log = tmp_path / "drive", tmp_path / "loop.log"
+    loop = start_loop(["drive", "--checkpoint", state_policy, "--no-cockpit", "--lockstep", "--sample",
+                       "--record", bag], log)
+    try:
+        wait_for(lambda: "the policy drives" in log.read_text(), 180, "nac-loop drive start")
+        time.sleep(3.0)
+    finally:
+        loop.send_signal(signal.SIGINT)
+        rc = loop.wait(60)
+    text = log.read_text()
+    assert rc == 0, text
+    for name in ("recorder_node", "sim_node", "policy_node"):
+        assert f"nac-loop: {name} stopped (exit 0)" in text, text
+    # stopped newest first: the policy, the sim, then the recorder (started first, it records to the end)
+    assert text.index("policy_node stopped") < text.index("sim_node stopped") < text.index("recorder_node stopped")
+    assert "[recorder_node]" in text and "Traceback" not in text
+    data = read_bags([bag], obs="state")
+    assert data.transitions > 10
+    steps = [ep for ep in data.episodes]
+    assert all(len(ep) >= 1 for ep in steps)
+
+
+def test_refuses_what_it_cannot_start(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "nac_ros.cli.loop", "drive", "--checkpoint", tmp_path / "none.pt"],
+                          cwd=ROOT, env=ros_env(), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "nac-loop: error: --checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+    bag = tmp_path / "exists"
+    bag.mkdir()
+    (tmp_path / "p.pt").write_bytes(b"x")
+    proc = subprocess.run([sys.executable, "-m", "nac_ros.cli.loop", "drive", "--checkpoint", tmp_path / "p.pt",
+                           "--record", bag], cwd=ROOT, env=ros_env(), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "already exists" in proc.stderr
+
+
+def test_a_node_that_fails_to_start_stops_the_loop(tmp_path):
+    """A checkpoint that is not a policy: policy_node exits 2, nac-loop says so and stops the sim."""
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    log = tmp_path / "loop.log"
+    loop = start_loop(["drive", "--checkpoint", bad, "--no-cockpit"], log)
+    rc = loop.wait(180)
+    text = log.read_text()
+    assert rc == 1, text
+    assert "policy_node did not start" in text and "cannot load checkpoint" in text
+    assert "nac-loop: sim_node stopped (exit 0)" in text
