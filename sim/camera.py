@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
+from sim.observation import rgb_to_mono8
+
 ENCODINGS = ("mono8", "rgb8")
 
 
@@ -42,12 +44,6 @@ class CameraConfig:
     @property
     def shape(self) -> tuple[int, ...]:
         return (self.height, self.width) if self.encoding == "mono8" else (self.height, self.width, 3)
-
-
-def rgb_to_mono8(rgb: np.ndarray) -> np.ndarray:
-    """ITU-R BT.601 luma, rounded, as uint8 (what ROS image_proc calls mono8)."""
-    y = rgb[..., 0].astype(np.uint16) * 77 + rgb[..., 1].astype(np.uint16) * 150 + rgb[..., 2].astype(np.uint16) * 29
-    return ((y + 128) >> 8).astype(np.uint8)  # weights /256: 0.301, 0.586, 0.113
 
 
 class Camera:

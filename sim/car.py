@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import pybullet as p
 import pybullet_data
 
+from sim.observation import yaw_from_quaternion
 from sim.track import Track
 
 DRIVE_JOINTS = (2, 3)  # rear wheels (rear-wheel drive; the front wheels roll freely)
@@ -30,11 +31,6 @@ FREE_WHEEL_JOINTS = (5, 7)
 STEER_JOINTS = (4, 6)
 CAR_URDF = "racecar/racecar.urdf"
 _MAX_COMPOUND_CHILDREN = 16  # PyBullet's limit per createCollisionShapeArray
-
-
-def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    """Heading (rotation about z, ZYX convention) of an orientation quaternion (x, y, z, w)."""
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 @dataclass(frozen=True)

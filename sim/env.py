@@ -3,8 +3,8 @@
 Actions: ``Discrete(9)`` from sim/actions.py (``a = 3*steer + throttle``); ``step(a)`` converts the
 action into a Twist set-point and calls :meth:`TrackEnv.step_twist`, which ROS users may call with any
 Twist. Observations: ``pixels`` (the forward camera, uint8 (H, W) mono8 or (H, W, 3) rgb8) or
-``state`` (float32 vector, fields in :data:`STATE_FIELDS`, computed by :func:`state_observation`,
-a pure function of the track and the odometry). Frame stacking is the learner's
+``state`` (float32 vector, fields in sim/observation.py's :data:`STATE_FIELDS`, computed by
+:func:`state_observation`, a pure function of the track and the odometry). Frame stacking is the learner's
 (nac_ros/learning/policy.py ``FrameStacker``, the replay buffer), not the env's.
 
 Episode ends (TORCS practice, checked in this order after every step):
@@ -27,40 +27,14 @@ from gymnasium import spaces
 from sim import actions
 from sim.camera import Camera, CameraConfig
 from sim.car import CarWorld, DriveConfig
+from sim.observation import STATE_HIGH, STATE_LOW, state_observation
 from sim.reward import DAMAGE_PENALTY, REWARD_KINDS, compute_reward
 from sim.track import INNER_LANE, OUTER_LANE, Track, TrackConfig
 
 CONTROL_HZ = 5
 CONTROL_DT = 1.0 / CONTROL_HZ
 
-RAY_ANGLES_DEG = (-90.0, -45.0, -20.0, 0.0, 20.0, 45.0, 90.0)  # relative to the car heading, + = left
-RAY_RANGE = 10.0  # m; a ray that hits nothing reads 1.0
-CURVATURE_LOOKAHEAD = 3.0  # m of road ahead at which the curvature field is read
-STATE_FIELDS = (
-    "offset",  # lateral offset from the road centreline / lane_width (+ = left; lane centres ±0.5, edges ±1)
-    "sin_theta",  # heading error θ against the road direction
-    "cos_theta",
-    "speed",  # forward speed / MAX_SPEED
-    "speed_setpoint",  # current Twist linear.x set-point / MAX_SPEED
-    "curvature_ahead",  # road curvature × radius, CURVATURE_LOOKAHEAD m ahead (0 straight, 1 turn)
-    *(f"ray_{'m' if a < 0 else 'p' if a > 0 else ''}{abs(int(a))}" for a in RAY_ANGLES_DEG),  # range / RAY_RANGE
-)
-_STATE_LOW = np.array([-2, -1, -1, -1, 0, -2] + [0] * len(RAY_ANGLES_DEG), dtype=np.float32)
-_STATE_HIGH = np.array([2, 1, 1, 2, 1, 2] + [1] * len(RAY_ANGLES_DEG), dtype=np.float32)
 TERMINATION_REASONS = (None, "crash", "off_road", "wrong_way", "stuck", "time_limit")
-
-
-def state_observation(track: Track, x: float, y: float, yaw: float, speed: float,
-                      speed_setpoint: float = 0.0) -> np.ndarray:
-    """The ``state`` observation: a pure function of the track description and the odometry."""
-    q = track.query(x, y, yaw)
-    s_ahead = (q.progress_s + CURVATURE_LOOKAHEAD) % track.length
-    xa, ya, _ = track.pose_at(s_ahead)
-    curv = track.frame(xa, ya).curvature * track.config.radius
-    rays = track.ray_distances(x, y, yaw, np.radians(RAY_ANGLES_DEG), RAY_RANGE) / RAY_RANGE
-    v = np.array([q.offset / track.config.lane_width, math.sin(q.heading_error), math.cos(q.heading_error),
-                  speed / actions.MAX_SPEED, speed_setpoint / actions.MAX_SPEED, curv, *rays], dtype=np.float32)
-    return np.clip(v, _STATE_LOW, _STATE_HIGH)
 
 
 @dataclass(frozen=True)
@@ -121,7 +95,7 @@ class TrackEnv(gym.Env):
         if obs_mode == "pixels":
             self.observation_space = spaces.Box(0, 255, shape=camera.shape, dtype=np.uint8)
         else:
-            self.observation_space = spaces.Box(_STATE_LOW, _STATE_HIGH, dtype=np.float32)
+            self.observation_space = spaces.Box(STATE_LOW, STATE_HIGH, dtype=np.float32)
 
         self.speed_setpoint = 0.0
         self.yaw_rate_setpoint = 0.0

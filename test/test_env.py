@@ -7,7 +7,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sim import actions as A
-from sim.env import STATE_FIELDS, TrackEnv, state_observation
+from sim.env import TrackEnv
+from sim.observation import STATE_FIELDS, state_observation
 from sim.reward import compute_reward
 from sim.track import OUTER_LANE, Track
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from nac_ros.bags.images import ImageFormatError, convert_image, decode_image
-from sim.camera import rgb_to_mono8
+from sim.observation import rgb_to_mono8
 
 
 def test_decode_respects_row_padding():

@@ -137,15 +137,16 @@ def _loaded_after(module: str) -> set[str]:
     return set(proc.stdout.split())
 
 
-def test_the_acting_policy_loads_without_the_learner():
-    """policy_node loads a network: not the learner, replay buffer, gymnasium or the bag reader."""
-    loaded = _loaded_after("nac_ros.learning.policy")
-    assert "torch" in loaded
-    for heavy in ("nac_ros.learning.learner", "nac_ros.learning.replay", "gymnasium", "nac_ros.bags.reader"):
+def test_policy_node_loads_a_network_without_the_learner_or_the_sim():
+    """policy_node loads a network and computes state vectors: not the learner, the replay buffer,
+    Gymnasium, PyBullet or the bag reader."""
+    loaded = _loaded_after("nac_ros.nodes.policy_node")
+    assert "torch" in loaded and "rclpy" in loaded
+    for heavy in ("nac_ros.learning.learner", "nac_ros.learning.replay", "gymnasium", "pybullet", "nac_ros.bags.reader"):
         assert heavy not in loaded, heavy
 
 
 def test_reading_bags_does_not_import_torch():
     loaded = _loaded_after("nac_ros.bags.reader")
     assert "rosbags" in {m.split(".")[0] for m in loaded}
-    assert "torch" not in loaded and "rclpy" not in loaded
+    assert "torch" not in loaded and "rclpy" not in loaded and "pybullet" not in loaded

@@ -1,13 +1,13 @@
 """sensor_msgs/Image fields ↔ numpy, and conversion to the size and encoding a policy was trained on.
 
 Shared by policy_node (live images) and the bag reader (recorded images), so both see the same pixels.
-Grey conversion is the sim camera's own (``sim.camera.rgb_to_mono8``, BT.601 luma).
+Grey conversion is the sim camera's own (``sim.observation.rgb_to_mono8``, BT.601 luma).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from sim.camera import rgb_to_mono8
+from sim.observation import rgb_to_mono8
 
 CHANNELS = {"mono8": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}
 

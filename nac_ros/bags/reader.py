@@ -43,8 +43,8 @@ from nac_ros.bags import topics
 from nac_ros.bags.images import ImageFormatError, convert_image
 from nac_ros.bags.schema import stamp_ns
 from sim import actions
-from sim.car import yaw_from_quaternion
-from sim.env import state_observation
+from sim.observation import yaw_from_quaternion
+from sim.observation import state_observation
 from sim.episode import Episode
 from sim.reward import REWARD_KINDS, compute_reward
 from sim.track import Track

@@ -72,7 +72,7 @@ def obs_tensor(obs: np.ndarray, device: str | torch.device = "cpu") -> torch.Ten
 
 @dataclass(frozen=True)
 class ObservationSpec:
-    mode: str  # "pixels" (stacked mono8 frames) or "state" (sim.env.STATE_FIELDS vector)
+    mode: str  # "pixels" (stacked mono8 frames) or "state" (sim.observation.STATE_FIELDS vector)
     frame_stack: int
     image_size: int | None  # pixels only
     state_dim: int | None  # state only

@@ -38,8 +38,8 @@ from nac_ros.nodes.qos import profile
 from nac_ros.learning.policy import Policy
 from nac_ros.bags.schema import stamp_ns
 from sim import actions
-from sim.car import yaw_from_quaternion
-from sim.env import state_observation
+from sim.observation import yaw_from_quaternion
+from sim.observation import state_observation
 from sim.track import Track
 
 

@@ -1,0 +1,52 @@
+"""What the car observes, as pure functions — no PyBullet, no Gymnasium — so the env, the bag reader
+and policy_node compute it the same way from whatever gives them a pose or an image: the ``state``
+vector from the track description and odometry (x, y, yaw, speed), the heading of an odometry
+quaternion, and the camera's mono8 grey conversion.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim import actions
+from sim.track import Track
+
+RAY_ANGLES_DEG = (-90.0, -45.0, -20.0, 0.0, 20.0, 45.0, 90.0)  # relative to the car heading, + = left
+RAY_RANGE = 10.0  # m; a ray that hits nothing reads 1.0
+CURVATURE_LOOKAHEAD = 3.0  # m of road ahead at which the curvature field is read
+STATE_FIELDS = (
+    "offset",  # lateral offset from the road centreline / lane_width (+ = left; lane centres ±0.5, edges ±1)
+    "sin_theta",  # heading error θ against the road direction
+    "cos_theta",
+    "speed",  # forward speed / MAX_SPEED
+    "speed_setpoint",  # current Twist linear.x set-point / MAX_SPEED
+    "curvature_ahead",  # road curvature × radius, CURVATURE_LOOKAHEAD m ahead (0 straight, 1 turn)
+    *(f"ray_{'m' if a < 0 else 'p' if a > 0 else ''}{abs(int(a))}" for a in RAY_ANGLES_DEG),  # range / RAY_RANGE
+)
+STATE_LOW = np.array([-2, -1, -1, -1, 0, -2] + [0] * len(RAY_ANGLES_DEG), dtype=np.float32)
+STATE_HIGH = np.array([2, 1, 1, 2, 1, 2] + [1] * len(RAY_ANGLES_DEG), dtype=np.float32)
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Heading (rotation about z, ZYX convention) of an orientation quaternion (x, y, z, w)."""
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def state_observation(track: Track, x: float, y: float, yaw: float, speed: float,
+                      speed_setpoint: float = 0.0) -> np.ndarray:
+    """The ``state`` observation: a pure function of the track description and the odometry."""
+    q = track.query(x, y, yaw)
+    s_ahead = (q.progress_s + CURVATURE_LOOKAHEAD) % track.length
+    xa, ya, _ = track.pose_at(s_ahead)
+    curv = track.frame(xa, ya).curvature * track.config.radius
+    rays = track.ray_distances(x, y, yaw, np.radians(RAY_ANGLES_DEG), RAY_RANGE) / RAY_RANGE
+    v = np.array([q.offset / track.config.lane_width, math.sin(q.heading_error), math.cos(q.heading_error),
+                  speed / actions.MAX_SPEED, speed_setpoint / actions.MAX_SPEED, curv, *rays], dtype=np.float32)
+    return np.clip(v, STATE_LOW, STATE_HIGH)
+
+
+def rgb_to_mono8(rgb: np.ndarray) -> np.ndarray:
+    """ITU-R BT.601 luma, rounded, as uint8 (what ROS image_proc calls mono8)."""
+    y = rgb[..., 0].astype(np.uint16) * 77 + rgb[..., 1].astype(np.uint16) * 150 + rgb[..., 2].astype(np.uint16) * 29
+    return ((y + 128) >> 8).astype(np.uint8)  # weights /256: 0.301, 0.586, 0.113
