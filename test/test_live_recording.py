@@ -10,28 +10,10 @@ import sys
 import time
 
 import numpy as np
-import pytest
 from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
 
 from nac_ros.bags import reader as R
 from nac_ros.bags.reader import read_bags
-
-
-@pytest.fixture(scope="module")
-def state_policy(tmp_path_factory):
-    """An untrained MLP policy (sampling π_Q it drives erratically, which is all this test needs)."""
-    from nac_ros.learning.config import LearnerConfig
-    from nac_ros.learning.learner import Learner
-    from nac_ros.learning.policy import save_policy
-    from sim.env import TrackEnv
-
-    path = tmp_path_factory.mktemp("policy") / "policy.pt"
-    env = TrackEnv(obs_mode="state")
-    cfg = LearnerConfig(method="nac", network="mlp", frame_stack=1, progress=False, tensorboard=False)
-    learner = Learner(cfg, env.observation_space, 9)
-    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
-    env.close()
-    return path
 
 
 def record_for(env, bag, log, seconds: float, sig: int) -> None:

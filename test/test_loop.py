@@ -1,31 +1,13 @@
 """nac-loop brings the loop up with one command and down with Ctrl-C, leaving closed bags (real
 processes: nac-loop starts the nodes itself)."""
-import json
 import signal
 import subprocess
 import sys
 import time
 
-import pytest
 from rosgraph import ROOT, ros_env, wait_for
 
 from nac_ros.bags.reader import read_bags
-
-
-@pytest.fixture(scope="module")
-def state_policy(tmp_path_factory):
-    from nac_ros.learning.config import LearnerConfig
-    from nac_ros.learning.learner import Learner
-    from nac_ros.learning.policy import save_policy
-    from sim.env import TrackEnv
-
-    path = tmp_path_factory.mktemp("policy") / "policy.pt"
-    env = TrackEnv(obs_mode="state")
-    cfg = LearnerConfig(method="nac", network="mlp", frame_stack=1, progress=False, tensorboard=False)
-    learner = Learner(cfg, env.observation_space, 9)
-    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
-    env.close()
-    return path
 
 
 def start_loop(args, log):
@@ -52,9 +34,7 @@ def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_po
     assert text.index("policy_node stopped") < text.index("sim_node stopped") < text.index("recorder_node stopped")
     assert "[recorder_node]" in text and "Traceback" not in text
     data = read_bags([bag], obs="state")
-    assert data.transitions > 10
-    steps = [ep for ep in data.episodes]
-    assert all(len(ep) >= 1 for ep in steps)
+    assert data.transitions > 10 and all(len(ep) >= 1 for ep in data.episodes)
 
 
 def test_refuses_what_it_cannot_start(tmp_path):

@@ -12,7 +12,6 @@ recorders first, so their bags are closed. The nodes' own output is shown prefix
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from nac_ros.cli.common import fail

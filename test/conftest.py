@@ -1,0 +1,20 @@
+"""Fixtures shared by the test modules."""
+import pytest
+
+
+@pytest.fixture(scope="module")
+def state_policy(tmp_path_factory):
+    """An untrained MLP state policy (policy.pt). Sampling π_Q it drives erratically, which is all the
+    tests of the loop's plumbing need."""
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.policy import save_policy
+    from sim.env import TrackEnv
+
+    path = tmp_path_factory.mktemp("policy") / "policy.pt"
+    env = TrackEnv(obs_mode="state")
+    cfg = LearnerConfig(method="nac", network="mlp", frame_stack=1, progress=False, tensorboard=False)
+    learner = Learner(cfg, env.observation_space, 9)
+    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
+    env.close()
+    return path
