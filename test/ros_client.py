@@ -4,6 +4,9 @@
             JSON lines, the cmd_action each one produced (or none within the timeout)
   drive   — send a Twist at 5 Hz for some seconds, then nothing, while recording odom speeds; then call
             the sim's reset service; prints one JSON object
+  hostile — feed policy_node malformed records, a hostile track description, absurd stamps, non-finite
+            odometry and an oversized frame, each followed by a well-formed probe; JSON lines say how
+            many commands each produced
 """
 import argparse
 import json
@@ -83,6 +86,87 @@ def drive(args):
     }), flush=True)
 
 
+def _image(stamp_ns: int, size: int = 84, seed: int = 0) -> Image:
+    msg = Image()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.header.frame_id = "camera"
+    msg.height = msg.width = size
+    msg.encoding, msg.step = "mono8", size
+    msg.data = np.random.default_rng(seed).integers(0, 256, size * size, dtype=np.uint8).tobytes()
+    return msg
+
+
+def _odom(stamp_ns: int, x: float, y: float) -> Odometry:
+    msg = Odometry()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.header.frame_id, msg.child_frame_id = "odom", "base_link"
+    msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+def hostile(args):
+    from std_msgs.msg import String
+
+    from sim.track import Track, TrackConfig
+
+    node = rclpy.create_node("test_hostile")
+    pub_img = node.create_publisher(Image, topics.IMAGE.name, profile(topics.IMAGE))
+    pub_odom = node.create_publisher(Odometry, topics.ODOM.name, profile(topics.ODOM))
+    pub_step = node.create_publisher(String, topics.EPISODE_STEP.name, profile(topics.EPISODE_STEP))
+    pub_track = node.create_publisher(String, topics.TRACK_DESCRIPTION.name, profile(topics.TRACK_DESCRIPTION))
+    got = []
+    node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: got.append(m.data), profile(topics.CMD_ACTION))
+    node.create_subscription(Twist, topics.CMD_VEL.name, lambda m: None, profile(topics.CMD_VEL))  # a robot base
+    deadline = time.monotonic() + 30
+    while node.count_subscribers(topics.EPISODE_STEP.name) < 1 and time.monotonic() < deadline:
+        spin_for(node, 0.1)
+    spin_for(node, 1.0)
+    clock = [10_000_000_000]  # a plausible stamp that moves on, 0.2 s per probe
+
+    def probe(name: str, publish) -> None:
+        before = len(got)
+        publish()
+        spin_for(node, 0.6)
+        print(json.dumps({"case": name, "actions": got[before:]}), flush=True)
+
+    def observe(stamp=None, **kw):
+        if stamp is None:
+            clock[0] += 200_000_000
+            stamp = clock[0]
+        if args.mode == "pixels":
+            pub_img.publish(_image(stamp, **kw))
+        else:
+            pub_odom.publish(_odom(stamp, *kw.get("xy", (0.0, -5.4))))
+
+    if args.mode == "state":
+        probe("track nested 100000 deep", lambda: pub_track.publish(String(data="[" * 100_000)))
+        probe("odom before any usable track", observe)
+        probe("valid track", lambda: pub_track.publish(String(data=json.dumps(Track(TrackConfig()).description()))))
+        probe("probe", observe)
+        probe("odom NaN", lambda: observe(xy=(float("nan"), 0.0)))
+        probe("probe", observe)
+    for name, data in (("record Infinity", '{"next_obs_stamp_ns": Infinity}'),
+                       ("record 1e400", '{"next_obs_stamp_ns": 1e400, "episode": 0}'),
+                       ("record nested 100000 deep", "{" * 50_000 + "[" * 50_000),
+                       ("record nested 5000 deep", "[" * 5_000),
+                       ("record not an object", '"step"'),
+                       ("record action 3.7", json.dumps({"episode": 0, "step": 0, "obs_stamp_ns": 1, "action": 3.7,
+                                                         "next_obs_stamp_ns": 2, "linear_x": 0, "angular_z": 0,
+                                                         "reward": 0}))):
+        probe(name, lambda: pub_step.publish(String(data=data)))
+        probe("probe", observe)
+    probe("stamp 2^31-1 s", lambda: observe((2**31 - 1) * 1_000_000_000))
+    probe("probe", observe)
+    probe("stamp back to 1 s (a restarted sim)", lambda: observe(1_000_000_000))
+    clock[0] = 1_000_000_000
+    probe("probe", observe)
+    if args.mode == "pixels":
+        probe("frame 4000x4000", lambda: observe(size=4000))
+        probe("probe", observe)
+    return 0
+
+
 parser = argparse.ArgumentParser()
 sub = parser.add_subparsers(dest="cmd", required=True)
 p = sub.add_parser("images")
@@ -91,6 +175,8 @@ p = sub.add_parser("drive")
 p.add_argument("--speed", type=float, default=2.0)
 p.add_argument("--drive-s", type=float, default=3.0)
 p.add_argument("--idle-s", type=float, default=4.0)
+p = sub.add_parser("hostile")
+p.add_argument("mode", choices=("pixels", "state"))
 args = parser.parse_args()
 rclpy.init()
-sys.exit(images(args) if args.cmd == "images" else drive(args))
+sys.exit({"images": images, "drive": drive, "hostile": hostile}[args.cmd](args))

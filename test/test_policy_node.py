@@ -134,3 +134,37 @@ def test_wrong_images_are_converted_or_dropped_and_the_node_survives(tmp_path, p
     text = log.read_text()
     assert "dropping camera image" in text and "not square" in text  # later drops: rate-limited (5 s)
     assert text.count("dropping camera image") == 1
+
+
+@pytest.mark.parametrize("mode", ["pixels", "state"])
+def test_hostile_input_is_dropped_and_the_node_keeps_driving(tmp_path, mode, pixel_policy, state_policy):
+    """Malformed records, a hostile track description, absurd or backward stamps, non-finite odometry
+    and an oversized frame: none produces a command or kills the node, and after each one a
+    well-formed observation gets exactly one command. A client that subscribes cmd_vel alone."""
+    import subprocess
+    import sys
+
+    from rosgraph import ROOT
+
+    env = ros_env()
+    log = tmp_path / "policy.log"
+    checkpoint = pixel_policy if mode == "pixels" else state_policy
+    policy = start_node("policy_node", f"checkpoint:={checkpoint}", env=env, log=log)
+    try:
+        wait_for(lambda: log_has(log, "policy_node ready"), 60, "policy_node start")
+        out = subprocess.run([sys.executable, str(ROOT / "test" / "ros_client.py"), "hostile", mode],
+                             env=env, capture_output=True, text=True, timeout=180)
+        assert out.returncode == 0, out.stderr
+        assert policy.poll() is None, "policy_node died on hostile input:\n" + log.read_text()
+    finally:
+        stop(policy)
+    cases = [json.loads(line) for line in out.stdout.splitlines()]
+    assert len(cases) >= 14, out.stdout
+    for case in cases:
+        want = 1 if case["case"] in ("probe", "stamp back to 1 s (a restarted sim)") else 0
+        if case["case"] == "stamp 2^31-1 s":
+            want = 0  # more than an hour ahead of the newest stamp: refused
+        assert len(case["actions"]) == want, (case, log.read_text()[-3000:])
+    text = log.read_text()
+    assert "Traceback" not in text
+    assert "ignoring an episode/step message" in text and "a new stream" in text

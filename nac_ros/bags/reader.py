@@ -29,7 +29,6 @@ Every problem is a :class:`BagError` whose message starts with the bag's path.
 from __future__ import annotations
 
 import bisect
-import json
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -41,7 +40,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags import topics
 from nac_ros.bags.images import ImageFormatError, convert_image
-from nac_ros.bags.schema import stamp_ns
+from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError, check_step_record, parse_json,
+                                 stamp_ns)
 from sim import actions
 from sim.observation import yaw_from_quaternion
 from sim.observation import state_observation
@@ -270,9 +270,9 @@ def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, im
         elif topic == names.odom:
             got.add_odom(msg, t)
         elif topic == names.episode_step:
-            got.records.append(_json(path, f"{topic} message at {t} ns", msg.data))
+            got.records.append(_step_record(path, f"{topic} message at {t} ns", msg.data))
         elif topic == names.track:
-            got.description = _json(path, topic, msg.data)
+            got.description = _json(path, topic, msg.data, MAX_DESCRIPTION_BYTES)
         elif topic == names.cmd_vel:
             got.arrivals.append((t, "cmd_vel", (msg.linear.x, msg.angular.z)))
         elif topic == names.cmd_action:
@@ -282,11 +282,21 @@ def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, im
     return got
 
 
-def _json(path: Path, what: str, text: str):
+def _json(path: Path, what: str, text: str, max_bytes: int):
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise BagError(f"{path}: {what} is not JSON: {exc}") from exc
+        return parse_json(text, what, max_bytes)
+    except RecordError as exc:
+        raise BagError(f"{path}: {exc}") from exc
+
+
+def _step_record(path: Path, what: str, text: str) -> dict:
+    """A parsed and checked step record: a non-finite reward, an action of 3.7 or a missing field is
+    refused naming the message, never trained on."""
+    record = _json(path, what, text, MAX_RECORD_BYTES)
+    try:
+        return check_step_record(record)
+    except RecordError as exc:
+        raise BagError(f"{path}: {what}: {exc}") from exc
 
 
 def _track_of(description: dict | None, path: Path) -> Track | None:

@@ -5,6 +5,8 @@ functions, so a bag written in-process has exactly the schema of a recorded one.
 """
 from __future__ import annotations
 
+import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +80,91 @@ def step_record(
         "truncated": bool(truncated),
         "termination_reason": info.get("termination_reason"),
     } | extra
+
+
+# Limits on what a message may hold: every reader of our JSON topics treats them as untrusted input.
+MAX_RECORD_BYTES = 64 * 1024  # an episode/step record is about 0.5 KB
+MAX_DESCRIPTION_BYTES = 1 << 20  # a track description is a few KB
+MAX_STAMP_NS = (1 << 63) - 1  # what an int64 time holds
+MAX_ABS_REWARD = 1e6  # far beyond either reward kind (|r| < 100 on any track); catches garbage such as 1e30
+
+
+class RecordError(ValueError):
+    """A JSON message that is not what its topic carries; the message names the field and the problem."""
+
+
+def _no_constant(name: str):
+    raise RecordError(f"{name} is not a JSON number")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise RecordError(f"number {text} does not fit a float")
+    return value
+
+
+def parse_json(text: str | bytes, what: str, max_bytes: int = MAX_RECORD_BYTES):
+    """``text`` as JSON with limits: at most ``max_bytes``, finite numbers only (no NaN, Infinity or
+    1e400), nesting within the interpreter's recursion limit. Raises :class:`RecordError`."""
+    if len(text) > max_bytes:
+        raise RecordError(f"{what}: {len(text)} bytes, more than the {max_bytes} allowed")
+    try:
+        return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+    except RecursionError:
+        raise RecordError(f"{what}: nested too deeply") from None
+    except json.JSONDecodeError as exc:
+        raise RecordError(f"{what} is not JSON: {exc}") from exc
+    except RecordError as exc:
+        raise RecordError(f"{what}: {exc}") from None
+
+
+def _integer(record: dict, name: str, low: int, high: int) -> int:
+    value = record[name]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+        raise RecordError(f"field {name!r} must be an integer, got {value!r}")
+    if not low <= int(value) <= high:
+        raise RecordError(f"field {name!r} must be in {low}..{high}, got {value!r}")
+    return int(value)
+
+
+def _number(record: dict, name: str, bound: float) -> float:
+    value = record[name]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) <= bound:
+        raise RecordError(f"field {name!r} must be a number within ±{bound:g}, got {value!r}")
+    return float(value)
+
+
+def check_step_record(record) -> dict:
+    """``record`` (a parsed ``episode/step`` message) if its fields have the types and ranges the schema
+    gives them; else :class:`RecordError` naming the field. Unknown fields are kept."""
+    if not isinstance(record, dict):
+        raise RecordError(f"a step record is a JSON object, got {type(record).__name__}")
+    try:
+        _integer(record, "episode", 0, MAX_STAMP_NS)
+        _integer(record, "step", 0, MAX_STAMP_NS)
+        _integer(record, "obs_stamp_ns", 0, MAX_STAMP_NS)
+        _integer(record, "next_obs_stamp_ns", 0, MAX_STAMP_NS)
+        _integer(record, "action", 0, actions.NUM_ACTIONS - 1)
+        _number(record, "linear_x", 1e3)
+        _number(record, "angular_z", 1e3)
+        _number(record, "reward", MAX_ABS_REWARD)
+    except KeyError as exc:
+        raise RecordError(f"a step record lacks field {exc}") from None
+    for name in ("terminated", "truncated"):
+        if not isinstance(record.get(name, False), bool):
+            raise RecordError(f"field {name!r} must be true or false, got {record[name]!r}")
+    if "damage" in record:
+        _number(record, "damage", 1.0)
+    if "behaviour_prob" in record and not (isinstance(record["behaviour_prob"], (int, float))
+                                           and 0.0 < record["behaviour_prob"] <= 1.0):
+        raise RecordError(f"field 'behaviour_prob' must be in (0, 1], got {record['behaviour_prob']!r}")
+    return record
+
+
+def parse_step_record(text: str | bytes) -> dict:
+    """One ``episode/step`` message, parsed with limits and checked (:class:`RecordError` otherwise)."""
+    return check_step_record(parse_json(text, "episode/step record"))
 
 
 def stamp_ns(header) -> int:

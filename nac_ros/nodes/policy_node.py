@@ -12,14 +12,18 @@ rule: one command per lock-step observation, none for the observation after an e
 (the sim publishes it for recorders, then resets), none twice for a repeated stamp. The frame stack
 and speed set-point restart with each new episode.
 
+Every message is untrusted: step records and the track description are parsed with limits
+(nac_ros/bags/schema.py), odometry must be finite, frames above 4K are refused, stamps are checked
+by the gate; what is dropped is said in a rate-limited warning, and the node keeps running.
+
 Parameters: checkpoint (string, required; a ``policy.pt`` written by nac-train), sample (bool,
 false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_for_subscribers
-(int, 1): commands start once ``cmd_vel`` and ``cmd_action`` both have that many subscribers (the sim, a
-recorder), so none is lost.
+(int, 1): commands start once ``cmd_vel`` has that many subscribers (a robot base listens to
+``cmd_vel`` alone), so none is lost; while it waits, only the newest observation is kept.
 """
 from __future__ import annotations
 
-import json
+import math
 from collections import deque
 
 from geometry_msgs.msg import Twist
@@ -36,11 +40,13 @@ from nac_ros.bags.images import ImageFormatError, convert_image
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from nac_ros.learning.policy import Policy
-from nac_ros.bags.schema import stamp_ns
+from nac_ros.bags.schema import MAX_DESCRIPTION_BYTES, RecordError, parse_json, parse_step_record, stamp_ns
 from sim import actions
 from sim.observation import yaw_from_quaternion
 from sim.observation import state_observation
 from sim.track import Track
+
+MAX_IMAGE_PIXELS = 3840 * 2160  # a 4K camera; larger frames are refused before any conversion
 
 
 class ObservationGate:
@@ -53,10 +59,23 @@ class ObservationGate:
     starts an episode → act. Images and records travel on different topics with no ordering between
     them, hence the wait; one that no record explains within ``timeout_ns`` is acted on anyway.
     Repeated stamps (the lock-step sim re-sends while idle) are never acted on twice.
+
+    Stamps are untrusted: one more than ``RESTART_NS`` older than the newest starts a new stream (a
+    restarted sim or camera: the gate forgets everything, the caller restarts the episode), a slightly
+    older one is stale and dropped, and one more than ``MAX_AHEAD_NS`` ahead of the newest is refused
+    (a stamp of 2³¹ s would otherwise silence every later frame). At most ``MAX_PENDING`` observations
+    wait; the oldest give way to newer ones.
     """
+
+    RESTART_NS = 1_000_000_000
+    MAX_AHEAD_NS = 3600 * 1_000_000_000
+    MAX_PENDING = 16
 
     def __init__(self, timeout_ns: int = 500_000_000):
         self.timeout_ns = timeout_ns
+        self._forget()
+
+    def _forget(self) -> None:
         self.records_seen = False
         self.final: dict[int, bool] = {}  # next-observation stamp -> the step before it ended the episode
         self.after_final: int | None = None  # stamp of the latest final observation
@@ -71,10 +90,29 @@ class ObservationGate:
         while len(self.final) > 256:  # old stamps are never asked about again
             self.final.pop(next(iter(self.final)))
 
-    def offer(self, stamp: int, observation, now_ns: int) -> None:
-        if stamp <= self.last_stamp or any(stamp == s for s, _, _ in self.pending):
-            return
+    def offer(self, stamp: int, observation, now_ns: int) -> str:
+        """Queue an observation; says what became of it: "queued", "repeat", "stale", "ahead" (refused)
+        or "restart" (queued as the first of a new stream)."""
+        newest = max([self.last_stamp, *(s for s, _, _ in self.pending)])
+        status = "queued"
+        if newest >= 0 and stamp > newest + self.MAX_AHEAD_NS:
+            return "ahead"
+        if newest >= 0 and stamp < newest - self.RESTART_NS:
+            self._forget()
+            status = "restart"
+        elif stamp <= self.last_stamp:
+            return "stale" if stamp < self.last_stamp else "repeat"
+        elif any(stamp == s for s, _, _ in self.pending):
+            return "repeat"
         self.pending.append((stamp, observation, now_ns))
+        while len(self.pending) > self.MAX_PENDING:
+            self.pending.popleft()
+        return status
+
+    def keep_newest(self) -> None:
+        """Only the newest waiting observation stays (while no one listens for commands)."""
+        while len(self.pending) > 1:
+            self.pending.popleft()
 
     def ready(self, now_ns: int) -> list[tuple[int, object, bool]]:
         """Observations to act on now, in order: (stamp, observation, starts_episode)."""
@@ -142,43 +180,62 @@ class PolicyNode(Node):
     # --- inputs ----------------------------------------------------------------------------
     def _on_episode_step(self, msg: String) -> None:
         try:
-            record = json.loads(msg.data)
-            ended = bool(record.get("terminated")) or bool(record.get("truncated"))
-            next_stamp = int(record["next_obs_stamp_ns"])
-        except (ValueError, AttributeError, KeyError, TypeError):
-            self.get_logger().warn("ignoring an episode/step message that is not a step record", throttle_duration_sec=5.0)
+            record = parse_step_record(msg.data)
+        except RecordError as exc:
+            self.get_logger().warn(f"ignoring an episode/step message: {exc}", throttle_duration_sec=5.0)
             return
-        self.gate.record(next_stamp, ended)
+        self.gate.record(int(record["next_obs_stamp_ns"]), record.get("terminated", False) or record.get("truncated", False))
         self._release()
 
     def _on_track(self, msg: String) -> None:
         try:
-            self.track = Track.from_description(json.loads(msg.data))
-        except (ValueError, KeyError, TypeError) as exc:
+            self.track = Track.from_description(parse_json(msg.data, "track/description", MAX_DESCRIPTION_BYTES))
+        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
             self.get_logger().error(f"cannot use track/description: {exc}", throttle_duration_sec=5.0)
 
     def _on_image(self, msg: Image) -> None:
         size = self.policy.spec.image_size
+        if msg.width * msg.height > MAX_IMAGE_PIXELS:
+            self.get_logger().warn(f"dropping a {msg.width}x{msg.height} camera image: more than {MAX_IMAGE_PIXELS} "
+                                   "pixels", throttle_duration_sec=5.0)
+            return
         try:
             frame = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data, size=size, target="mono8")
         except ImageFormatError as exc:
             self.get_logger().warn(f"dropping camera image: {exc}", throttle_duration_sec=5.0)
             return
-        self.gate.offer(stamp_ns(msg.header), frame, self.steady.now().nanoseconds)
-        self._release()
+        self._offer(stamp_ns(msg.header), frame)
 
     def _on_odom(self, msg: Odometry) -> None:
         if self.track is None:
             self.get_logger().warn("waiting for track/description before acting on odom", throttle_duration_sec=5.0)
             return
         q, pos = msg.pose.pose.orientation, msg.pose.pose.position
+        values = (pos.x, pos.y, q.x, q.y, q.z, q.w, msg.twist.twist.linear.x)
+        if not all(math.isfinite(v) for v in values):
+            self.get_logger().warn("dropping odometry with a non-finite pose or speed", throttle_duration_sec=5.0)
+            return
         pose = (pos.x, pos.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x)
-        self.gate.offer(stamp_ns(msg.header), pose, self.steady.now().nanoseconds)
+        self._offer(stamp_ns(msg.header), pose)
+
+    def _offer(self, stamp: int, observation) -> None:
+        status = self.gate.offer(stamp, observation, self.steady.now().nanoseconds)
+        if status == "ahead":
+            self.get_logger().warn(f"dropping an observation stamped {stamp} ns: more than an hour after the newest",
+                                   throttle_duration_sec=5.0)
+        elif status == "restart":
+            self.get_logger().info(f"observation stamps went back to {stamp} ns: a new stream, a new episode")
+            self.policy.start_episode()
+            self.setpoint = 0.0
         self._release()
 
     def _release(self) -> None:
-        if min(self.pub_twist.get_subscription_count(), self.pub_action.get_subscription_count()) < self.wait_for_subscribers:
-            return  # observations wait (the newest is acted on) until the command's subscribers are there
+        waiting = self.pub_twist.get_subscription_count()
+        if waiting < self.wait_for_subscribers:
+            self.gate.keep_newest()  # the newest observation is acted on once someone listens
+            self.get_logger().info(f"waiting for {self.wait_for_subscribers} cmd_vel subscriber(s), "
+                                   f"{waiting} so far", throttle_duration_sec=5.0)
+            return
         for _, obs, starts_episode in self.gate.ready(self.steady.now().nanoseconds):
             if starts_episode:
                 self.policy.start_episode()

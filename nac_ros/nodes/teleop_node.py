@@ -18,7 +18,6 @@ recorder), so none is lost.
 """
 from __future__ import annotations
 
-import json
 import os
 import select
 import sys
@@ -33,6 +32,7 @@ from rclpy.node import Node
 from std_msgs.msg import String, UInt8
 
 from nac_ros.bags import topics
+from nac_ros.bags.schema import RecordError, parse_step_record
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions
@@ -74,11 +74,11 @@ class EpisodeStatus:
         """Take one record (JSON); True when it ended an episode or is the first of a new one (the sim
         was reset, e.g. by its service, without an end record)."""
         try:
-            record = json.loads(data)
-            index, reward = int(record["episode"]), float(record["reward"])
-            ended = bool(record.get("terminated")) or bool(record.get("truncated"))
-        except (ValueError, TypeError, KeyError, RecursionError):
+            record = parse_step_record(data)
+        except RecordError:
             return False
+        index, reward = int(record["episode"]), float(record["reward"])
+        ended = record.get("terminated", False) or record.get("truncated", False)
         restarted = self.index is not None and index != self.index
         if index != self.index:
             self.index, self.ret = index, 0.0

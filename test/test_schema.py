@@ -1,0 +1,46 @@
+"""Step records and the track description are untrusted JSON: parsed with limits and checked field by
+field (nac_ros/bags/schema.py), so every reader refuses the same things the same way."""
+import json
+
+import pytest
+
+from nac_ros.bags.schema import MAX_RECORD_BYTES, RecordError, parse_json, parse_step_record
+
+GOOD = {"episode": 2, "step": 7, "obs_stamp_ns": 1_400_000_000, "next_obs_stamp_ns": 1_600_000_000, "action": 4,
+        "linear_x": 1.5, "angular_z": 0.0, "reward": -10.0, "damage": 1.0, "terminated": True, "truncated": False,
+        "termination_reason": "crash", "behaviour_prob": 0.9}
+
+
+def test_a_well_formed_record_passes_with_its_extra_fields():
+    record = parse_step_record(json.dumps(GOOD | {"reward_terms": {"speed": 1.5}}))
+    assert record["action"] == 4 and record["reward_terms"] == {"speed": 1.5}
+
+
+@pytest.mark.parametrize("text, why", [
+    ('{"next_obs_stamp_ns": Infinity}', "Infinity is not a JSON number"),
+    ('{"reward": NaN}', "NaN is not a JSON number"),
+    ('{"reward": 1e400}', "does not fit a float"),
+    ("[" * 5000, "nested too deeply"),
+    ("{" * (MAX_RECORD_BYTES + 1), "bytes, more than"),
+    ("{not json", "is not JSON"),
+    ('"a string"', "a step record is a JSON object"),
+    (json.dumps({k: v for k, v in GOOD.items() if k != "action"}), "lacks field 'action'"),
+    (json.dumps(GOOD | {"action": 3.7}), "'action' must be an integer"),
+    (json.dumps(GOOD | {"action": 9}), "'action' must be in 0..8"),
+    (json.dumps(GOOD | {"action": True}), "'action' must be an integer"),
+    (json.dumps(GOOD | {"episode": -1}), "'episode' must be in"),
+    (json.dumps(GOOD | {"next_obs_stamp_ns": 2**64}), "'next_obs_stamp_ns' must be in"),
+    (json.dumps(GOOD | {"reward": 1e30}), "'reward' must be a number within"),
+    (json.dumps(GOOD | {"reward": "1"}), "'reward' must be a number"),
+    (json.dumps(GOOD | {"terminated": 1}), "'terminated' must be true or false"),
+    (json.dumps(GOOD | {"behaviour_prob": 0.0}), "'behaviour_prob' must be in (0, 1]"),
+])
+def test_hostile_records_are_refused_naming_the_problem(text, why):
+    with pytest.raises(RecordError) as err:
+        parse_step_record(text)
+    assert why in str(err.value)
+
+
+def test_parse_json_names_what_it_parsed():
+    with pytest.raises(RecordError, match=r"^track/description: nested too deeply"):
+        parse_json("[" * 100_000, "track/description", 1 << 20)
