@@ -109,15 +109,16 @@ def main() -> None:
     parser.add_argument("-n", type=int, default=300, help="images (default 300)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(60 + os.getpid() % 30),
-               OMP_NUM_THREADS="1")
+    # policy_node is started as the README says: no thread settings of ours (it picks its own).
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(60 + os.getpid() % 30))
+    env.pop("OMP_NUM_THREADS", None)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "policy.pt"
         make_policy(path)
         bare = bare_forward(path, args.n)
         e2e = across_processes(path, args.n, env)
-    print(f"policy latency, {len(e2e)} of {args.n} images answered (torch threads: 1 in both processes)")
+    print(f"policy latency, {len(e2e)} of {args.n} images answered (torch threads: 1 here, policy_node's default)")
     print(f"  bare Policy.act (frame stack + Nature CNN forward): {percentiles(bare)}")
     print(f"  image published -> Twist received (2 processes):    {percentiles(e2e)}")
     print(f"  overhead of ROS transport + node, p50: {np.percentile(e2e, 50) - np.percentile(bare, 50):.2f} ms; "

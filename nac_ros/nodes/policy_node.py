@@ -19,12 +19,16 @@ by the gate; what is dropped is said in a rate-limited warning, and the node kee
 Parameters: checkpoint (string, required; a ``policy.pt`` written by nac-train), sample (bool,
 false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_for_subscribers
 (int, 1): commands start once ``cmd_vel`` has that many subscribers (a robot base listens to
-``cmd_vel`` alone), so none is lost; while it waits, only the newest observation is kept.
+``cmd_vel`` alone), so none is lost; while it waits, only the newest observation is kept;
+torch_threads (int, 1; 0 = torch's default): the network answers one image at a time, for which one
+thread is fastest.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
+
+import torch
 
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
@@ -150,6 +154,12 @@ class PolicyNode(Node):
         self.declare_parameter("sample", False)
         self.declare_parameter("seed", 0)
         self.declare_parameter("wait_for_subscribers", 1)
+        self.declare_parameter("torch_threads", 1)
+        threads = int(self.get_parameter("torch_threads").value)
+        if threads < 0:
+            raise NodeConfigError(f"policy_node: parameter 'torch_threads' must be >= 0, got {threads}")
+        if threads:  # one image at a time: more threads only add synchronisation (p50 13 ms vs 3 ms here)
+            torch.set_num_threads(threads)
         path = self.get_parameter("checkpoint").value
         if not path:
             raise NodeConfigError("policy_node: parameter 'checkpoint' is required (a policy.pt from nac-train)")
