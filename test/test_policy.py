@@ -1,5 +1,6 @@
 """nac_ros.learning.policy: frame stacking like the replay buffer, greedy vs π_Q sampling."""
 import numpy as np
+import pytest
 import torch
 
 from nac_ros.learning.nets import MLPQ
@@ -38,3 +39,18 @@ def test_greedy_is_argmax_and_sampling_follows_softmax_q_over_alpha():
     again = Policy(net, alpha=0.1, spec=ObservationSpec("state", 1, None, 2), seed=3)
     first = Policy(net, alpha=0.1, spec=ObservationSpec("state", 1, None, 2), seed=3)
     assert [again.act(obs, sample=True) for _ in range(20)] == [first.act(obs, sample=True) for _ in range(20)]
+
+
+def test_a_policy_file_that_asks_for_a_giant_network_is_refused_before_allocating(tmp_path):
+    """A policy.pt whose net_kwargs ask for 2^20 x 2^20 layers would allocate terabytes."""
+    from nac_ros.learning import checkpoint as ckpt
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.policy import CHECKPOINT_FORMAT, load_policy
+
+    path = tmp_path / "policy.pt"
+    kwargs = {"network": "mlp", "obs_shape": [2**20], "n_actions": 9, "n_states": None, "frame_stack": 1,
+              "mlp_hidden": [2**20]}
+    ckpt.save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "net_kwargs": kwargs, "q_net": {},
+                                "config": LearnerConfig(network="mlp").to_dict()})
+    with pytest.raises(ckpt.CheckpointError, match=r"asks for 1\.1e\+12 parameters"):
+        load_policy(path)

@@ -172,3 +172,82 @@ def test_bad_option_is_one_clear_line(args, expected, tmp_path, small_bag):
     out = nac_train("--bag", small_bag, "--obs", "state", "--out", tmp_path / "run", "--no-progress", *args)
     assert out.returncode == 2 and expected in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+@pytest.fixture(scope="module")
+def finetuned_run(tmp_path_factory, small_bag):
+    """A finished short run with an online replay (the checkpoint names its replay file)."""
+    run = tmp_path_factory.mktemp("finetuned") / "run"
+    out = nac_train("--bag", small_bag, "--obs", "state", "--pretrain-steps", "20", "--online-steps", "30",
+                    "--eval-episodes", "1", "--out", run, "--no-progress")
+    assert out.returncode == 0, out.stderr[-3000:]
+    return run
+
+
+def _break(run, how):
+    """A copy of ``run`` broken one way; returns what the error must say."""
+    import torch
+
+    replay = next(run.glob("replay-*.npz"))
+    if how == "truncated checkpoint":
+        data = (run / "checkpoint.pt").read_bytes()
+        (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+        return "truncated or corrupt"
+    if how == "pickle in the checkpoint":
+        import pickle
+
+        (run / "checkpoint.pt").write_bytes(pickle.dumps(__import__("collections").OrderedDict(a=1)))
+        return "truncated or corrupt"
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    if how == "missing keys":
+        del state["optimizer"]
+    elif how == "weights of another network":
+        state["q_net"] = {k: torch.zeros(3) for k in state["q_net"]}
+    elif how == "bad replay file":
+        replay.write_bytes(b"not an npz")
+    elif how == "replay of another checkpoint":
+        state["replay_next_pos"] += 7
+    elif how == "replay file missing":
+        replay.unlink()
+    torch.save(state, run / "checkpoint.pt")
+    return {"missing keys": "lacks 'optimizer'", "weights of another network": "cannot be resumed",
+            "bad replay file": "not a readable replay buffer", "replay of another checkpoint": "does not belong",
+            "replay file missing": "does not exist"}[how]
+
+
+@pytest.mark.parametrize("how", ["truncated checkpoint", "pickle in the checkpoint", "missing keys",
+                                 "weights of another network", "bad replay file", "replay of another checkpoint",
+                                 "replay file missing"])
+def test_every_resume_failure_is_one_clear_line(tmp_path, small_bag, finetuned_run, how):
+    run = tmp_path / "run"
+    shutil.copytree(finetuned_run, run)
+    expected = _break(run, how)
+    out = nac_train("--bag", small_bag, "--obs", "state", "--out", run, "--resume", "--no-progress")
+    assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
+    lines = [line for line in out.stderr.splitlines() if line.strip() and not line.startswith("pybullet build")]
+    assert len(lines) == 1 and lines[0].startswith("nac-train: error: --resume:") and expected in lines[0], lines
+    assert "Traceback" not in out.stderr
+
+
+def test_a_crash_between_the_replay_and_its_checkpoint_resumes_the_old_pair(tmp_path, small_bag, finetuned_run):
+    """The replay of the next checkpoint is written under its own name before the checkpoint: a kill
+    in between leaves the last checkpoint with the replay it was written with."""
+    import torch
+
+    from nac_ros.learning.replay import ReplayBuffer
+
+    run = tmp_path / "run"
+    shutil.copytree(finetuned_run, run)
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    paired = ReplayBuffer.load(run / state["replay_file"])
+    newer = ReplayBuffer.load(run / state["replay_file"])
+    newer.add(0, 0.0, np.zeros(13, np.float32), False, False)  # one step more, as the next checkpoint's would be
+    newer.save(run / "replay-9999999999.npz")  # ... killed here, before checkpoint.pt was replaced
+    from nac_ros.learning.learner import Learner
+    from sim.env import TrackEnv
+
+    env = TrackEnv(obs_mode="state")
+    learner = Learner.resume(run, env.observation_space, 9)
+    env.close()
+    assert learner.replay.next_position == paired.next_position != newer.next_position
+    learner.close()

@@ -23,6 +23,7 @@ import numpy as np
 from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.figures import plot_learning_curve
+from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.learning.config import METHODS, TRAIN_PRESETS, LearnerConfig, train_preset
 from nac_ros.learning.evaluate import EvalResult, evaluate
 from nac_ros.learning.runlog import read_csv
@@ -130,7 +131,7 @@ def start_learner(args: argparse.Namespace, cfg: LearnerConfig | None, data: Dem
 
     out: Path = args.out
     if cfg is None:
-        learner = Learner.resume(out, env.observation_space, env.action_space.n)
+        learner = Learner.resume(out, env.observation_space, env.action_space.n)  # CheckpointError: see main
         print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")
     else:
         out.mkdir(parents=True, exist_ok=True)
@@ -229,7 +230,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg = None if args.resume else new_config(args, method)  # a resumed run keeps its own config
     except ValueError as exc:
         return fail(PROG, str(exc))
-    learner, demos = start_learner(args, cfg, data, env, argv)
+    try:
+        learner, demos = start_learner(args, cfg, data, env, argv)
+    except CheckpointError as exc:
+        return fail(PROG, f"--resume: {exc}")
     if not train(learner, demos, env, eval_env):
         print_interrupted(learner, args.out)
         return 130

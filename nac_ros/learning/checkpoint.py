@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import random
 import tempfile
+import warnings
 from pathlib import Path
 from collections.abc import Callable
 from typing import Any, BinaryIO
@@ -64,6 +65,12 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (torch's run to pages: the first line and how many follow)."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()] or [type(exc).__name__]
+    return lines[0] + (f" (and {len(lines) - 1} more lines)" if len(lines) > 1 else "")
+
+
 def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict:
     """Read a checkpoint written by :func:`save_checkpoint` (``torch.load(weights_only=True)``).
 
@@ -73,10 +80,12 @@ def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict:
     if not path.is_file():
         raise CheckpointError(f"checkpoint file {path} does not exist")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns about a legacy pickle before refusing it: our error says it
+            warnings.simplefilter("ignore", UserWarning)
+            state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # truncated zip, bad magic, disallowed pickled global, ...
         raise CheckpointError(f"checkpoint file {path} is truncated or corrupt "
-                              f"(or holds objects weights_only=True refuses): {e}") from e
+                              f"(or holds objects weights_only=True refuses): {one_line(e)}") from e
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint file {path} holds a {type(state).__name__}, expected a dict")
     return state

@@ -8,7 +8,8 @@
         if t mod T == 0: theta' <- theta
 
 Run directory layout (``out_dir``): ``config.json``, ``metrics.csv``, ``tb/`` (TensorBoard),
-``checkpoint.pt`` (+ ``replay.npz`` once finetuning started) and ``policy.pt`` (network only).
+``checkpoint.pt`` (+ ``replay-<env step>.npz`` once finetuning started, the replay that checkpoint goes
+with) and ``policy.pt`` (network only).
 Checkpoints are written atomically every ``checkpoint_interval`` updates while pretraining and at the
 first episode end after every ``checkpoint_interval`` env steps while finetuning, and at the end of each
 phase; :meth:`Learner.resume` continues a run from its last checkpoint.
@@ -43,6 +44,12 @@ def obs_spec(space: gym.Space) -> tuple[tuple, np.dtype, int | None]:
     if isinstance(space, gym.spaces.Box):
         return tuple(space.shape), np.dtype(space.dtype), None
     raise ValueError(f"observation space must be Discrete or Box, got {space}")
+
+
+def replay_file_name(env_steps: int) -> str:
+    """The online replay's file for a checkpoint at ``env_steps``: a new name per checkpoint, so a crash
+    while writing leaves the previous checkpoint with its own replay."""
+    return f"replay-{env_steps:010d}.npz"
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -265,6 +272,9 @@ class Learner:
             "env_steps": self.env_steps,
             "episodes": self.episodes,
             "has_replay": self.replay is not None,
+            # the replay file this checkpoint goes with, and how many slots it had then (see save_checkpoint)
+            "replay_file": None if self.replay is None else replay_file_name(self.env_steps),
+            "replay_next_pos": None if self.replay is None else self.replay.next_position,
             "rng": ckpt.rng_state(self.rng),
         }
 
@@ -272,9 +282,13 @@ class Learner:
         if self.out_dir is None:
             return
         self.logger.flush()
-        if self.replay is not None:
-            self.replay.save(self.out_dir / "replay.npz")  # before the checkpoint that refers to it
-        ckpt.save_checkpoint(self.out_dir / "checkpoint.pt", self.state_dict())
+        state = self.state_dict()
+        if self.replay is not None:  # written first, under a name of its own: the old pair stays whole
+            self.replay.save(self.out_dir / state["replay_file"])
+        ckpt.save_checkpoint(self.out_dir / "checkpoint.pt", state)  # the commit point of the pair
+        for old in self.out_dir.glob("replay*.npz"):
+            if old.name != state["replay_file"]:
+                old.unlink()
         save_policy(self.out_dir / "policy.pt", self.q_net, self.net_kwargs, self.cfg)
 
     @classmethod
@@ -283,21 +297,42 @@ class Learner:
 
         The CSV rows logged after the checkpoint are dropped (they are redone). Wall-clock figures
         (``wall_time``, SPS, updates/s) and TensorBoard files (the redone points are appended) differ
-        from an uninterrupted run; every learned number is identical.
+        from an uninterrupted run; every learned number is identical. Any problem with the checkpoint
+        or its replay file is a :class:`~nac_ros.learning.checkpoint.CheckpointError` naming the file.
         """
         out = Path(out_dir)
-        state = ckpt.load_checkpoint(out / "checkpoint.pt")
+        path = out / "checkpoint.pt"
+        state = ckpt.load_checkpoint(path)
         if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"checkpoint {out / 'checkpoint.pt'} has format {state.get('format')}, "
-                             f"expected {CHECKPOINT_FORMAT}")
+            raise ckpt.CheckpointError(f"checkpoint {path} has format {state.get('format')}, "
+                                       f"expected {CHECKPOINT_FORMAT}")
+        try:
+            self = cls._from_state(state, out, observation_space, n_actions)
+        except ckpt.CheckpointError:
+            raise
+        except KeyError as exc:
+            raise ckpt.CheckpointError(f"checkpoint {path} lacks {exc}") from exc
+        except (ValueError, TypeError, RuntimeError) as exc:  # a config, shape or state that does not fit
+            raise ckpt.CheckpointError(f"checkpoint {path} cannot be resumed: {ckpt.one_line(exc)}") from exc
+        return self
+
+    @classmethod
+    def _from_state(cls, state: dict, out: Path, observation_space: gym.Space, n_actions: int) -> "Learner":
+        replay = None
+        if state["has_replay"]:
+            replay_path = out / (state.get("replay_file") or "replay.npz")  # runs from before the pairing
+            replay = ReplayBuffer.load(replay_path)
+            expected = state.get("replay_next_pos")
+            if expected is not None and replay.next_position != expected:
+                raise ckpt.CheckpointError(f"replay file {replay_path} does not belong to {out / 'checkpoint.pt'} "
+                                           f"({replay.next_position} slots written, the checkpoint says {expected})")
         truncate_csv(out / "metrics.csv", state["updates"], state["env_steps"])
         self = cls(config_from_dict(state["config"]), observation_space, n_actions, out_dir=out)
         self.q_net.load_state_dict(state["q_net"])
         self.target_net.load_state_dict(state["target_net"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates, self.env_steps, self.episodes = state["updates"], state["env_steps"], state["episodes"]
-        if state["has_replay"]:
-            self.replay = ReplayBuffer.load(out / "replay.npz")
+        self.replay = replay
         ckpt.set_rng_state(self.rng, state["rng"])
         return self
 

@@ -87,9 +87,33 @@ def make_q_network(network: str, obs_shape: tuple, n_actions: int, *, n_states: 
     raise ValueError(f"network must be 'cnn', 'mlp' or 'table', got {network!r}")
 
 
+MAX_PARAMETERS = 200_000_000  # ~0.8 GB of float32: far above any network here, far below what a file can ask
+
+
+def parameter_count(network: str, obs_shape: tuple, n_actions: int, n_states: int | None, frame_stack: int,
+                    mlp_hidden: tuple[int, ...]) -> int:
+    """How many parameters :func:`make_q_network` would allocate, computed without allocating them."""
+    if network == "table":
+        return int(n_states or 0) * int(n_actions)
+    if network == "mlp":
+        widths = [int(obs_shape[0]) if obs_shape else 0, *map(int, mlp_hidden), int(n_actions)]
+        return sum((a + 1) * b for a, b in zip(widths, widths[1:]))
+    if network == "cnn":
+        size = int(obs_shape[0]) if obs_shape else 0
+        side = (((size - 8) // 4 + 1 - 4) // 2 + 1) - 2  # after the three convolutions
+        conv = (8 * 8 * int(frame_stack) + 1) * 32 + (4 * 4 * 32 + 1) * 64 + (3 * 3 * 64 + 1) * 64
+        return conv + (64 * max(side, 0) ** 2 + 1) * 512 + (512 + 1) * int(n_actions)
+    return 0
+
+
 def q_network_from_kwargs(net_kwargs: dict) -> nn.Module:
-    """The network of a checkpoint's ``net_kwargs`` (what :class:`nac_ros.learning.learner.Learner` records)."""
+    """The network of a checkpoint's ``net_kwargs`` (what :class:`nac_ros.learning.learner.Learner`
+    records). A file that asks for more than MAX_PARAMETERS is refused before anything is allocated."""
     kw = dict(net_kwargs)
+    count = parameter_count(kw["network"], tuple(kw["obs_shape"]), kw["n_actions"], kw["n_states"],
+                            kw["frame_stack"], tuple(kw["mlp_hidden"]))
+    if count > MAX_PARAMETERS:
+        raise ValueError(f"the network asks for {count:.3g} parameters, more than the {MAX_PARAMETERS:.0e} allowed")
     return make_q_network(kw.pop("network"), tuple(kw.pop("obs_shape")), kw.pop("n_actions"),
                           n_states=kw.pop("n_states"), frame_stack=kw.pop("frame_stack"),
                           mlp_hidden=tuple(kw.pop("mlp_hidden")))

@@ -32,10 +32,14 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Learn
     state = ckpt.load_checkpoint(path, map_location=device)
     missing = {"net_kwargs", "q_net", "config"} - set(state)
     if missing:
-        raise ValueError(f"{path} is not a nac_ros policy (lacks {sorted(missing)})")
-    net = q_network_from_kwargs(state["net_kwargs"]).to(device)
-    net.load_state_dict(state["q_net"])
-    return net.eval(), config_from_dict(state["config"])
+        raise ckpt.CheckpointError(f"{path} is not a nac_ros policy (lacks {sorted(missing)})")
+    try:
+        net = q_network_from_kwargs(state["net_kwargs"]).to(device)
+        net.load_state_dict(state["q_net"])
+        cfg = config_from_dict(state["config"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # RuntimeError: weights of other shapes
+        raise ckpt.CheckpointError(f"{path} is not a usable nac_ros policy: {ckpt.one_line(exc)}") from exc
+    return net.eval(), cfg
 
 
 class FrameStacker:

@@ -320,6 +320,11 @@ class ReplayBuffer:
         pos = np.arange(self._oldest, self._next_pos, dtype=np.int64)
         return pos[self._sampleable(pos)]
 
+    @property
+    def next_position(self) -> int:
+        """Absolute position of the next slot to write (how many were ever written)."""
+        return self._next_pos
+
     def __len__(self) -> int:
         """Number of sampleable transitions."""
         # Every slot with a step is stored; only the first k - 1 stored slots can have lost part of
