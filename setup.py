@@ -9,7 +9,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["nac_ros", "nac_ros.*", "sim", "sim.*"]),
-    package_data={"sim": ["assets/*", "maps/*"]},
+    package_data={"sim": ["assets/*", "maps/*"], "nac_ros.web": ["*.html", "*.js", "*.css"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -37,6 +37,7 @@ setup(
             "policy_node = nac_ros.nodes.policy_node:main",
             "recorder_node = nac_ros.nodes.recorder_node:main",
             "teleop_node = nac_ros.nodes.teleop_node:main",
+            "cockpit_node = nac_ros.nodes.cockpit_node:main",
         ],
     },
 )

@@ -18,7 +18,7 @@ def start_loop(args, log):
 
 def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_policy):
     bag, log = tmp_path / "drive", tmp_path / "loop.log"
-    loop = start_loop(["drive", "--checkpoint", state_policy, "--no-cockpit", "--lockstep", "--sample",
+    loop = start_loop(["drive", "--checkpoint", state_policy, "--no-cockpit", "--sample",
                        "--record", bag], log)
     try:
         wait_for(lambda: "the policy drives" in log.read_text(), 180, "nac-loop drive start")

@@ -5,8 +5,8 @@
 
 ``teleop`` starts sim_node in real time and cockpit_node, and prints the page's address: drive with
 the keyboard or a gamepad, start and stop recordings there (bags land in ``--bag-dir``). ``drive``
-starts sim_node and policy_node with a trained policy, the cockpit watching (``--no-cockpit`` to
-leave it out) and, with ``--record BAG``, recorder_node. Ctrl-C (or SIGTERM) stops every node, the
+starts sim_node (lock-step: one step per command) and policy_node with a trained policy, the cockpit
+watching (``--no-cockpit`` to leave it out) and, with ``--record BAG``, recorder_node. Ctrl-C (or SIGTERM) stops every node, the
 recorders first, so their bags are closed. The nodes' own output is shown prefixed with their name.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from nac_ros.cli.common import fail
 from nac_ros.nodes.launch import Launcher, NodeSpec, run_until_interrupted
 
 PROG = "nac-loop"
-READY = {"sim_node": "sim_node ready", "policy_node": "policy_node ready", "cockpit_node": "cockpit_node ready",
+READY = {"sim_node": "sim_node ready", "policy_node": "policy_node ready", "cockpit_node": "cockpit at",
          "recorder_node": "recording"}
 START_TIMEOUT_S = 120.0  # a cold start imports torch and PyBullet on a busy machine
 
@@ -40,8 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     drive.add_argument("--checkpoint", type=Path, required=True, help="policy.pt from nac-train")
     drive.add_argument("--sample", action="store_true", help="sample π_Q instead of the greedy action")
-    drive.add_argument("--lockstep", action="store_true",
-                       help="one sim step per command, as fast as the policy acts (default: real time, 5 Hz)")
+    drive.add_argument("--realtime", action="store_true",
+                       help="the real-time sim at 5 Hz (default: lock-step, one step per command; in real time a "
+                            "policy that stands still waits with the sim, which steps only while the car is driven)")
     drive.add_argument("--record", type=Path, default=None, help="also record the drive to this bag folder")
     drive.add_argument("--no-cockpit", action="store_true", help="no browser page")
     return p
@@ -49,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def plan(args: argparse.Namespace) -> list[NodeSpec]:
     """The nodes to start, in order (they stop in reverse)."""
-    sim = {"mode": "lockstep" if getattr(args, "lockstep", False) else "realtime", "seed": args.seed,
-           "reward": args.reward}
+    lockstep = args.mode == "drive" and not args.realtime  # the policy acts once per observation
+    sim = {"mode": "lockstep" if lockstep else "realtime", "seed": args.seed, "reward": args.reward}
     cockpit = {"host": args.host, "port": args.port}
     if args.mode == "teleop":
         return [NodeSpec("sim_node", sim),

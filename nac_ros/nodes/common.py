@@ -1,13 +1,19 @@
-"""Small helpers every nac_ros node shares: start-up, clean shutdown, clear parameter errors."""
+"""Small helpers every nac_ros node shares: start-up, ``--help``, clean shutdown, clear parameter errors."""
 from __future__ import annotations
 
+import inspect
+import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import rclpy
-from rclpy._rclpy_pybind11 import RCLError
+from rcl_interfaces.msg import SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError, UnknownROSArgsError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.utilities import remove_ros_args
+
+HELP_FLAGS = ("-h", "--help")
 
 
 class NodeConfigError(ValueError):
@@ -15,7 +21,10 @@ class NodeConfigError(ValueError):
 
 
 def ros_args_with_defaults(args: Sequence[str] | None, defaults: dict[str, str]) -> list[str]:
-    """Prepend ``-p name:=value`` defaults; later ``--ros-args -p`` from the user override them."""
+    """Prepend ``-p name:=value`` defaults; later ``--ros-args -p`` from the user override them.
+
+    The defaults' ``--ros-args`` section is closed with ``--`` so that the user's own non-ROS
+    arguments (``--help``) are not read as unknown ROS arguments."""
     argv = list(sys.argv if args is None else args)
     if not defaults:
         return argv
@@ -23,7 +32,46 @@ def ros_args_with_defaults(args: Sequence[str] | None, defaults: dict[str, str])
     extra = ["--ros-args"]
     for name, value in defaults.items():
         extra += ["-p", f"{name}:={value}"]
-    return head + extra + tail
+    return head + extra + ["--"] + tail
+
+
+def wants_help(argv: Sequence[str]) -> bool:
+    """Whether ``-h``/``--help`` is among the non-ROS arguments (``--ros-args ... --`` sections are skipped)."""
+    return any(arg in HELP_FLAGS for arg in remove_ros_args(list(argv))[1:])
+
+
+def usage_of(make_node: Callable[[], Node]) -> str:
+    """The node's usage text: the docstring of the module that defines it."""
+    module = inspect.getmodule(make_node)
+    return inspect.cleandoc((module.__doc__ if module else None) or make_node.__doc__ or "")
+
+
+def reject_fixed_parameters(node: Node, fixed: Iterable[str], validate: dict[str, Callable] | None = None) -> None:
+    """Make ``set_parameters`` on a running node refuse the parameters in ``fixed`` (they are read once
+    at start-up, so accepting a new value would silently change nothing) and check the others with
+    ``validate[name](value) -> error text or None``. The reason names the node and the parameter."""
+    fixed, validate = frozenset(fixed), dict(validate or {})
+
+    def on_set(params) -> SetParametersResult:
+        for p in params:
+            if p.name in fixed:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f"{node.get_name()}: parameter '{p.name}' cannot change at run time; "
+                           f"restart the node with --ros-args -p {p.name}:=VALUE")
+            problem = validate[p.name](p.value) if p.name in validate else None
+            if problem:
+                return SetParametersResult(successful=False, reason=f"{node.get_name()}: parameter '{p.name}' {problem}")
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(on_set)
+
+
+def _print_usage(text: str) -> None:
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:  # `sim_node --help | head`: the reader left early, which is fine
+        sys.stdout = open(os.devnull, "w")
 
 
 def run_node(
@@ -32,16 +80,22 @@ def run_node(
     *,
     param_defaults: dict[str, str] | None = None,
     on_shutdown: Callable[[Node], None] | None = None,
+    usage: str | None = None,
 ) -> int:
     """Init rclpy, build the node, spin until Ctrl-C / SIGTERM, always run ``on_shutdown``.
 
-    rclpy's own signal handlers turn SIGINT and SIGTERM into a context shutdown, which ends
-    ``spin`` with ExternalShutdownException (or KeyboardInterrupt); either way we clean up.
+    ``-h`` / ``--help`` prints ``usage`` (default: the node module's docstring) and returns 0 without
+    starting anything. rclpy's own signal handlers turn SIGINT and SIGTERM into a context shutdown,
+    which ends ``spin`` with ExternalShutdownException (or KeyboardInterrupt); either way we clean up.
     """
+    argv = list(sys.argv if args is None else args)
+    if wants_help(argv):
+        _print_usage(usage if usage is not None else usage_of(make_node))
+        return 0
     try:
-        rclpy.init(args=ros_args_with_defaults(args, param_defaults or {}))
-    except RCLError as exc:  # e.g. a malformed `--ros-args -p name:=value`
-        print(f"error: bad ROS arguments: {exc}", file=sys.stderr)
+        rclpy.init(args=ros_args_with_defaults(argv, param_defaults or {}))
+    except (RCLError, UnknownROSArgsError) as exc:  # e.g. a malformed `--ros-args -p name:=value`
+        print(f"error: bad ROS arguments: {exc} (see --help)", file=sys.stderr)
         return 2
     node: Node | None = None
     try:

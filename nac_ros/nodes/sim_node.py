@@ -1,30 +1,47 @@
 """sim_node: the PyBullet track world (sim/env.py) on the ROS graph.
 
+Usage: sim_node [--ros-args -p mode:=realtime|lockstep -p seed:=N ...]
+
 Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
 ``track/description`` (nac_ros/bags/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
 ``cmd_action``: an index received with a Twist that it matches is recorded in ``episode/step``
 as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule. In
 lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives first waits up to
-20 ms for its index). Offers the
-``reset`` service (std_srvs/Trigger).
+20 ms for its index). Services: ``reset`` (std_srvs/Trigger) starts a new episode; ``pause``
+(std_srvs/SetBool, data=true pauses, false resumes) stops stepping until resumed.
 
 Modes (parameter ``mode``):
   * ``realtime`` — one control step every 1/rate_hz wall seconds (5 Hz, for human teleop) with the
-    latest command. With no command for ``command_timeout`` s the car holds its speed set-point;
-    after twice that it brakes one SPEED_STEP per step until it stops.
-  * ``lockstep`` — one control step per received ``cmd_vel``, as fast as the commands come.
+    latest command, **but only while a driver is active**: the sim *waits* (does not step, sim time
+    stands still, nothing is recorded) while
+      - no ``cmd_vel`` arrived within the last ``command_timeout`` s (no driver: the world freezes
+        where it is and continues from there when commands resume), or
+      - the car stands still (speed < 0.05 m/s), its speed set-point is 0 and the command keeps it 0
+        (a connected driver who does not accelerate), or
+      - it is paused.
+    So standing idle produces no steps and no ``stuck`` episodes; the first accelerate starts the clock.
+    (A driver that sends only on a new observation — policy_node — belongs on the lock-step sim: while
+    it holds the car still here, no new observation comes.)
+  * ``lockstep`` — one control step per received ``cmd_vel``, as fast as the commands come. While
+    paused the latest command is held and applied on resume (a lock-step driver waits for the
+    observation it produces, so dropping it would stall the loop).
+
+While it waits (either mode) the last observation is sent again every ``republish_period`` s with
+its original stamps, so late subscribers (a recorder, the cockpit) get the current picture;
+consumers must treat a repeated stamp as the same observation.
 
 After each step it publishes, in this order: ``/clock``, ``reward``, ``episode/step``, then the new
 ``camera/image_raw`` and ``odom`` stamped with the new sim time (also after the last step of an
 episode). When an episode ends the env is reset at once and the first observation of the next episode
 follows, one control period (0.2 s) of sim time later: sim time keeps increasing across episodes and
-every observation has a stamp of its own.
+every observation has a stamp of its own. Each episode end (and each reset) logs one line: episode,
+steps, return, reason.
 
 Parameters: seed (int 0), mode ("realtime"), rate_hz (5.0), image_size (84), image_encoding
 ("mono8" | "rgb8"), reward ("lane" | "speed2"), n_obstacles (int, -1 = the track's default),
 time_limit (int steps, 0 = the env's default), command_timeout (1.0 s), camera_frame ("camera"),
-republish_period (0.5 s, lock-step only: while no command comes, the last observation is sent again
-with its original stamps, so consumers must treat a repeated stamp as the same observation).
+republish_period (0.5 s). Only command_timeout and camera_frame can change on a running node
+(``set_parameters``); the others shape the world or its timers and are refused with a reason.
 """
 from __future__ import annotations
 
@@ -38,10 +55,10 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32, String, UInt8
-from std_srvs.srv import Trigger
+from std_srvs.srv import SetBool, Trigger
 
 from nac_ros.bags import schema, topics
-from nac_ros.nodes.common import NodeConfigError, run_node
+from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions
 from sim.env import TrackEnv
@@ -49,6 +66,7 @@ from sim.track import TrackConfig
 
 MODES = ("realtime", "lockstep")
 INDEX_WAIT_S = 0.02  # lock-step: how long a Twist waits for its cmd_action index
+STILL_SPEED = 0.05  # m/s: below this the car counts as standing still (the real-time waiting rule)
 
 
 def _stamp(msg_stamp, t_ns: int) -> None:
@@ -61,6 +79,20 @@ PARAMETERS = {
     "reward": "lane", "n_obstacles": -1, "time_limit": 0, "command_timeout": 1.0,
     "camera_frame": schema.CAMERA_FRAME, "republish_period": 0.5,
 }  # fmt: skip
+RUNTIME_PARAMETERS = {  # name -> check of a new value (error text or None); applied at once
+    "command_timeout": lambda v: None if isinstance(v, (int, float)) and v > 0 else f"must be > 0, got {v!r}",
+    "camera_frame": lambda v: None if isinstance(v, str) and v else f"must be a non-empty string, got {v!r}",
+}
+
+
+def realtime_command(last_twist: tuple[float, float] | None, idle_s: float, command_timeout: float,
+                     setpoint: float, speed: float, paused: bool) -> tuple[float, float] | None:
+    """The Twist a real-time tick steps with, or None when the sim waits (rule: module docstring)."""
+    if paused or last_twist is None or idle_s >= command_timeout:
+        return None  # paused, or no driver
+    if abs(speed) < STILL_SPEED and setpoint <= 0.0 and last_twist[0] <= 0.0:
+        return None  # standing still and told to stay still: stepping would only record idle time
+    return last_twist
 
 
 def make_env(p: dict) -> TrackEnv:
@@ -99,9 +131,20 @@ class SimNode(Node):
         p = {name: self.get_parameter(name).value for name in PARAMETERS}
         if p["mode"] not in MODES:
             raise NodeConfigError(f"sim_node: parameter 'mode' must be one of {MODES}, got {p['mode']!r}")
-        if p["rate_hz"] <= 0 or p["command_timeout"] <= 0:
-            raise NodeConfigError("sim_node: parameters 'rate_hz' and 'command_timeout' must be > 0")
+        for name in ("rate_hz", "command_timeout", "republish_period"):
+            if not p[name] > 0:
+                raise NodeConfigError(f"sim_node: parameter '{name}' must be > 0, got {p[name]!r}")
+        # Registered after the declarations (which run these callbacks too).
+        reject_fixed_parameters(self, set(PARAMETERS) - set(RUNTIME_PARAMETERS), RUNTIME_PARAMETERS)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         return p
+
+    def _apply_parameters(self, params) -> None:
+        for p in params:
+            if p.name == "command_timeout":
+                self.command_timeout = float(p.value)
+            elif p.name == "camera_frame":
+                self.camera_frame = str(p.value)
 
     def _create_interfaces(self) -> None:
         self.pub_image = self.create_publisher(Image, topics.IMAGE.name, profile(topics.IMAGE))
@@ -115,6 +158,7 @@ class SimNode(Node):
         self.create_subscription(UInt8, topics.CMD_ACTION.name, self._on_cmd_action, profile(topics.CMD_ACTION))
         self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, profile(topics.CMD_VEL))
         self.create_service(Trigger, "reset", self._on_reset)
+        self.create_service(SetBool, "pause", self._on_pause)
 
     def _init_state(self) -> None:
         self.episode = -1
@@ -124,19 +168,21 @@ class SimNode(Node):
         self.pending_action: int | None = None
         self.waiting_twist: tuple[float, float] | None = None
         self.waiting_since = None
+        self.held_twist: tuple[float, float] | None = None  # lock-step: the command that came while paused
+        self.paused = False
         self.last_observation = None
         self.last_clock_ns = -1
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
 
     def _start_timers(self, rate_hz: float, republish_period: float) -> None:
-        if self.mode == "realtime":
-            self.create_timer(1.0 / rate_hz, self._on_realtime_tick, clock=self.steady)
-            return
-        # Lock-step waits for a command after each observation; a subscriber that joined after it
-        # was sent would wait forever, so while idle the same observation (same stamps) is sent again.
+        # Both modes wait at times (real time: no driver; lock-step: between commands), and a subscriber
+        # that joined after the last observation would see nothing, so while idle it is sent again.
         self.steps_at_last_check = -1
         self.create_timer(republish_period, self._on_idle_check, clock=self.steady)
-        self.create_timer(INDEX_WAIT_S / 2, self._on_index_wait, clock=self.steady)
+        if self.mode == "realtime":
+            self.create_timer(1.0 / rate_hz, self._on_realtime_tick, clock=self.steady)
+        else:
+            self.create_timer(INDEX_WAIT_S / 2, self._on_index_wait, clock=self.steady)
 
     # --- time and publishing -------------------------------------------------------------
     def now_ns(self) -> int:
@@ -184,6 +230,10 @@ class SimNode(Node):
         self.last_observation = (clock, img, odom)
         return t_ns
 
+    def _log_episode_end(self, reason: str) -> None:
+        self.get_logger().info(f"episode {self.episode} ended: {self.step_index} steps, "
+                               f"return {self.episode_return:.2f}, reason {reason}")
+
     def _reset_episode(self) -> None:
         if self.episode >= 0:
             # A reset takes one control period of sim time, so the new episode's first observation
@@ -192,10 +242,12 @@ class SimNode(Node):
         self.episode += 1
         self.env.reset(seed=self.seed + self.episode)
         self.step_index = 0
+        self.episode_return = 0.0
         self.setpoint = 0.0
         self.last_twist = None
         self.pending_action = None
         self.waiting_twist = None  # a command for the episode before must not step this one
+        self.held_twist = None
         self.obs_stamp_ns = self._publish_observation()
 
     # --- commands --------------------------------------------------------------------------
@@ -206,7 +258,7 @@ class SimNode(Node):
         self.pending_action = int(msg.data)
         if self.waiting_twist is not None:  # its Twist came first and waits for it
             twist, self.waiting_twist = self.waiting_twist, None
-            self._step(twist)
+            self._lockstep_command(twist)
 
     def _on_cmd_vel(self, msg: Twist) -> None:
         twist = (float(msg.linear.x), float(msg.angular.z))
@@ -223,25 +275,25 @@ class SimNode(Node):
             self.waiting_twist = twist
             self.waiting_since = self.steady.now()
             return
-        self._step(twist)
+        self._lockstep_command(twist)
 
     def _on_index_wait(self) -> None:
         if self.waiting_twist is not None and (self.steady.now() - self.waiting_since).nanoseconds > INDEX_WAIT_S * 1e9:
             twist, self.waiting_twist = self.waiting_twist, None
+            self._lockstep_command(twist)
+
+    def _lockstep_command(self, twist: tuple[float, float]) -> None:
+        if self.paused:
+            self.held_twist = twist  # the latest one wins; applied on resume
+        else:
             self._step(twist)
 
     def _on_realtime_tick(self) -> None:
-        if self.last_twist is None:
-            twist = (self.setpoint, 0.0)
-        else:
-            idle = (self.steady.now() - self.last_command_wall).nanoseconds * 1e-9
-            if idle < self.command_timeout:
-                twist = self.last_twist
-            elif idle < 2 * self.command_timeout:
-                twist = (self.setpoint, 0.0)  # hold speed
-            else:
-                twist = (max(0.0, self.setpoint - actions.SPEED_STEP), 0.0)  # then brake
-        self._step(twist)
+        idle = math.inf if self.last_command_wall is None else (self.steady.now() - self.last_command_wall).nanoseconds * 1e-9
+        speed = math.hypot(*self.env.car_velocity()[:2])
+        twist = realtime_command(self.last_twist, idle, self.command_timeout, self.setpoint, speed, self.paused)
+        if twist is not None:
+            self._step(twist)
 
     def _step(self, twist: tuple[float, float]) -> None:
         linear_x, angular_z = twist
@@ -264,16 +316,32 @@ class SimNode(Node):
         )
         self.pub_step.publish(String(data=json.dumps(record)))
         self.step_index += 1
+        self.episode_return += float(reward)
         # The observation after the step is published even when the episode ended: a truncated
         # transition bootstraps from it.
         self.obs_stamp_ns = self._publish_observation()
         if terminated or truncated:
+            self._log_episode_end(info.get("termination_reason") or ("time_limit" if truncated else "terminated"))
             self._reset_episode()
 
+    # --- services --------------------------------------------------------------------------
     def _on_reset(self, request, response):
+        if self.step_index > 0:  # an empty episode (nothing stepped yet) needs no log line
+            self._log_episode_end("reset")
         self._reset_episode()
         response.success = True
         response.message = f"episode {self.episode} started"
+        return response
+
+    def _on_pause(self, request, response):
+        was, self.paused = self.paused, bool(request.data)
+        if was != self.paused:
+            self.get_logger().info("paused" if self.paused else "resumed")
+        if not self.paused and self.held_twist is not None:
+            twist, self.held_twist = self.held_twist, None
+            self._step(twist)
+        response.success = True
+        response.message = "paused" if self.paused else "running"
         return response
 
     def close(self) -> None:
