@@ -6,7 +6,7 @@ Reads the bags (nac_ros/bags/reader.py), rebuilds the track they were recorded o
 ``track/description``, pretrains for ``--pretrain-steps`` updates on the demonstrations, fine-tunes
 for ``--online-steps`` environment steps in that track (paper Alg. 1), evaluates greedily against
 the demonstrations' own mean return, and leaves in ``--out``: ``policy.pt`` (for policy_node),
-``checkpoint.pt`` (+ ``replay.npz``) for ``--resume``, ``config.json``, ``metrics.csv``,
+``checkpoint.pt`` (+ ``replay-<env step>.npz``) for ``--resume``, ``config.json``, ``metrics.csv``,
 TensorBoard logs, ``learning_curve.png`` and ``results.json``.
 """
 from __future__ import annotations
