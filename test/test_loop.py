@@ -22,6 +22,7 @@ def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_po
                        "--record", bag], log)
     try:
         wait_for(lambda: "the policy drives" in log.read_text(), 180, "nac-loop drive start")
+        wait_for(lambda: "first message on /episode/step" in log.read_text(), 120, "the recorder's first step")
         time.sleep(3.0)
     finally:
         loop.send_signal(signal.SIGINT)

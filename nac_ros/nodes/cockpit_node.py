@@ -599,6 +599,10 @@ class CockpitWeb:
         if kind == "record":
             return await (self._start_recording() if msg.get("on") else self._stop_recording())
         if kind == "reset":
+            # From now on commands start from rest: one sent while the call is under way must not carry
+            # the old episode's set-point into the new one (if the reset fails, the next step record
+            # gives the base back).
+            self.driver.new_episode()
             response = await asyncio.wait_for(
                 self.node.call_service(self.loop, self.node.reset_client, Trigger.Request()), SERVICE_TIMEOUT_S)
             if response.success:
