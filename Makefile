@@ -9,7 +9,7 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test bench bags sim-demo gridworld repro repro-pixels results clean
+.PHONY: venv demo test bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels results clean
 
 # The dev/test environment includes the optional Ray extra (requirements-ray.txt), so the tests cover
 # nac-repro's parallel path too; the package itself runs without it.
@@ -38,6 +38,23 @@ sim-demo: venv
 
 gridworld: venv
 	$(BIN)/nac-gridworld --seeds 5 --out runs/gridworld
+
+# Toy Minecraft on generated maps (docs/RESULTS.md (6)): 20 maps x 3 seeds, one setting; and the phase diagram
+gridworld-maps: venv
+	$(BIN)/nac-gridworld --generate 20 --seed 0 --seeds 3 --jobs 2 --out runs/gridworld-generated
+
+gridworld-phase: venv
+	$(BIN)/nac-gridworld --phase-diagram --default-map --map sim/maps/gen1000_000.txt sim/maps/gen1000_005.txt \
+		--seeds 1 --gammas 0.5,0.6,0.7 --alpha-scales 0.5,1,2 --steps 2500,5000,10000 --jobs 2 --out runs/gridworld-phase
+
+# Copies the three grid-world runs' figures and tables into docs/results/gridworld/ (committed).
+gridworld-results: gridworld gridworld-maps gridworld-phase
+	mkdir -p docs/results/gridworld
+	cp runs/gridworld/gridworld.png docs/results/gridworld/default.png
+	cp runs/gridworld/results.txt docs/results/gridworld/default.txt
+	cp runs/gridworld-generated/gridworld.png docs/results/gridworld/generated.png
+	cp runs/gridworld-generated/results.txt docs/results/gridworld/generated.txt
+	cp runs/gridworld-phase/phase.png runs/gridworld-phase/phase.txt docs/results/gridworld/
 
 # The paper's experiments (docs/RESULTS.md): the whole grid on state observations (~1 h on 2 cores),
 # and the camera at scaled budgets for 30 % imperfect demonstrations. Rerunning resumes cell by cell.

@@ -14,6 +14,11 @@ where it is (as in FrozenLake). Observations (``Discrete(rows*cols)``): the cell
 The default map (``sim/maps/minecraft.txt``) has a short optimal path along the bottom edge and a long
 sub-optimal one around a lake, marked with ``+``; :class:`PathDemonstrator` walks the marked path (or,
 on a map without ``+``, the shortest path). A map whose goal cannot be reached is a ``ValueError``.
+
+:func:`generate_maps` draws more maps of the same kind (``nac-gridworld --generate N --seed K``): a lake
+of 1-4 x 3-7 cells inside a one-cell grass ring, start and goal on opposite sides of the ring, the longer
+way round demonstrated (``+``), the shorter one on the other side, grass or water margins of 0-2 cells,
+flipped and transposed at random; :func:`check_generated` validates each one.
 """
 from __future__ import annotations
 
@@ -276,3 +281,135 @@ def record_demonstrations(env: GridWorldEnv, demonstrator: PathDemonstrator, n_e
                                 np.asarray(rewards, np.float32), bool(terminated), bool(truncated),
                                 np.asarray(probs, np.float32)))
     return episodes
+
+
+# ---------------------------------------------------------------- generated maps
+
+GENERATED_NAME = "gen{seed}_{index:03d}.txt"
+
+
+@dataclass(frozen=True)
+class MapSpec:
+    """What the generator drew for one map (before its random flips and transposition).
+
+    A lake of ``lake_rows`` x ``lake_cols`` water cells with a one-cell grass ring around it; the start on
+    the ring's left column ``start_offset`` rows below the ring's top row, the goal on its right column
+    ``goal_offset`` rows below it. Going round the lake over the top and over the bottom are the map's two
+    routes; the longer one is marked ``+`` (demonstrated). ``margins`` (top, bottom, left, right) is how many
+    rows / columns lie outside the ring on each side and ``margin_fill`` what they are: ``.`` grass (more room
+    to wander) or ``W`` water (a step off the ring ends the episode); a side with margin 0 is the map's edge.
+    """
+
+    lake_rows: int
+    lake_cols: int
+    start_offset: int
+    goal_offset: int
+    margins: tuple[int, int, int, int]
+    margin_fill: str
+    flip_rows: bool
+    flip_cols: bool
+    transpose: bool
+
+    @property
+    def route_lengths(self) -> tuple[int, int]:
+        """(over the top, over the bottom) in steps."""
+        across = self.lake_cols + 1
+        return (self.start_offset + across + self.goal_offset,
+                2 * (self.lake_rows + 1) - self.start_offset - self.goal_offset + across)
+
+
+def draw_map_spec(rng: np.random.Generator) -> MapSpec:
+    """One random :class:`MapSpec`: lakes of 1-4 x 3-7 cells, start and goal anywhere on the ring's left /
+    right column except where both routes have the same length, margins of 0-2 cells on each side."""
+    while True:
+        rows, cols = int(rng.integers(1, 5)), int(rng.integers(3, 8))
+        s, g = int(rng.integers(0, rows + 2)), int(rng.integers(0, rows + 2))
+        if s + g != rows + 1:  # otherwise both routes are equally long
+            break
+    margins = tuple(int(m) for m in rng.choice(3, size=4, p=(0.5, 0.3, 0.2)))
+    fill = str(rng.choice([".", "W"]))
+    flips = rng.random(3) < 0.5
+    return MapSpec(rows, cols, s, g, margins, fill, bool(flips[0]), bool(flips[1]), bool(flips[2]))
+
+
+def render_map_spec(spec: MapSpec) -> str:
+    """The map text of ``spec`` (one row per line, no comments)."""
+    top, bottom, left, right = spec.margins
+    ring_rows, ring_cols = spec.lake_rows + 2, spec.lake_cols + 2
+    n_rows, n_cols = top + ring_rows + bottom, left + ring_cols + right
+    cells = np.full((n_rows, n_cols), spec.margin_fill)
+    r0, c0 = top, left  # the ring's top-left cell
+    cells[r0:r0 + ring_rows, c0:c0 + ring_cols] = "."
+    cells[r0 + 1:r0 + ring_rows - 1, c0 + 1:c0 + ring_cols - 1] = "W"
+    start, goal = (r0 + spec.start_offset, c0), (r0 + spec.goal_offset, c0 + ring_cols - 1)
+    over_top, over_bottom = spec.route_lengths
+    demo_row = r0 if over_top > over_bottom else r0 + ring_rows - 1  # the longer route's corridor
+    rs, rg = sorted((start[0], demo_row)), sorted((goal[0], demo_row))
+    cells[rs[0]:rs[1] + 1, start[1]] = "+"
+    cells[rg[0]:rg[1] + 1, goal[1]] = "+"
+    cells[demo_row, start[1]:goal[1] + 1] = "+"
+    cells[start], cells[goal] = "S", "G"
+    if spec.flip_rows:
+        cells = cells[::-1]
+    if spec.flip_cols:
+        cells = cells[:, ::-1]
+    if spec.transpose:
+        cells = cells.T
+    return "\n".join("".join(row) for row in cells)
+
+
+def check_generated(grid: GridMap, source: str = "generated map") -> tuple[int, int]:
+    """A generated map's promises (``ValueError`` if one fails): a ``+`` route that the demonstrator walks,
+    strictly longer than the shortest route, and a shortest route that uses no ``+`` cell (two separate
+    routes, as in the paper's Fig. 2). Returns (shortest, demonstrated) lengths in steps."""
+    if not grid.demo_path_cells:
+        raise ValueError(f"{source}: no '+' (demonstrated) route")
+    short, demo = shortest_path(grid), PathDemonstrator(grid).path
+    if set(demo[1:-1]) != set(grid.demo_path_cells):
+        raise ValueError(f"{source}: the demonstrator does not walk every '+' cell")
+    if len(demo) <= len(short):
+        raise ValueError(f"{source}: the demonstrated route ({len(demo) - 1} steps) is not longer than the "
+                         f"shortest one ({len(short) - 1})")
+    if set(short) & grid.demo_path_cells:
+        raise ValueError(f"{source}: the shortest route uses '+' cells")
+    return len(short) - 1, len(demo) - 1
+
+
+@dataclass(frozen=True)
+class GeneratedMap:
+    name: str  # file name, e.g. gen0_003.txt
+    text: str  # the map file's text: a comment saying how it was made, then the map
+    grid: GridMap
+    spec: MapSpec
+
+
+def generate_maps(n: int, seed: int) -> list[GeneratedMap]:
+    """``n`` validated maps: map ``i`` of generator seed ``seed`` is drawn from ``default_rng([seed, i])``,
+    so it is the same whatever ``n`` is. Each text starts with a comment naming the map and its two routes."""
+    if n < 1:
+        raise ValueError(f"the number of maps must be >= 1, got {n}")
+    if seed < 0:
+        raise ValueError(f"the generator seed must be >= 0, got {seed}")
+    out = []
+    for i in range(n):
+        spec = draw_map_spec(np.random.default_rng([seed, i]))
+        name = GENERATED_NAME.format(seed=seed, index=i)
+        grid = parse_map(render_map_spec(spec), source=name)
+        short, demo = check_generated(grid, name)
+        text = (f"# {name}: map {i} of nac-gridworld --generate N --seed {seed}\n"
+                f"# lake {spec.lake_rows}x{spec.lake_cols}; shortest route {short} steps, "
+                f"demonstrated route ('+') {demo} steps\n{grid.text}\n")
+        out.append(GeneratedMap(name, text, grid, spec))
+    return out
+
+
+def write_maps(maps: list[GeneratedMap], out_dir: str | Path) -> list[Path]:
+    """Write generated maps as map files (the format :func:`load_map` reads); returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for m in maps:
+        path = out / m.name
+        path.write_text(m.text)
+        paths.append(path)
+    return paths

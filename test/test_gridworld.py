@@ -106,3 +106,64 @@ def test_noisy_demonstrator_mu_and_recovery_to_the_path():
         G.PathDemonstrator(g, noise=1.5)
     with pytest.raises(ValueError, match="rng"):
         demo.act(21)
+
+
+def test_generated_maps_are_valid_varied_and_reproducible(tmp_path):
+    maps = G.generate_maps(30, seed=3)
+    assert [m.name for m in maps] == [f"gen3_{i:03d}.txt" for i in range(30)]
+    lengths = []
+    for m in maps:
+        short, demo = G.check_generated(m.grid, m.name)
+        assert demo > short >= 4 and (demo - short) % 2 == 0  # grid paths between two cells differ by even steps
+        assert G.PathDemonstrator(m.grid).path[1:-1] and set(G.PathDemonstrator(m.grid).path[1:-1]) == \
+            set(m.grid.demo_path_cells)
+        assert f"shortest route {short} steps, demonstrated route ('+') {demo} steps" in m.text
+        lengths.append((short, demo))
+    # several lake sizes, detour lengths, margins, orientations (the shortcut on either side of the lake)
+    assert len({(m.spec.lake_rows, m.spec.lake_cols) for m in maps}) >= 8
+    assert len({d - s for s, d in lengths}) >= 3 and len({d for _, d in lengths}) >= 5
+    assert {m.spec.transpose for m in maps} == {True, False} and {m.spec.flip_rows for m in maps} == {True, False}
+    assert {m.spec.margin_fill for m in maps} == {".", "W"}
+    starts = {m.grid.start[0] < m.grid.goal[0] for m in maps if m.spec.transpose}
+    assert starts == {True, False}  # start above and below the goal
+    # map i does not depend on how many are drawn; another generator seed draws other maps
+    assert [m.text for m in G.generate_maps(5, seed=3)] == [m.text for m in maps[:5]]
+    assert [m.text for m in G.generate_maps(5, seed=4)] != [m.text for m in maps[:5]]
+    # written in the map format and read back unchanged
+    paths = G.write_maps(maps[:3], tmp_path / "maps")
+    for p, m in zip(paths, maps):
+        assert p.name == m.name and p.read_text().startswith(f"# {m.name}")
+        assert G.load_map(p) == m.grid
+    with pytest.raises(ValueError, match="number of maps"):
+        G.generate_maps(0, 1)
+    with pytest.raises(ValueError, match="generator seed"):
+        G.generate_maps(2, -1)
+
+
+def test_a_generated_map_renders_as_its_spec_says():
+    spec = G.MapSpec(lake_rows=2, lake_cols=5, start_offset=3, goal_offset=3, margins=(0, 0, 0, 0), margin_fill=".",
+                     flip_rows=False, flip_cols=False, transpose=False)
+    assert spec.route_lengths == (12, 6)
+    assert G.render_map_spec(spec) == G.default_map().text  # the paper's map is one of the family
+    moat = G.render_map_spec(G.MapSpec(1, 3, 0, 1, (1, 0, 2, 1), "W", True, True, False))
+    # before the flips: the demonstrated route under the lake (7 steps), the short one over it (5); flipped
+    # upside down and left to right
+    assert moat == "\n".join(["W+++++WW", "WGWWW+WW", "W....SWW", "WWWWWWWW"])
+    assert G.check_generated(G.parse_map(moat)) == (5, 7)
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("S.W\n..G", "no '\\+'"),
+    ("S++G\n....", "not longer"),
+    ("S+++\n...+\n.W++\n.WG.", "shortest route uses"),
+])
+def test_check_generated_rejects_maps_that_break_its_promises(text, msg):
+    with pytest.raises(ValueError, match=msg):
+        G.check_generated(G.parse_map(text))
+
+
+def test_the_example_generated_maps_are_what_the_generator_draws():
+    drawn = {m.name: m for m in G.generate_maps(6, seed=1000)}
+    for name in ("gen1000_000.txt", "gen1000_005.txt"):  # sim/maps/: the phase diagram's generated maps
+        assert (G.MAPS_DIR / name).read_text() == drawn[name].text
+        assert G.load_map(G.MAPS_DIR / name) == drawn[name].grid

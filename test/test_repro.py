@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from nac_ros.cli import demos as demos_cli
+from nac_ros.cli import gridworld as gridworld_cli
 from nac_ros.cli import train as train_cli
 from nac_ros.experiments.grid import EXPERIMENTS, PRESETS, build_grid
 from nac_ros.experiments.report import mean_ci, mean_std_curve, t95
@@ -47,6 +48,10 @@ def test_quick_grid_covers_the_papers_experiments_once_per_cell(tmp_path):
         assert args.transitions == b.transitions and args.time_limit == 200
     scratch = {c.label for c in grid.cells if c.from_scratch}
     assert scratch == {"dqn (no demos)", "soft_q (no demos)", "pcl_r (no demos)"}
+    # toy Minecraft: 20 generated maps x 3 seeds, one nac-gridworld run
+    cmd = grid.gridworld.command(tmp_path / "minecraft")
+    args = gridworld_cli.build_parser().parse_args(cmd[1:])
+    assert cmd[0] == "nac-gridworld" and (args.generate, args.seed, args.seeds, args.jobs) == (20, 0, 3, 1)
 
 
 def test_filters_and_errors():

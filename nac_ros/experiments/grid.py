@@ -38,7 +38,9 @@ class ReproPreset:
     demo_transitions: int  # the demonstration set of every experiment but "amount"
     amounts: tuple[int, int, int]  # "amount": the paper's 10k / 150k / 300k, scaled
     time_limit: int  # steps per episode, in the demonstrations and in the environment
-    gridworld_seeds: int
+    gridworld_seeds: int  # toy Minecraft: seeds per generated map
+    gridworld_maps: int = 20  # toy Minecraft: generated maps (nac-gridworld --generate N --seed gridworld_map_seed)
+    gridworld_map_seed: int = 0
     note: str = ""
 
     def to_dict(self) -> dict:
@@ -49,18 +51,19 @@ PRESETS = {
     # state observations: the whole grid in about an hour on 2 CPU cores
     "quick": ReproPreset("quick", obs="state", train_preset="quick", seeds=5, pretrain_updates=5000,
                          online_steps=2000, eval_interval=1000, eval_episodes=5, demo_transitions=3000,
-                         amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=5,
-                         note="state observations (MLP), CPU budgets"),
+                         amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=3,
+                         gridworld_maps=20, note="state observations (MLP), CPU budgets"),
     # the camera: CPU budgets scaled to ~20 CNN updates/s; meant for a subset (--experiments/--conditions)
     "pixels": ReproPreset("pixels", obs="pixels", train_preset="quick", seeds=3, pretrain_updates=3000,
                           online_steps=1000, eval_interval=1000, eval_episodes=3, demo_transitions=3000,
-                          amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=5,
-                          note="84x84 camera (Nature CNN), scaled CPU budgets"),
+                          amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=3,
+                          gridworld_maps=20, note="84x84 camera (Nature CNN), scaled CPU budgets"),
     # the paper's hyperparameters and data sizes (300k demonstrations, 10k/150k/300k): for GPU machines
     "paper": ReproPreset("paper", obs="pixels", train_preset="paper", seeds=5, pretrain_updates=100_000,
                          online_steps=1_000_000, eval_interval=10_000, eval_episodes=10,
                          demo_transitions=300_000, amounts=(10_000, 150_000, 300_000), time_limit=1000,
-                         gridworld_seeds=10, note="the paper's hyperparameters; days per cell on a CPU"),
+                         gridworld_seeds=5, gridworld_maps=50,
+                         note="the paper's hyperparameters; days per cell on a CPU"),
 }
 
 
@@ -122,16 +125,20 @@ class Cell:
 
 @dataclass(frozen=True)
 class GridworldCell:
-    """The toy-Minecraft experiment: ``nac-gridworld`` (tabular NAC and DQfD, all seeds in one run)."""
+    """The toy-Minecraft experiment: ``nac-gridworld`` on ``maps`` generated maps (generator seed
+    ``map_seed``) x ``seeds`` seeds, tabular NAC and DQfD with one setting, in one run."""
 
     seeds: int
+    maps: int = 20
+    map_seed: int = 0
     id: str = "minecraft"
 
     def argv(self, root: Path) -> list[str]:
         return self.command(root / "cells" / self.id)
 
     def command(self, out: Path) -> list[str]:
-        return ["nac-gridworld", "--seeds", str(self.seeds), "--jobs", "1", "--out", str(out)]
+        return ["nac-gridworld", "--generate", str(self.maps), "--seed", str(self.map_seed), "--seeds",
+                str(self.seeds), "--jobs", "1", "--out", str(out)]
 
 
 @dataclass
@@ -219,8 +226,9 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
                            [Condition("human-like demonstrations", cells(bag("human", n, style="human-like"),
                                                                          WIDE_COMPARISON))])
         else:  # minecraft
-            e = Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4)",
-                           gridworld=GridworldCell(preset.gridworld_seeds))
+            e = Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4, on generated maps)",
+                           gridworld=GridworldCell(preset.gridworld_seeds, preset.gridworld_maps,
+                                                   preset.gridworld_map_seed))
         if conditions is not None:
             e.conditions = [c for c in e.conditions if c.name in conditions]
         e.conditions = [c for c in e.conditions if c.cells]

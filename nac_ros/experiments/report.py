@@ -170,12 +170,43 @@ def gridworld_section(out: Path) -> str:
     if not res.exists():
         return "_not run yet_"
     data = json.loads(res.read_text())
+    if "maps" in data:
+        return gridworld_maps_section(data)
     lines = [f"Short path {data['short_path']} steps, demonstrated long path {data['long_path']} steps.", "",
              "| method | phase | reached goal | short path | long path |", "|---|---|---|---|---|"]
     phase_names = {"demos only": "demonstrations only", "finetuned": "after fine-tuning"}
     for row in phase_summary(load_results(data)):
         lines.append(f"| {row['method']} | {phase_names[row['phase']]} | {row['success']}/{row['runs']} | {row['short']} | "
                      f"{row['long']} |")
+    return "\n".join(lines)
+
+
+def gridworld_maps_section(data: dict) -> str:
+    """Generated maps: the switch fractions with Wilson intervals, then one row per map."""
+    results = load_results(data)
+    s = data["summary"]
+    seeds = len({r.seed for r in results})
+    lines = [f"{s['maps']} generated maps x {seeds} seeds (`{' '.join(data['how']['argv'])}`), one setting for all "
+             f"maps (gamma {data['maps'][0]['gamma']:g}, alpha from each map's demonstrations, docs/LEARNING.md). "
+             "A run *switches* when its greedy route is the demonstrated one after the demonstrations and the "
+             "shortest one after fine-tuning.", "",
+             "| (map, seed) runs | switched | fraction | 95 % Wilson interval |", "|---|---|---|---|"]
+    for key, label in (("nac", "NAC switches"), ("dqfd", "DQfD switches"), ("both", "NAC switches and DQfD does not")):
+        if key in s:
+            c = s[key]
+            lines.append(f"| {label} | {c['k']}/{c['n']} | {c['fraction']:.0%} | [{c['low']:.0%}, {c['high']:.0%}] |")
+    lines += ["", "| map | shortest / demonstrated route | alpha | NAC after fine-tuning | DQfD after fine-tuning |",
+              "|---|---|---|---|---|"]
+    for m in data["maps"]:
+        cells = []
+        for method in ("nac", "dqfd"):
+            rs = [r for r in results if r.map == m["name"] and r.method == method]
+            routes: dict = {}
+            for r in rs:
+                routes[r.finetuned.route] = routes.get(r.finetuned.route, 0) + 1
+            cells.append(", ".join(f"{k} {v}" for k, v in sorted(routes.items())) or "–")
+        lines.append(f"| {m['name']} | {m['short_path']} / {m['long_path']} | {m['alpha']:.2g} | {cells[0]} | "
+                     f"{cells[1]} |")
     return "\n".join(lines)
 
 

@@ -5,6 +5,7 @@ The config is saved as ``config.json`` next to a run's results; :func:`config_fr
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -137,12 +138,43 @@ def track_state_config(method: str = "nac", **overrides) -> LearnerConfig:
     return replace(base, **overrides)
 
 
-def gridworld_config(method: str = "nac", **overrides) -> LearnerConfig:
-    """Tabular Q with plain SGD for toy Minecraft. alpha and gamma are NOT the paper's TORCS values: with a
-    table, pi_Q-sampling can only explore the short path if the demonstrated action's soft advantage at the
-    start is a few alpha, yet the entropy of wandering, alpha ln4 / (1 - gamma), must stay below the goal's
-    discounted reward; with gamma = 0.99 no alpha does both (docs/LEARNING.md has the numbers)."""
-    base = LearnerConfig(method=method, network="table", frame_stack=1, optimizer="sgd", alpha=0.0025, gamma=0.6,
+GRIDWORLD_GAMMA = 0.6
+DEFAULT_MAP_DEMO_STEPS = 12  # sim/maps/minecraft.txt: the demonstrated route round the lake
+
+
+def gridworld_alpha(demo_steps: int, gamma: float = GRIDWORLD_GAMMA, demo_return: float = 1.0,
+                    n_actions: int = 4) -> float:
+    """The grid world's entropy weight, from the demonstrations alone: ``alpha * ln(k) = R * gamma^(L-1)``.
+
+    ``R * gamma^(L-1)`` is the discounted return of the demonstrations (reward ``R`` after ``L`` steps) and so
+    the value a table learns for the demonstrated action at the start; ``alpha * ln k`` is the soft value of
+    acting uniformly at random for one step. Equal, they give the demonstrated action the same pull at the start
+    (in units of alpha) however long the demonstrated route is; at gamma = 0.6 they make never-visited grass next
+    to the start look gamma / (1 - gamma) = 1.5 times as good as the demonstrations (so pi_Q leaves them) and keep
+    the entropy of wandering, ``alpha ln k / (1 - gamma)``, below the return of any shorter route (2 steps
+    shorter at least: gamma^2 / (1 - gamma) = 0.9 < 1). Chosen before the generated evaluation maps were run;
+    docs/LEARNING.md has what it achieves and where it fails."""
+    if demo_steps < 1:
+        raise ValueError(f"demo_steps must be >= 1, got {demo_steps}")
+    if not 0 < gamma <= 1 or demo_return <= 0 or n_actions < 2:
+        raise ValueError(f"need 0 < gamma <= 1, demo_return > 0 and n_actions >= 2, got {gamma}, {demo_return}, "
+                         f"{n_actions}")
+    return float(demo_return * gamma ** (demo_steps - 1) / math.log(n_actions))
+
+
+def gridworld_config(method: str = "nac", demo_steps: int = DEFAULT_MAP_DEMO_STEPS, demo_return: float = 1.0,
+                     **overrides) -> LearnerConfig:
+    """Tabular Q with plain SGD for toy Minecraft: gamma = 0.6 and alpha from :func:`gridworld_alpha` for
+    demonstrations of ``demo_steps`` steps with return ``demo_return`` (the default map's: alpha = 0.00262),
+    unless ``alpha`` is given. Not the paper's TORCS alpha = 0.1, gamma = 0.99: with a table, pi_Q-sampling
+    only explores a route the demonstrations never took if the demonstrated action's value at the start is a
+    few alpha, yet the entropy of wandering, alpha ln4 / (1 - gamma), must stay below the goal's discounted
+    reward; with gamma = 0.99 no alpha does both (docs/LEARNING.md has the numbers)."""
+    gamma = overrides.pop("gamma", GRIDWORLD_GAMMA)
+    alpha = overrides.pop("alpha", None)
+    if alpha is None:
+        alpha = gridworld_alpha(demo_steps, gamma, demo_return)
+    base = LearnerConfig(method=method, network="table", frame_stack=1, optimizer="sgd", alpha=alpha, gamma=gamma,
                          lr_start=0.5, lr_end=0.5, batch_size=32, target_update_interval=50,
                          replay_capacity=100_000, pretrain_updates=2_000, online_steps=10_000, learning_starts=32,
                          eval_interval=0, eval_episodes=1, checkpoint_interval=0, dqfd_n_step=10, pcl_rollout=10,
