@@ -398,7 +398,7 @@ def test_driver_commands_follow_the_sims_set_point():
 
 
 def test_episode_stats_and_bag_summary_of_records():
-    from nac_ros.nodes.cockpit_node import EpisodeStats
+    from nac_ros.nodes.episode_stats import EpisodeStats
 
     records = [{"episode": 0, "step": i, "reward": 1.0, "terminated": i == 2, "truncated": False,
                 "termination_reason": "crash" if i == 2 else None} for i in range(3)]
@@ -415,6 +415,9 @@ def test_episode_stats_and_bag_summary_of_records():
     stats.on_step({"episode": 2, "step": 0, "reward": 0.5})
     stats.on_step({"episode": 3, "step": 0, "reward": 0.5})  # episode 2 ended by someone else's reset
     assert stats.as_dict()["last_end"] == {"episode": 2, "steps": 1, "return": 0.5, "reason": "reset"}
+    fresh = EpisodeStats()  # what a driver's set-point restarts on: an end record, or a reset without one
+    assert [fresh.on_step(r) for r in records] == [False, False, True, False, False]
+    assert fresh.on_step({"episode": 5, "step": 0, "reward": 0.0}) is True  # episode 1 was reset away
     s = summarize_records(records[::-1])
     assert s["episodes"] == 2 and s["steps"] == 5 and s["finished"] == 1 and s["mean_return"] == 3.5
     assert s["end_reasons"] == {"crash": 1}

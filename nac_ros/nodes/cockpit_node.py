@@ -70,6 +70,7 @@ from nac_ros.bags.images import ImageFormatError, decode_image
 from nac_ros.bags.schema import MAX_DESCRIPTION_BYTES, RecordError, parse_json, parse_step_record
 from nac_ros.bags.summary import list_bags, summarize_bag
 from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
+from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.qos import profile
 from nac_ros.nodes.recorder_node import STORAGES, BagRecorder, RecorderError
 from sim import actions
@@ -120,43 +121,6 @@ class Driver:
 
     def new_episode(self) -> None:
         self.base = 0.0
-
-
-class EpisodeStats:
-    """The running episode and the last one that ended, from ``episode/step`` records."""
-
-    def __init__(self) -> None:
-        self.episode: int | None = None
-        self.steps = 0
-        self.episode_return = 0.0
-        self.reward: float | None = None
-        self.last_end: dict | None = None
-        self.episodes_ended = 0
-
-    def on_step(self, record: dict) -> None:
-        if record["episode"] != self.episode:
-            if self.episode is not None and self.steps:
-                self._end("reset")  # a new episode without an end record: someone reset the sim
-            self.episode, self.episode_return = int(record["episode"]), 0.0
-        self.steps = int(record["step"]) + 1
-        self.reward = float(record["reward"])
-        self.episode_return += self.reward
-        if record.get("terminated") or record.get("truncated"):
-            reason = record.get("termination_reason") or ("time_limit" if record.get("truncated") else "terminated")
-            self._end(reason)
-
-    def on_reset(self) -> None:
-        if self.episode is not None and self.steps:
-            self._end("reset")
-
-    def _end(self, reason: str) -> None:
-        self.last_end = {"episode": self.episode, "steps": self.steps, "return": self.episode_return, "reason": reason}
-        self.episodes_ended += 1
-        self.episode, self.steps, self.episode_return = None, 0, 0.0
-
-    def as_dict(self) -> dict:
-        return {"episode": self.episode, "steps": self.steps, "return": self.episode_return, "reward": self.reward,
-                "last_end": self.last_end, "episodes_ended": self.episodes_ended}
 
 
 def parse_input(msg: dict) -> tuple[int, int]:

@@ -34,6 +34,7 @@ from std_msgs.msg import String, UInt8
 from nac_ros.bags import topics
 from nac_ros.bags.schema import RecordError, parse_step_record
 from nac_ros.nodes.common import NodeConfigError, run_node
+from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.qos import profile
 from sim import actions
 
@@ -61,38 +62,12 @@ def split_keys(data: bytes) -> list[bytes]:
     return keys
 
 
-class EpisodeStatus:
-    """The episode as ``episode/step`` records tell it: index, return so far, why the last one ended."""
-
-    def __init__(self) -> None:
-        self.index: int | None = None
-        self.ret = 0.0
-        self.last_end: str | None = None
-        self.last_return: float | None = None
-
-    def update(self, data: str) -> bool:
-        """Take one record (JSON); True when it ended an episode or is the first of a new one (the sim
-        was reset, e.g. by its service, without an end record)."""
-        try:
-            record = parse_step_record(data)
-        except RecordError:
-            return False
-        index, reward = int(record["episode"]), float(record["reward"])
-        ended = record.get("terminated", False) or record.get("truncated", False)
-        restarted = self.index is not None and index != self.index
-        if index != self.index:
-            self.index, self.ret = index, 0.0
-        self.ret += reward
-        if ended:
-            self.last_end, self.last_return = str(record.get("termination_reason") or "ended"), self.ret
-            self.index, self.ret = index + 1, 0.0
-        return ended or restarted
-
-    def status(self) -> str:
-        if self.index is None:
-            return "episode -"
-        last = "" if self.last_end is None else f", last {self.last_return:.1f} ({self.last_end})"
-        return f"episode {self.index} return {self.ret:.1f}{last}"
+def episode_status(stats: EpisodeStats) -> str:
+    """The status line's episode part: index, return so far, and the last end."""
+    d = stats.as_dict()
+    now = "episode -" if d["episode"] is None else f"episode {d['episode']} return {d['return']:.1f}"
+    last = d["last_end"]
+    return now if last is None else f"{now}, last {last['return']:.1f} ({last['reason']})"
 
 
 class TeleopNode(Node):
@@ -115,7 +90,7 @@ class TeleopNode(Node):
         self.create_subscription(String, topics.EPISODE_STEP.name, self._on_episode_step, profile(topics.EPISODE_STEP))
         self.speed_setpoint = 0.0
         self.measured_speed = float("nan")
-        self.episode = EpisodeStatus()
+        self.episode = EpisodeStats()
         self.steer, self.steer_until, self.steer_ticks = 1, 0.0, 0
         self.throttle, self.throttle_until, self.throttle_ticks = 1, 0.0, 0
         self.quit_requested = False
@@ -133,7 +108,11 @@ class TeleopNode(Node):
         self.measured_speed = msg.twist.twist.linear.x
 
     def _on_episode_step(self, msg: String) -> None:
-        if self.episode.update(msg.data):
+        try:
+            record = parse_step_record(msg.data)
+        except RecordError:
+            return
+        if self.episode.on_step(record):
             self.speed_setpoint = 0.0  # the sim resets the car at rest: so does the set-point
 
     def _read_keys(self) -> None:
@@ -178,7 +157,7 @@ class TeleopNode(Node):
         self.cmd_vel.publish(msg)
         sys.stdout.write(
             f"\r\x1b[Kaction {action} {actions.ACTION_NAMES[action]:<18} set-point {self.speed_setpoint:4.1f} m/s"
-            f"  speed {self.measured_speed:4.1f} m/s  {self.episode.status()}  ({HELP})"
+            f"  speed {self.measured_speed:4.1f} m/s  {episode_status(self.episode)}  ({HELP})"
         )
         sys.stdout.flush()
 
