@@ -107,6 +107,11 @@ def run_node(
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # A signal can shut the context down between two spins; rclpy then fails to build its wait
+        # set ("the given context is not valid"). That is the same clean stop, not an error.
+        if node is None or node.context.ok():
+            raise
     finally:
         if node is not None:
             if on_shutdown is not None:
