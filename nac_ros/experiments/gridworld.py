@@ -466,6 +466,17 @@ def format_phase_table(table: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _switch_fractions(ax, cells: list[list[dict | None]]) -> np.ndarray:
+    """A panel's (rows x columns) fraction of seeds that switched, each run cell labelled switched/seeds."""
+    z = np.full((len(cells), len(cells[0])), np.nan)
+    for i, row in enumerate(cells):
+        for j, r in enumerate(row):
+            if r:
+                z[i, j] = r["switched"] / r["seeds"]
+                ax.text(j, i, f"{r['switched']}/{r['seeds']}", ha="center", va="center", fontsize=6)
+    return z
+
+
 def plot_phase_diagram(rows: list[dict], maps: list[tuple[str, G.GridMap]], path: Path) -> None:
     """One column of panels per map; rows: NAC at each fine-tuning budget, then DQfD. A panel is gamma (y)
     x alpha / rule alpha (x), coloured by the fraction of seeds that switched to the short route; on NAC's
@@ -486,13 +497,9 @@ def plot_phase_diagram(rows: list[dict], maps: list[tuple[str, G.GridMap]], path
         short, long = path_lengths(grids[name])
         for i, s in enumerate(steps):
             ax = axes[i, j]
-            z = np.full((len(gammas), len(scales)), np.nan)
+            z = _switch_fractions(ax, [[cell.get((name, "nac", g, a, s)) for a in scales] for g in gammas])
             for gi, g in enumerate(gammas):
                 for si, a in enumerate(scales):
-                    r = cell.get((name, "nac", g, a, s))
-                    if r:
-                        z[gi, si] = r["switched"] / r["seeds"]
-                        ax.text(si, gi, f"{r['switched']}/{r['seeds']}", ha="center", va="center", fontsize=6)
                     if soft_optimal_route(grids[name], a * gridworld_alpha(long, g), g) == "short":
                         ax.plot(si + 0.32, gi - 0.3, "k.", ms=3)
             image = ax.imshow(z, vmin=0, vmax=1, cmap="RdYlGn", origin="lower", aspect="auto")
@@ -505,13 +512,7 @@ def plot_phase_diagram(rows: list[dict], maps: list[tuple[str, G.GridMap]], path
             if i == len(steps) - 1:
                 ax.set_xlabel("alpha / rule alpha", fontsize=6)
         ax = axes[-1, j]
-        z = np.full((len(gammas), len(steps)), np.nan)
-        for gi, g in enumerate(gammas):
-            for si, s in enumerate(steps):
-                r = cell.get((name, "dqfd", g, None, s))
-                if r:
-                    z[gi, si] = r["switched"] / r["seeds"]
-                    ax.text(si, gi, f"{r['switched']}/{r['seeds']}", ha="center", va="center", fontsize=6)
+        z = _switch_fractions(ax, [[cell.get((name, "dqfd", g, None, s)) for s in steps] for g in gammas])
         ax.imshow(z, vmin=0, vmax=1, cmap="RdYlGn_r", origin="lower", aspect="auto")
         ax.set_xticks(range(len(steps)), [f"{s / 1000:g}k" if s >= 1000 else str(s) for s in steps], fontsize=6)
         ax.set_yticks(range(len(gammas)), [f"{g:g}" for g in gammas], fontsize=6)
