@@ -24,7 +24,7 @@ from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.figures import plot_learning_curve
 from nac_ros.learning.checkpoint import CheckpointError
-from nac_ros.learning.config import METHODS, TRAIN_PRESETS, LearnerConfig, train_preset
+from nac_ros.learning.config import METHODS, TRAIN_PRESETS, LearnerConfig, parse_overrides, train_preset
 from nac_ros.learning.evaluate import EvalResult, evaluate
 from nac_ros.learning.runlog import read_csv
 from sim.env import TrackEnv
@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="greedy evaluation every N updates (pretraining) / environment steps (fine-tuning)")
     p.add_argument("--from-scratch", action="store_true",
                    help="no demonstrations: the bag only names the track and reward; no pretraining")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override one LearnerConfig field of the preset (repeatable), e.g. --set nac_n_step=10 "
+                        "--set target_tau=0.005; docs/LEARNING.md lists them")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="torch device: auto (cuda when there is one), cpu, cuda, cuda:1")
     p.add_argument("--out", type=Path, required=True, help="run folder")
@@ -105,6 +108,16 @@ def track_envs(args: argparse.Namespace, data: DemoDataset) -> tuple[str, TrackE
     return reward_kind, env, eval_env
 
 
+def vector_envs(data: DemoDataset, obs: str, reward_kind: str, num_envs: int):
+    """The training and evaluation envs as ``num_envs`` processes each (``LearnerConfig.num_envs``)."""
+    from functools import partial
+
+    from nac_ros.learning.vector import make_vector_env
+
+    env_fn = partial(TrackEnv.from_description, data.track_description, obs, reward_kind)
+    return make_vector_env(env_fn, num_envs), make_vector_env(env_fn, num_envs)
+
+
 def new_config(args: argparse.Namespace, method: str) -> LearnerConfig:
     """The --preset's config with the command line's overrides; ValueError names a bad one."""
     cfg = train_preset(args.preset, args.obs, method)
@@ -119,6 +132,7 @@ def new_config(args: argparse.Namespace, method: str) -> LearnerConfig:
         overrides["eval_interval"] = args.eval_interval
     if args.from_scratch:
         overrides["pretrain_updates"] = 0
+    overrides.update(parse_overrides(args.overrides))  # --set last: it names the field explicitly
     return replace(cfg, **overrides)
 
 
@@ -186,7 +200,8 @@ def write_results(args: argparse.Namespace, cfg: LearnerConfig, data: DemoDatase
         "demonstrations": {"episodes": len(data.returns), "transitions": data.transitions,
                            "mean_return": demo_return, "std_return": float(np.std(data.returns))},
         "final_eval": {"episodes": cfg.eval_episodes, "mean_return": final.mean_return,
-                       "std_return": final.std_return, "mean_length": final.mean_length, "returns": final.returns},
+                       "ci95_return": final.ci95_return, "std_return": final.std_return,
+                       "mean_length": final.mean_length, "returns": final.returns},
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     return metrics
@@ -203,7 +218,8 @@ def print_summary(out: Path, cfg: LearnerConfig, metrics: list[dict], demo_retur
             print(f"  {r['phase']:<9}{r['update']:>8}{r['env_step']:>10}{r['value']:>10.2f}")
     verdict = "above" if final.mean_return > demo_return else "below"
     print(f"\nfinal greedy evaluation over {cfg.eval_episodes} episodes: mean return {final.mean_return:.2f} "
-          f"± {final.std_return:.2f} ({verdict} the demonstrations' {demo_return:.2f})")
+          f"± {final.ci95_return:.2f} (95 % interval of the mean; std {final.std_return:.2f}; {verdict} the "
+          f"demonstrations' {demo_return:.2f})")
     print(f"policy:         {out / 'policy.pt'}   (ros2 run nac_ros policy_node --ros-args -p checkpoint:={out / 'policy.pt'})")
     print(f"learning curve: {out / 'learning_curve.png'}")
     print(f"results:        {out / 'results.json'}   config: {out / 'config.json'}   logs: {out / 'metrics.csv'}, {out / 'tb'}")
@@ -234,8 +250,17 @@ def main(argv: list[str] | None = None) -> int:
         learner, demos = start_learner(args, cfg, data, env, argv)
     except CheckpointError as exc:
         return fail(PROG, f"--resume: {exc}")
+    if learner.cfg.num_envs > 1:  # the sims in processes of their own (the ones above named the track)
+        env.close()
+        eval_env.close()
+        env, eval_env = vector_envs(data, args.obs, reward_kind, learner.cfg.num_envs)
     if not train(learner, demos, env, eval_env):
         print_interrupted(learner, args.out)
+        for e in (env, eval_env):
+            try:
+                e.close()
+            except Exception:  # a vector env's workers got the same Ctrl-C and are gone already
+                pass
         return 130
     final = final_evaluation(learner, eval_env)
     metrics = write_results(args, learner.cfg, data, reward_kind, final)

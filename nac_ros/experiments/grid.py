@@ -20,7 +20,27 @@ SCRATCH_METHODS = ("dqn", "soft_q", "pcl_r")  # Fig. 3: "Q / soft-Q / PCL-R w/o 
 IMPERFECT_LEVELS = (0.0, 0.3, 0.5, 0.8)  # Fig. 5 left + appendix
 SUPERVISED_COMPARISON = ("nac", "dqfd", "bc")  # Fig. 5 and appendix: NAC against the imitation-based methods
 WIDE_COMPARISON = ("nac", "dqfd", "bc", "dqn", "soft_q", "pcl")  # Fig. 4 right (human) and Fig. 6 (speed^2)
-EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft")
+EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft", "estimators")
+
+# The estimator study (docs/LEARNING.md): NAC after the demonstrations with one change each from the paper's
+# literal form (eq. 8-11 as written: one-sample V̂, 1-step Q̂, actor scale 1, hard target copies every T,
+# alpha 0.1 on the raw reward), beside soft Q (NAC minus its one term) and BC. name -> (method, --set items).
+ESTIMATOR_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "paper": ("nac", ("nac_v_hat=one_sample", "nac_n_step=1", "nac_actor_scale=one", "target_tau=0", "alpha=0.1")),
+    "target_soft": ("nac", ("nac_v_hat=target_soft",)),
+    "n_step_10": ("nac", ("nac_v_hat=one_sample", "nac_n_step=10")),
+    "inv_alpha": ("nac", ("nac_v_hat=one_sample", "nac_actor_scale=inv_alpha")),
+    "polyak": ("nac", ("nac_v_hat=one_sample", "target_tau=0.005")),
+    "alpha_1": ("nac", ("nac_v_hat=one_sample", "alpha=1.0")),  # = the reward scaled by 1/10 against alpha 0.1
+    "importance": ("nac_is", ("nac_v_hat=one_sample",)),
+    # two combinations declared before the study ran
+    "target_soft_n_step_10": ("nac", ("nac_v_hat=target_soft", "nac_n_step=10")),
+    "n_step_10_inv_alpha": ("nac", ("nac_v_hat=one_sample", "nac_n_step=10", "nac_actor_scale=inv_alpha")),
+    "soft_q": ("soft_q", ()),
+    "bc": ("bc", ()),
+}
+ESTIMATOR_LEVELS = (0.0, 0.3, 0.5)  # demonstrations: expert, 30 % and 50 % imperfect
+ESTIMATOR_SEED_BASE = 100  # study seeds 100, 101, ... and demonstrations of seed 1: apart from the grid's
 
 
 @dataclass(frozen=True)
@@ -39,6 +59,7 @@ class ReproPreset:
     amounts: tuple[int, int, int]  # "amount": the paper's 10k / 150k / 300k, scaled
     time_limit: int  # steps per episode, in the demonstrations and in the environment
     gridworld_seeds: int  # toy Minecraft: seeds per generated map
+    study_seeds: int = 3  # the estimator study: seeds per (variant, demonstrations)
     gridworld_maps: int = 20  # toy Minecraft: generated maps (nac-gridworld --generate N --seed gridworld_map_seed)
     gridworld_map_seed: int = 0
     note: str = ""
@@ -50,7 +71,7 @@ class ReproPreset:
 PRESETS = {
     # state observations: the whole grid in about an hour on 2 CPU cores
     "quick": ReproPreset("quick", obs="state", train_preset="quick", seeds=5, pretrain_updates=5000,
-                         online_steps=2000, eval_interval=1000, eval_episodes=5, demo_transitions=3000,
+                         online_steps=2000, eval_interval=1000, eval_episodes=20, demo_transitions=3000,
                          amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=3,
                          gridworld_maps=20, note="state observations (MLP), CPU budgets"),
     # the camera: CPU budgets scaled to ~20 CNN updates/s; meant for a subset (--experiments/--conditions)
@@ -99,16 +120,21 @@ class Cell:
     online_steps: int = 0
     eval_interval: int = 0
     eval_episodes: int = 0
+    variant: str = ""  # a named set of config overrides (the estimator study), part of id and label
+    overrides: tuple[str, ...] = ()  # nac-train --set FIELD=VALUE items
 
     @property
     def id(self) -> str:
         reward = "" if self.reward == "bag" else f"-{self.reward}"
         scratch = "-scratch" if self.from_scratch else ""
-        return f"{self.bag}{reward}-{self.method}{scratch}-s{self.seed}"
+        variant = f"-{self.variant}" if self.variant and self.variant != self.method else ""
+        return f"{self.bag}{reward}-{self.method}{variant}{scratch}-s{self.seed}"
 
     @property
     def label(self) -> str:
         """The method as the figures name it."""
+        if self.variant:
+            return self.method if self.variant == self.method else f"{self.method} [{self.variant}]"
         return f"{self.method} (no demos)" if self.from_scratch else self.method
 
     def argv(self, root: Path) -> list[str]:
@@ -120,6 +146,7 @@ class Cell:
                "--reward", self.reward, "--preset", self.train_preset, "--seed", str(self.seed),
                "--online-steps", str(self.online_steps), "--eval-interval", str(self.eval_interval),
                "--eval-episodes", str(self.eval_episodes), "--out", str(out), "--no-progress"]
+        cmd += [x for item in self.overrides for x in ("--set", item)]
         return cmd + (["--from-scratch"] if self.from_scratch else ["--pretrain-steps", str(self.pretrain_updates)])
 
 
@@ -188,11 +215,13 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
     unknown = set(experiments) - set(EXPERIMENTS)
     if unknown:
         raise ValueError(f"unknown experiments {sorted(unknown)}; choose from {', '.join(EXPERIMENTS)}")
+    n_study_seeds = preset.study_seeds if seeds is None else len(seeds)  # --seeds N: N of them, from 100 on
     seeds = list(range(preset.seeds)) if seeds is None else list(seeds)
     bags: dict[str, BagSpec] = {}
 
-    def bag(kind: str, n: int, corrupt: float = 0.0, style: str = "expert") -> str:
-        spec = BagSpec(f"{kind}_{n}", corrupt=corrupt, style=style, transitions=n, time_limit=preset.time_limit)
+    def bag(kind: str, n: int, corrupt: float = 0.0, style: str = "expert", seed: int = 0) -> str:
+        name = f"{kind}_{n}" if seed == 0 else f"{kind}_{n}_d{seed}"
+        spec = BagSpec(name, corrupt=corrupt, style=style, transitions=n, time_limit=preset.time_limit, seed=seed)
         bags.setdefault(spec.name, spec)
         return spec.name
 
@@ -225,6 +254,21 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
             e = Experiment(name, "Diverse human-like demonstrations (paper Fig. 4 right)",
                            [Condition("human-like demonstrations", cells(bag("human", n, style="human-like"),
                                                                          WIDE_COMPARISON))])
+        elif name == "estimators":
+            study_seeds = [ESTIMATOR_SEED_BASE + i for i in range(n_study_seeds)]
+
+            def study(p: float) -> list[Cell]:
+                b = bag("expert", n, seed=1) if p == 0 else bag(f"p{round(p * 100)}", n, p, seed=1)
+                base = Cell("nac", b, 0, preset.obs, train_preset=preset.train_preset,
+                            pretrain_updates=preset.pretrain_updates, online_steps=0, eval_interval=0,
+                            eval_episodes=preset.eval_episodes)
+                out = [replace(base, method=m, variant=v, overrides=o, seed=s)
+                       for v, (m, o) in ESTIMATOR_VARIANTS.items() for s in study_seeds]
+                return [c for c in out if methods is None or c.label in methods or c.variant in methods]
+
+            e = Experiment(name, "Which V̂ and target make NAC learn from demonstrations? (the estimator study, "
+                                 "docs/LEARNING.md; after the demonstrations, held-out demonstrations and seeds)",
+                           [Condition(_percent(p), study(p)) for p in ESTIMATOR_LEVELS])
         else:  # minecraft
             e = Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4, on generated maps)",
                            gridworld=GridworldCell(preset.gridworld_seeds, preset.gridworld_maps,

@@ -17,29 +17,8 @@ import numpy as np
 from nac_ros.experiments.figures import pyplot
 from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.experiments.grid import Cell, Experiment, Grid
+from nac_ros.learning.evaluate import mean_ci, t95  # noqa: F401  (t95: part of this module's interface)
 from nac_ros.learning.runlog import read_csv
-
-# Two-sided 95 % quantiles of Student's t by degrees of freedom (n seeds - 1); 1.96 beyond the table.
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-        12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
-
-
-def t95(df: int) -> float:
-    if df < 1:
-        return math.nan
-    keys = [k for k in _T95 if k <= df]
-    return _T95[max(keys)] if df <= 30 else 1.96  # the next smaller tabulated df: a slightly wider interval
-
-
-def mean_ci(values: list[float]) -> tuple[float, float]:
-    """(mean, half-width of the 95 % confidence interval of the mean); the half-width is nan for one value."""
-    v = np.asarray(values, dtype=float)
-    if v.size == 0:
-        return math.nan, math.nan
-    if v.size == 1:
-        return float(v[0]), math.nan
-    return float(v.mean()), float(t95(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
-
 
 def fmt_ci(values: list[float]) -> str:
     m, h = mean_ci(values)
@@ -153,7 +132,51 @@ def plot_experiment(exp: Experiment, results: dict[str, CellResult], pretrain_up
     plt.close(fig)
 
 
+def demos_only(exp: Experiment) -> bool:
+    """An experiment that stops after the demonstrations (the estimator study): bars, not curves."""
+    return bool(exp.cells) and all(c.online_steps == 0 and not c.from_scratch for c in exp.cells)
+
+
+def plot_bars(exp: Experiment, results: dict[str, CellResult], path: Path, title_suffix: str = "") -> None:
+    """One panel per condition: the final greedy return of each method (mean over seeds, 95 % interval as
+    the error bar, every seed as a dot), the demonstrations' return as a dotted line."""
+    plt = pyplot()
+    n = len(exp.conditions)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 0.42 * max(len(summarise(c.cells, results)) for c in exp.conditions)
+                                            + 1.6), squeeze=False, sharey=True)
+    for ax, cond in zip(axes[0], exp.conditions):
+        summaries = list(summarise(cond.cells, results).values())
+        for i, s in enumerate(summaries):
+            m, h = mean_ci(s.final)
+            if math.isnan(m):
+                continue
+            color = method_style(s.label)["color"]
+            ax.barh(i, m, xerr=0 if math.isnan(h) else h, color=color, alpha=0.55, capsize=3)
+            ax.plot(s.final, [i] * len(s.final), "k.", ms=3)
+        demo = next((s.demo_return for s in summaries if not math.isnan(s.demo_return)), math.nan)
+        if not math.isnan(demo):
+            ax.axvline(demo, color="gray", lw=1, ls=":")
+        ax.set_yticks(range(len(summaries)), [s.label for s in summaries], fontsize=8)
+        ax.invert_yaxis()
+        seeds = max((len(s.final) for s in summaries), default=0)
+        ax.set_title(f"{cond.name} demonstrations{title_suffix}, {seeds} seeds", fontsize=9)
+        ax.set_xlabel("greedy return after the demonstrations (dotted: demonstrations)", fontsize=8)
+        ax.tick_params(labelsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def experiment_table(exp: Experiment, results: dict[str, CellResult]) -> str:
+    if demos_only(exp):
+        lines = ["| demonstrations | method | greedy return after the demonstrations | seeds | demonstrations' return |",
+                 "|---|---|---|---|---|"]
+        for cond in exp.conditions:
+            for label, s in summarise(cond.cells, results).items():
+                total = sum(1 for c in cond.cells if c.label == label)
+                demo = "–" if math.isnan(s.demo_return) else f"{s.demo_return:.1f}"
+                lines.append(f"| {cond.name} | {label} | {fmt_ci(s.final)} | {len(s.final)}/{total} | {demo} |")
+        return "\n".join(lines)
     lines = ["| condition | method | after demonstrations | final (after fine-tuning) | seeds | demonstrations |",
              "|---|---|---|---|---|---|"]
     for cond in exp.conditions:
@@ -230,7 +253,10 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_
                 md += ["![minecraft](minecraft.png)", ""]
             continue
         png = report_dir / f"{exp.name}.png"
-        plot_experiment(exp, results, p.pretrain_updates, png, f" ({p.name})")
+        if demos_only(exp):
+            plot_bars(exp, results, png, f" ({p.name})")
+        else:
+            plot_experiment(exp, results, p.pretrain_updates, png, f" ({p.name})")
         md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
         summary["experiments"][exp.name] = {
             cond.name: {label: {"seeds": s.seeds, "after_demos": s.after_demos, "final": s.final,

@@ -15,6 +15,11 @@ from pathlib import Path
 METHODS = ("nac", "nac_is", "soft_q", "dqn", "dqfd", "bc", "pcl", "pcl_r")
 NETWORKS = ("cnn", "mlp", "table")
 OPTIMIZERS = ("adam", "sgd")
+# NAC's critic target V̂(s) (nac_ros/learning/targets.py; docs/LEARNING.md, the estimator study):
+# one_sample: Q̂(s,a) + alpha H(pi_Q'(.|s)), the paper's eq. 11 with the sampled action standing in for the
+#   expectation; target_soft: V_Q'(s), that expectation taken exactly through the target network.
+V_HAT_ESTIMATORS = ("one_sample", "target_soft")
+ACTOR_SCALES = ("one", "inv_alpha")  # NAC's actor term as in eq. 9 (1) or in the appendix's derivation (1/alpha)
 
 
 @dataclass
@@ -35,17 +40,22 @@ class LearnerConfig:
     lr_anneal_fraction: float = 0.1  # of all updates (pretraining + finetuning)
     grad_clip: float = 10.0  # max global gradient norm
     batch_size: int = 32
-    target_update_interval: int = 10_000  # T, in updates
+    target_update_interval: int = 10_000  # T, in updates (a hard copy every T updates, the paper's)
+    target_tau: float = 0.0  # > 0: Polyak averaging theta' <- (1 - tau) theta' + tau theta after every update instead
     # --- data
     replay_capacity: int = 1_000_000
     # --- phases (paper Alg. 1): k updates on demonstrations, then one update per environment step
     pretrain_updates: int = 100_000  # k
     online_steps: int = 1_000_000
-    train_freq: int = 1  # environment steps per update while finetuning
+    updates_per_step: float = 1.0  # updates per environment step while finetuning (Alg. 1: one)
+    num_envs: int = 1  # environments collecting in parallel processes while finetuning (and evaluating)
     learning_starts: int = 1_000  # online transitions collected before finetuning updates start
     demo_fraction_online: float | None = None  # share of each finetuning batch from the demos; None = method default
     epsilon: float = 0.01  # epsilon-greedy for Q methods while finetuning (paper: constant 0.01)
     # --- method-specific
+    nac_v_hat: str = "one_sample"  # NAC / NAC+IS critic target, one of V_HAT_ESTIMATORS
+    nac_n_step: int = 1  # NAC / NAC+IS: Q̂ (and the V̂ built on it) from n-step returns of the stored trajectory
+    nac_actor_scale: str = "one"  # one of ACTOR_SCALES
     is_clip: float = 10.0  # c in beta = min(pi_Q/mu, c) (NAC+IS)
     dqfd_margin: float = 0.8
     dqfd_n_step: int = 10
@@ -75,18 +85,22 @@ class LearnerConfig:
         need(self.method in METHODS, "method", f"must be one of {METHODS}")
         need(self.network in NETWORKS, "network", f"must be one of {NETWORKS}")
         need(self.optimizer in OPTIMIZERS, "optimizer", f"must be one of {OPTIMIZERS}")
+        need(self.nac_v_hat in V_HAT_ESTIMATORS, "nac_v_hat", f"must be one of {V_HAT_ESTIMATORS}")
+        need(self.nac_actor_scale in ACTOR_SCALES, "nac_actor_scale", f"must be one of {ACTOR_SCALES}")
+        need(0 <= self.target_tau <= 1, "target_tau", "must be in [0, 1] (0: hard copies every target_update_interval)")
         need(self.alpha > 0, "alpha", "must be > 0")
         need(0 <= self.gamma <= 1, "gamma", "must be in [0, 1]")
         need(self.lr_start > 0 and self.lr_end > 0, "lr_start", "and lr_end must be > 0")
         need(0 <= self.lr_anneal_fraction <= 1, "lr_anneal_fraction", "must be in [0, 1]")
         need(self.grad_clip > 0, "grad_clip", "must be > 0")
-        for name in ("batch_size", "target_update_interval", "replay_capacity", "frame_stack", "train_freq",
-                     "dqfd_n_step", "pcl_rollout", "eval_episodes", "log_interval"):
+        for name in ("batch_size", "target_update_interval", "replay_capacity", "frame_stack", "num_envs",
+                     "dqfd_n_step", "nac_n_step", "pcl_rollout", "eval_episodes", "log_interval"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("pretrain_updates", "online_steps", "learning_starts", "eval_interval", "checkpoint_interval"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
         need(self.demo_fraction_online is None or 0 <= self.demo_fraction_online <= 1,
              "demo_fraction_online", "must be None or in [0, 1]")
+        need(self.updates_per_step > 0, "updates_per_step", "must be > 0")
         need(0 <= self.epsilon <= 1, "epsilon", "must be in [0, 1]")
         need(self.is_clip > 0, "is_clip", "must be > 0")
         need(self.dqfd_margin >= 0 and self.dqfd_l2 >= 0, "dqfd_margin", "and dqfd_l2 must be >= 0")
@@ -95,7 +109,7 @@ class LearnerConfig:
     @property
     def total_updates(self) -> int:
         """Updates over both phases (the lr schedule's horizon)."""
-        return self.pretrain_updates + max(0, self.online_steps - self.learning_starts) // self.train_freq
+        return self.pretrain_updates + int(max(0, self.online_steps - self.learning_starts) * self.updates_per_step)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -105,11 +119,60 @@ class LearnerConfig:
 
 
 def config_from_dict(d: dict) -> LearnerConfig:
+    d = dict(d)
+    if "train_freq" in d:  # runs from before updates_per_step: one update every train_freq steps
+        d["updates_per_step"] = 1.0 / d.pop("train_freq")
     known = {f.name for f in fields(LearnerConfig)}
     unknown = set(d) - known
     if unknown:
         raise ValueError(f"unknown LearnerConfig fields {sorted(unknown)}")
     return LearnerConfig(**d)
+
+
+def _fits(value, type_name: str):
+    """``value`` (parsed JSON) as the field type ``type_name`` (its annotation), or raise TypeError."""
+    base, _, optional = type_name.partition(" | ")
+    if value is None and optional == "None":
+        return None
+    if base == "bool" and isinstance(value, bool):
+        return value
+    if not isinstance(value, bool):
+        if base == "int" and isinstance(value, int):
+            return value
+        if base == "float" and isinstance(value, (int, float)):
+            return float(value)
+        if base == "str" and isinstance(value, str):
+            return value
+        if base.startswith("tuple") and isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                        for v in value):
+            return tuple(value)
+    raise TypeError(type_name)
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["alpha=1", "nac_v_hat=target_soft", "mlp_hidden=[64,64]"]`` -> typed ``LearnerConfig`` overrides.
+
+    A value is read as JSON (numbers, ``true``, ``null``, lists) and otherwise kept as a string; the field
+    must exist and the value must fit its type. ValueError names the item that is wrong (the config's own
+    validation then checks ranges)."""
+    types = {f.name: str(f.type) for f in fields(LearnerConfig)}
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        if key not in types:
+            raise ValueError(f"--set {item!r}: LearnerConfig has no field {key!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        try:
+            out[key] = _fits(value, types[key])
+        except TypeError:
+            raise ValueError(f"--set {item!r}: {key} must be {types[key]}") from None
+    return out
 
 
 def load_config_json(path: str | Path) -> LearnerConfig:

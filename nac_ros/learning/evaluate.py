@@ -1,13 +1,38 @@
-"""Greedy evaluation: mean return of argmax_a Q(s, a) over N episodes."""
+"""Greedy evaluation: mean return of argmax_a Q(s, a) over N episodes, with its 95 % interval."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
 from nac_ros.learning.policy import FrameStacker, obs_tensor
+
+
+# Two-sided 95 % quantiles of Student's t by degrees of freedom; 1.96 beyond the table.
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def t95(df: int) -> float:
+    if df < 1:
+        return math.nan
+    keys = [k for k in _T95 if k <= df]
+    return _T95[max(keys)] if df <= 30 else 1.96  # the next smaller tabulated df: a slightly wider interval
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95 % Student-t confidence interval of the mean); the half-width is nan for
+    one value. The one place intervals of returns are computed (evaluations, reports)."""
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan
+    if v.size == 1:
+        return float(v[0]), math.nan
+    return float(v.mean()), float(t95(v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
 
 
 @torch.no_grad()
@@ -30,6 +55,11 @@ class EvalResult:
         return float(np.std(self.returns))
 
     @property
+    def ci95_return(self) -> float:
+        """Half-width of the 95 % interval of the mean return over these episodes."""
+        return mean_ci(self.returns)[1]
+
+    @property
     def mean_length(self) -> float:
         return float(np.mean(self.lengths))
 
@@ -40,11 +70,17 @@ class EvalResult:
 
 def evaluate(q_net: nn.Module, env, n_episodes: int, seed: int = 0, frame_stack: int = 1,
              max_steps: int | None = None, device: str | torch.device = "cpu") -> EvalResult:
-    """Run the greedy policy for ``n_episodes`` episodes (reset seeds ``seed, seed+1, ...``)."""
+    """Run the greedy policy for ``n_episodes`` episodes (reset seeds ``seed, seed+1, ...``). ``env`` may be
+    a vector env (:mod:`nac_ros.learning.vector`): the same episodes then run in parallel, same results."""
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     was_training = q_net.training
     q_net.eval()
+    if isinstance(env, gym.vector.VectorEnv):
+        try:
+            return _evaluate_vector(q_net, env, n_episodes, seed, frame_stack, max_steps, device)
+        finally:
+            q_net.train(was_training)
     stacker = FrameStacker(frame_stack)
     result = EvalResult([], [], [])
     for i in range(n_episodes):
@@ -64,3 +100,56 @@ def evaluate(q_net: nn.Module, env, n_episodes: int, seed: int = 0, frame_stack:
             result.successes.append(bool(info["success"]))
     q_net.train(was_training)
     return result
+
+
+def _evaluate_vector(q_net: nn.Module, venv: gym.vector.VectorEnv, n_episodes: int, seed: int, frame_stack: int,
+                     max_steps: int | None, device) -> EvalResult:
+    """Episode k (seed ``seed + k``) on whichever environment is free; results in episode order. An
+    environment with no episode left is reset once more and its steps ignored (all of them step together)."""
+    n = venv.num_envs
+    returns, lengths = [0.0] * n_episodes, [0] * n_episodes
+    success: dict[int, bool] = {}
+    stackers = [FrameStacker(frame_stack) for _ in range(n)]
+    episode = [-1] * n  # the episode each environment runs, -1: none
+    states: list = [None] * n
+    started = 0
+
+    def start(mask: np.ndarray) -> None:
+        nonlocal started
+        seeds: list[int | None] = []
+        for i, m in enumerate(mask):
+            if m and started < n_episodes:
+                episode[i], started = started, started + 1
+                seeds.append(seed + episode[i])
+            else:
+                seeds.append(seed if m else None)  # a spare reset, ignored
+                if m:
+                    episode[i] = -1
+        obs, _ = venv.reset(seed=seeds, options={"reset_mask": mask})
+        for i in np.flatnonzero(mask):
+            states[i] = stackers[i].reset(obs[i])
+
+    start(np.ones(n, dtype=bool))
+    while any(e >= 0 for e in episode):
+        with torch.no_grad():
+            actions = q_net(obs_tensor(np.stack(states), device, batched=True)).argmax(dim=1).cpu().numpy()
+        obs, rewards, terminated, truncated, infos = venv.step(actions)
+        done = np.zeros(n, dtype=bool)
+        for i in range(n):
+            k = episode[i]
+            states[i] = stackers[i].step(obs[i])
+            if k < 0:
+                done[i] = bool(terminated[i] or truncated[i])
+                continue
+            returns[k] += float(rewards[i])
+            lengths[k] += 1
+            if terminated[i] or truncated[i] or (max_steps is not None and lengths[k] >= max_steps):
+                done[i] = True
+                if "success" in infos and infos.get("_success", np.ones(n, bool))[i]:
+                    success[k] = bool(infos["success"][i])
+        if done.any() and any(e >= 0 for e in episode):
+            finished_all = all(episode[i] < 0 or done[i] for i in range(n)) and started >= n_episodes
+            if finished_all:
+                break
+            start(done)
+    return EvalResult(returns, lengths, [success[k] for k in sorted(success)] if success else [])

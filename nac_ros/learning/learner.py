@@ -80,13 +80,16 @@ class Learner:
             self.optimizer = torch.optim.SGD(params, lr=cfg.lr_start)
         else:
             self.optimizer = torch.optim.Adam(params, lr=cfg.lr_start)
-        self.n_step = cfg.dqfd_n_step if self.method.n_step == -1 else self.method.n_step
+        n_step = self.method.n_step
+        self.n_step = int(getattr(cfg, n_step)) if isinstance(n_step, str) else int(n_step)
         self.demo_fraction = (self.method.demo_fraction_online if cfg.demo_fraction_online is None
                               else cfg.demo_fraction_online)
         # counters (all in the checkpoint)
         self.updates = 0
         self.env_steps = 0
-        self.episodes = 0
+        self.episodes = 0  # online episodes finished
+        self.episodes_started = 0  # online episodes begun (the next one's reset seed)
+        self.update_credit = 0.0  # updates owed to environment steps (cfg.updates_per_step)
         self.replay: ReplayBuffer | None = None  # online replay M, created by fit_online
         self.demos: ReplayBuffer | None = None  # demonstrations D, handed over by fit
         self.logger = RunLogger(self.out_dir, cfg.tensorboard)
@@ -113,7 +116,11 @@ class Learner:
         grad_norm = nn.utils.clip_grad_norm_(self.q_net.parameters(), self.cfg.grad_clip)
         self.optimizer.step()
         self.updates += 1
-        if self.updates % self.cfg.target_update_interval == 0:
+        if self.cfg.target_tau > 0:  # Polyak averaging after every update
+            with torch.no_grad():
+                for target, online in zip(self.target_net.parameters(), self.q_net.parameters()):
+                    target.lerp_(online, self.cfg.target_tau)
+        elif self.updates % self.cfg.target_update_interval == 0:
             self.target_net.load_state_dict(self.q_net.state_dict())
         out = {k: float(v.detach()) for k, v in terms.items()}
         out["grad_norm"] = float(grad_norm)
@@ -187,8 +194,54 @@ class Learner:
         a = int(self.rng.integers(self.n_actions)) if self.rng.random() < eps else greedy
         return a, float(eps / self.n_actions + (1.0 - eps) * (a == greedy))
 
-    def fit_online(self, env: gym.Env, eval_env=None, demos: ReplayBuffer | None = None) -> None:
-        """Act and learn until ``cfg.online_steps`` env steps (continues a resumed run)."""
+    def act_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`act` for a batch of states (one per vector env), in one forward pass."""
+        with torch.no_grad():
+            q = self.q_net(obs_tensor(states, self.device, batched=True)).double().cpu()
+        actions, probs = np.empty(len(q), dtype=np.int64), np.empty(len(q))
+        for i, qi in enumerate(q):
+            greedy = int(qi.argmax())
+            if self.method.exploration == "softmax":
+                p = targets.soft_policy(qi, self.cfg.alpha).numpy()
+                p = p / p.sum()
+                actions[i] = int(self.rng.choice(self.n_actions, p=p))
+                probs[i] = p[actions[i]]
+            else:
+                eps = self.cfg.epsilon
+                actions[i] = int(self.rng.integers(self.n_actions)) if self.rng.random() < eps else greedy
+                probs[i] = eps / self.n_actions + (1.0 - eps) * (actions[i] == greedy)
+        return actions, probs
+
+    def _learn(self, env_steps: int, demos: ReplayBuffer | None, n_demo: int, bar) -> None:
+        """The updates ``env_steps`` new environment steps pay for (``cfg.updates_per_step`` each, the
+        fraction carried over), once the replay holds ``learning_starts`` transitions."""
+        cfg = self.cfg
+        if len(self.replay) < max(cfg.learning_starts, 1):
+            return
+        self.update_credit += env_steps * cfg.updates_per_step
+        while self.update_credit >= 1.0:
+            self.update_credit -= 1.0
+            n_own = cfg.batch_size - n_demo
+            parts = [self._sample(self.replay, n_own)] if n_own > 0 else []
+            if n_demo > 0:
+                parts.append(self._sample_demo(demos, n_demo))
+            batch = parts[0] if len(parts) == 1 else type(parts[0]).cat(parts)
+            terms = self.update(batch, online=True)
+            if self.updates % cfg.log_interval == 0:
+                self._log_terms("online", terms)
+                bar.set_postfix(loss=f"{terms['loss']:.4g}")
+
+    def _log_episode(self, ep_return: float, ep_len: int, info: dict) -> None:
+        self.episodes += 1
+        self.logger.log("online", self.updates, self.env_steps, "charts/episodic_return", ep_return)
+        self.logger.log("online", self.updates, self.env_steps, "charts/episodic_length", ep_len)
+        if "success" in info:
+            self.logger.log("online", self.updates, self.env_steps, "charts/episodic_success", float(info["success"]))
+
+    def fit_online(self, env: gym.Env | gym.vector.VectorEnv, eval_env=None, demos: ReplayBuffer | None = None) -> None:
+        """Act and learn until ``cfg.online_steps`` env steps (continues a resumed run). ``env`` is one
+        environment, or a vector of them (:func:`nac_ros.learning.vector.make_vector_env`) stepping in
+        parallel processes while the updates run; ``eval_env`` likewise."""
         cfg = self.cfg
         demos = demos if demos is not None else self.demos
         n_demo = int(round(self.demo_fraction * cfg.batch_size))
@@ -198,13 +251,23 @@ class Learner:
             self.replay = ReplayBuffer(cfg.replay_capacity, self.obs_shape, self.obs_dtype, self.frame_stack)
         if self.env_steps >= cfg.online_steps:
             return
-        stacker = FrameStacker(self.frame_stack)
         bar = tqdm(total=cfg.online_steps, initial=self.env_steps, desc=f"{cfg.method} online", unit="step",
                    disable=not cfg.progress, dynamic_ncols=True)
+        if isinstance(env, gym.vector.VectorEnv):
+            self._fit_online_vector(env, eval_env, demos, n_demo, bar)
+        else:
+            self._fit_online_single(env, eval_env, demos, n_demo, bar)
+        bar.close()
+        self.save_checkpoint()
+
+    def _fit_online_single(self, env: gym.Env, eval_env, demos, n_demo: int, bar) -> None:
+        cfg = self.cfg
+        stacker = FrameStacker(self.frame_stack)
         t0, s0 = time.perf_counter(), self.env_steps
         last_ckpt = self.env_steps
         while self.env_steps < cfg.online_steps:
             obs, _ = env.reset(seed=episode_seed(cfg.seed, self.episodes))
+            self.episodes_started = self.episodes + 1
             self.replay.start_episode(obs)
             state = stacker.reset(obs)
             ep_return, ep_len, done = 0.0, 0, False
@@ -218,32 +281,90 @@ class Learner:
                 ep_len += 1
                 done = terminated or truncated
                 bar.update(1)
-                if len(self.replay) >= max(cfg.learning_starts, 1) and self.env_steps % cfg.train_freq == 0:
-                    n_own = cfg.batch_size - n_demo
-                    parts = [self._sample(self.replay, n_own)] if n_own > 0 else []
-                    if n_demo > 0:
-                        parts.append(self._sample_demo(demos, n_demo))
-                    batch = parts[0] if len(parts) == 1 else type(parts[0]).cat(parts)
-                    terms = self.update(batch, online=True)
-                    if self.updates % cfg.log_interval == 0:
-                        self._log_terms("online", terms)
-                        bar.set_postfix(loss=f"{terms['loss']:.4g}")
-                if self.env_steps % cfg.log_interval == 0:
-                    sps = (self.env_steps - s0) / max(time.perf_counter() - t0, 1e-9)
-                    self.logger.log("online", self.updates, self.env_steps, "charts/SPS", sps)
-                if eval_env is not None and cfg.eval_interval and self.env_steps % cfg.eval_interval == 0:
-                    bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'online'):.3g}")
-            self.episodes += 1
-            self.logger.log("online", self.updates, self.env_steps, "charts/episodic_return", ep_return)
-            self.logger.log("online", self.updates, self.env_steps, "charts/episodic_length", ep_len)
-            if "success" in info:
-                self.logger.log("online", self.updates, self.env_steps, "charts/episodic_success",
-                                float(info["success"]))
+                self._learn(1, demos, n_demo, bar)
+                self._after_env_steps(self.env_steps - 1, eval_env, t0, s0, bar)
+            self._log_episode(ep_return, ep_len, info)
             if cfg.checkpoint_interval and self.env_steps - last_ckpt >= cfg.checkpoint_interval:
                 self.save_checkpoint()
                 last_ckpt = self.env_steps
-        bar.close()
-        self.save_checkpoint()
+
+    def _after_env_steps(self, before: int, eval_env, t0: float, s0: int, bar) -> None:
+        """SPS logging and greedy evaluations whose interval was crossed going from ``before`` env steps."""
+        cfg = self.cfg
+        now = self.env_steps
+        if now // cfg.log_interval != before // cfg.log_interval:
+            sps = (now - s0) / max(time.perf_counter() - t0, 1e-9)
+            self.logger.log("online", self.updates, now, "charts/SPS", sps)
+        if eval_env is not None and cfg.eval_interval and now // cfg.eval_interval != before // cfg.eval_interval:
+            bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'online'):.3g}")
+
+    # Steps a vector env's running episode gathers before they go into the replay as an open-ended piece
+    # (episodes go in whole when they end; this bounds how long a very long episode's steps wait).
+    VECTOR_FLUSH_STEPS = 1000
+
+    def _fit_online_vector(self, venv: gym.vector.VectorEnv, eval_env, demos, n_demo: int, bar) -> None:
+        """Alg. 1 with ``venv.num_envs`` environments: act on all of them at once, let them step in their
+        processes while the updates run, and store each one's episode in the replay when it ends.
+
+        Episode k (in the order episodes start) resets with :func:`episode_seed` (seed, k), as in the
+        single-env loop. A resumed run starts fresh episodes: the steps of episodes still running at the
+        checkpoint are not in it (at most ``VECTOR_FLUSH_STEPS`` per env)."""
+        cfg = self.cfg
+        n = venv.num_envs
+        stackers = [FrameStacker(self.frame_stack) for _ in range(n)]
+        t0, s0 = time.perf_counter(), self.env_steps
+        last_ckpt = self.env_steps
+
+        def new_seeds(mask: np.ndarray) -> list[int | None]:
+            seeds: list[int | None] = []
+            for m in mask:
+                seeds.append(episode_seed(cfg.seed, self.episodes_started) if m else None)
+                self.episodes_started += int(m)
+            return seeds
+
+        all_envs = np.ones(n, dtype=bool)
+        obs, _ = venv.reset(seed=new_seeds(all_envs))
+        pieces = [{"obs": [obs[i]], "act": [], "rew": [], "mu": []} for i in range(n)]
+        states = np.stack([stackers[i].reset(obs[i]) for i in range(n)])
+        returns, lengths = np.zeros(n), np.zeros(n, dtype=np.int64)
+        while self.env_steps < cfg.online_steps:
+            actions, mus = self.act_batch(states)
+            venv.step_async(actions)
+            self._learn(n, demos, n_demo, bar)  # while the environments step
+            obs, rewards, terminated, truncated, infos = venv.step_wait()
+            before = self.env_steps
+            self.env_steps += n
+            bar.update(n)
+            done = np.logical_or(terminated, truncated)
+            for i in range(n):
+                piece = pieces[i]
+                piece["obs"].append(obs[i])
+                piece["act"].append(int(actions[i]))
+                piece["rew"].append(float(rewards[i]))
+                piece["mu"].append(float(mus[i]))
+                returns[i] += float(rewards[i])
+                lengths[i] += 1
+                if done[i]:
+                    self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], bool(terminated[i]),
+                                            bool(truncated[i]), piece["mu"])
+                    self._log_episode(float(returns[i]), int(lengths[i]), {})
+                    returns[i], lengths[i] = 0.0, 0
+                elif len(piece["act"]) >= self.VECTOR_FLUSH_STEPS:
+                    self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], False, False, piece["mu"])
+                    pieces[i] = {"obs": [obs[i]], "act": [], "rew": [], "mu": []}
+                    states[i] = stackers[i].step(obs[i])
+                    continue
+                else:
+                    states[i] = stackers[i].step(obs[i])
+            if done.any():
+                reset_obs, _ = venv.reset(seed=new_seeds(done), options={"reset_mask": done})
+                for i in np.flatnonzero(done):
+                    pieces[i] = {"obs": [reset_obs[i]], "act": [], "rew": [], "mu": []}
+                    states[i] = stackers[i].reset(reset_obs[i])
+            self._after_env_steps(before, eval_env, t0, s0, bar)
+            if cfg.checkpoint_interval and self.env_steps - last_ckpt >= cfg.checkpoint_interval:
+                self.save_checkpoint()
+                last_ckpt = self.env_steps
 
     def _sample_demo(self, demos: ReplayBuffer, n: int):
         if self.method.sequences:
@@ -271,6 +392,8 @@ class Learner:
             "updates": self.updates,
             "env_steps": self.env_steps,
             "episodes": self.episodes,
+            "episodes_started": self.episodes_started,
+            "update_credit": self.update_credit,
             "has_replay": self.replay is not None,
             # the replay file this checkpoint goes with, and how many slots it had then (see save_checkpoint)
             "replay_file": None if self.replay is None else replay_file_name(self.env_steps),
@@ -332,6 +455,8 @@ class Learner:
         self.target_net.load_state_dict(state["target_net"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates, self.env_steps, self.episodes = state["updates"], state["env_steps"], state["episodes"]
+        self.episodes_started = int(state.get("episodes_started", self.episodes))
+        self.update_credit = float(state.get("update_credit", 0.0))
         self.replay = replay
         ckpt.set_rng_state(self.rng, state["rng"])
         return self

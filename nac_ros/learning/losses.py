@@ -31,11 +31,16 @@ def nac_loss(batch: Batch, q_net: nn.Module, target_net: nn.Module, cfg: Learner
     q = q_net(batch.obs)
     q_sa = _q_sa(q, batch.action)
     v_q = targets.soft_value(q, cfg.alpha)
-    q_hat = targets.q_hat(batch, target_net, cfg.gamma, cfg.alpha, "soft")
-    v_hat = targets.v_hat(batch, q_hat, target_net, cfg.alpha)
+    if cfg.nac_n_step > 1:  # the batch was sampled with n-step fields (Learner: method n_step)
+        q_hat = targets.nstep_q_hat(batch, target_net, cfg.alpha, "soft")
+    else:
+        q_hat = targets.q_hat(batch, target_net, cfg.gamma, cfg.alpha, "soft")
+    v_hat = targets.v_hat(batch, q_hat, target_net, cfg.alpha, cfg.nac_v_hat)
     td = (q_sa - q_hat).detach()
     # The one difference from soft Q: "- v_q" in the actor's first factor (the normalisation, sec. 3.2).
-    actor = (q_sa - v_q) * td
+    # The appendix's derivation carries a factor 1/alpha on it (nac_actor_scale = "inv_alpha").
+    actor_scale = 1.0 / cfg.alpha if cfg.nac_actor_scale == "inv_alpha" else 1.0
+    actor = actor_scale * (q_sa - v_q) * td
     critic = 0.5 * (v_q - v_hat) ** 2
     weight = torch.ones_like(td)
     if importance_weighted:
@@ -136,7 +141,7 @@ class Method:
     exploration: str
     sequences: bool  # loss takes SequenceBatch (PCL) instead of Batch
     demo_fraction_online: float  # share of each finetuning batch drawn from the demo buffer
-    n_step: int = 1  # >1: sample n-step fields (DQfD uses cfg.dqfd_n_step)
+    n_step: int | str = 1  # >1: sample n-step fields; a str names the config field that holds n
 
 
 # Demonstrations after pretraining: every method except DQfD follows Alg. 1 and learns from its own
@@ -144,11 +149,11 @@ class Method:
 # overwritten and keep the margin loss); without prioritised replay we mix a fixed 25% demo share per batch,
 # as Ape-X DQfD does (Pohlen et al. 2018).
 METHODS: dict[str, Method] = {
-    "nac": Method(nac_loss, nac_loss, "softmax", False, 0.0),
-    "nac_is": Method(nac_is_loss, nac_is_loss, "softmax", False, 0.0),
+    "nac": Method(nac_loss, nac_loss, "softmax", False, 0.0, n_step="nac_n_step"),
+    "nac_is": Method(nac_is_loss, nac_is_loss, "softmax", False, 0.0, n_step="nac_n_step"),
     "soft_q": Method(soft_q_loss, soft_q_loss, "softmax", False, 0.0),
     "dqn": Method(dqn_loss, dqn_loss, "epsilon", False, 0.0),
-    "dqfd": Method(dqfd_loss, dqfd_loss, "epsilon", False, 0.25, n_step=-1),  # -1: cfg.dqfd_n_step
+    "dqfd": Method(dqfd_loss, dqfd_loss, "epsilon", False, 0.25, n_step="dqfd_n_step"),
     "bc": Method(bc_loss, dqn_loss, "epsilon", False, 0.0),
     "pcl": Method(pcl_loss, pcl_loss, "softmax", True, 0.0),
     "pcl_r": Method(pcl_r_loss, pcl_r_loss, "softmax", True, 0.0),

@@ -66,12 +66,14 @@ class FrameStacker:
         return self._frames[-1] if self.k == 1 else np.stack(self._frames)
 
 
-def obs_tensor(obs: np.ndarray, device: str | torch.device = "cpu") -> torch.Tensor:
-    """One observation -> a batch of one, keeping its dtype (int cells stay int64)."""
+def obs_tensor(obs: np.ndarray, device: str | torch.device = "cpu", batched: bool = False) -> torch.Tensor:
+    """One observation -> a batch of one (``batched``: already a batch), keeping its dtype (int cells
+    become int64)."""
     arr = np.asarray(obs)
-    if arr.dtype.kind in "iu" and arr.ndim == 0:
+    if arr.dtype.kind in "iu" and arr.ndim == int(batched):
         arr = arr.astype(np.int64)
-    return torch.as_tensor(arr, device=device).unsqueeze(0)
+    t = torch.as_tensor(arr, device=device)
+    return t if batched else t.unsqueeze(0)
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,14 @@
   pi_Q(a|s) = exp((Q(s, a) - V_Q(s)) / alpha)
   Q̂(s, a)  = r + gamma * V_Q'(s')            (target network Q'; no future on a true terminal,
                                               bootstrap on a time-limit truncation)
-  V̂(s)     = Q̂(s, a) + alpha * H(pi_Q'(.|s))  on a sampled transition: the sampled action's Q̂ is the
-                                              one-sample estimate of E_{a~pi_Q}[r + gamma V_Q'(s')]
-                                              (no importance weight, as in the paper's final NAC) and
-                                              the entropy is computed exactly from the target network.
+  V̂(s)     = Q̂(s, a) + alpha * H(pi_Q'(.|s))  "one_sample": the sampled action's Q̂ is the one-sample
+                                              estimate of E_{a~pi_Q}[r + gamma V_Q'(s')] (no importance
+                                              weight, as in the paper's final NAC) and the entropy is
+                                              computed exactly from the target network;
+           = V_Q'(s)                          "target_soft": the same expectation plus entropy taken
+                                              exactly, through the target network's Q'(s, .)
+                                              (E_{pi_Q'}[Q'(s, a)] + alpha H(pi_Q') = V_Q'(s)).
+  n-step    Q̂(s, a) = sum_{k<m} gamma^k r_{t+k} + gamma^m V_Q'(s_{t+m})  (m = n, or fewer at an episode end)
 
 Targets are computed without gradient: the losses treat them as constants.
 """
@@ -64,9 +68,16 @@ def nstep_q_hat(batch: Batch, target_net: nn.Module, alpha: float, kind: str = "
 
 
 @torch.no_grad()
-def v_hat(batch: Batch, q_hat_sa: torch.Tensor, target_net: nn.Module, alpha: float) -> torch.Tensor:
-    """V̂(s) = Q̂(s, a) + alpha * H(pi_Q'(.|s)) (see the module docstring for why this estimate)."""
-    return q_hat_sa + alpha * soft_entropy(target_net(batch.obs), alpha)
+def v_hat(batch: Batch, q_hat_sa: torch.Tensor, target_net: nn.Module, alpha: float,
+          estimator: str = "one_sample") -> torch.Tensor:
+    """V̂(s), by ``estimator`` (see the module docstring): ``one_sample`` Q̂(s, a) + alpha H(pi_Q'(.|s)),
+    ``target_soft`` V_Q'(s)."""
+    q_target = target_net(batch.obs)
+    if estimator == "one_sample":
+        return q_hat_sa + alpha * soft_entropy(q_target, alpha)
+    if estimator == "target_soft":
+        return soft_value(q_target, alpha)
+    raise ValueError(f"V̂ estimator must be 'one_sample' or 'target_soft', got {estimator!r}")
 
 
 @torch.no_grad()
