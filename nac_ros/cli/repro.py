@@ -234,8 +234,13 @@ def preset_from_args(args: argparse.Namespace) -> ReproPreset:
 def grid_from_args(args: argparse.Namespace, preset: ReproPreset) -> tuple[Grid, list]:
     """The grid narrowed by --experiments/--conditions/--methods/--seeds and its cells (the grid-world
     one last); ValueError if none is left."""
+    from nac_ros.experiments.d3rlpy_peer import have_d3rlpy
+
     grid = build_grid(preset, _split(args.experiments), None if args.seeds is None else list(range(args.seeds)),
-                      _split(args.methods), _split(args.conditions))
+                      _split(args.methods), _split(args.conditions), peers=have_d3rlpy())
+    if not have_d3rlpy() and {"baselines", "imperfect"} & set(_split(args.experiments) or ()):
+        print("nac-repro: d3rlpy is not installed: its DiscreteCQL / DiscreteBC peers are left out "
+              "(pip install --no-deps -r requirements-d3rlpy.txt)")
     cells: list = list(grid.cells) + ([grid.gridworld] if grid.gridworld else [])
     if not cells:
         raise ValueError("no cells left after --experiments/--conditions/--methods")

@@ -20,6 +20,9 @@ SCRATCH_METHODS = ("dqn", "soft_q", "pcl_r")  # Fig. 3: "Q / soft-Q / PCL-R w/o 
 IMPERFECT_LEVELS = (0.0, 0.3, 0.5, 0.8)  # Fig. 5 left + appendix
 SUPERVISED_COMPARISON = ("nac", "dqfd", "bc")  # Fig. 5 and appendix: NAC against the imitation-based methods
 WIDE_COMPARISON = ("nac", "dqfd", "bc", "dqn", "soft_q", "pcl")  # Fig. 4 right (human) and Fig. 6 (speed^2)
+# d3rlpy's methods as peers (an optional extra; nac-d3rlpy), offline: in the baselines and imperfect
+# experiments, on state observations, when d3rlpy is installed (build_grid's ``peers``).
+PEER_METHODS = ("d3rlpy_cql", "d3rlpy_bc")
 EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft", "estimators")
 
 # The estimator study (docs/LEARNING.md): NAC after the demonstrations with one change each from the paper's
@@ -33,9 +36,6 @@ ESTIMATOR_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "polyak": ("nac", ("nac_v_hat=one_sample", "target_tau=0.005")),
     "alpha_1": ("nac", ("nac_v_hat=one_sample", "alpha=1.0")),  # = the reward scaled by 1/10 against alpha 0.1
     "importance": ("nac_is", ("nac_v_hat=one_sample",)),
-    # two combinations declared before the study ran
-    "target_soft_n_step_10": ("nac", ("nac_v_hat=target_soft", "nac_n_step=10")),
-    "n_step_10_inv_alpha": ("nac", ("nac_v_hat=one_sample", "nac_n_step=10", "nac_actor_scale=inv_alpha")),
     "soft_q": ("soft_q", ()),
     "bc": ("bc", ()),
 }
@@ -133,6 +133,8 @@ class Cell:
     @property
     def label(self) -> str:
         """The method as the figures name it."""
+        if self.method in PEER_METHODS:
+            return f"{self.method} (offline)"
         if self.variant:
             return self.method if self.variant == self.method else f"{self.method} [{self.variant}]"
         return f"{self.method} (no demos)" if self.from_scratch else self.method
@@ -142,6 +144,10 @@ class Cell:
         return self.command(root / "bags" / self.bag, root / "cells" / self.id)
 
     def command(self, bag_dir: Path, out: Path) -> list[str]:
+        if self.method in PEER_METHODS:  # d3rlpy: offline, after the demonstrations only
+            return ["nac-d3rlpy", "--bag", str(bag_dir), "--algo", self.method, "--obs", self.obs, "--preset",
+                    self.train_preset, "--seed", str(self.seed), "--pretrain-steps", str(self.pretrain_updates),
+                    "--eval-episodes", str(self.eval_episodes), "--out", str(out), "--no-progress"]
         cmd = ["nac-train", "--bag", str(bag_dir), "--algo", self.method, "--obs", self.obs,
                "--reward", self.reward, "--preset", self.train_preset, "--seed", str(self.seed),
                "--online-steps", str(self.online_steps), "--eval-interval", str(self.eval_interval),
@@ -209,9 +215,11 @@ def _percent(p: float) -> str:
 
 
 def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, seeds: list[int] | None = None,
-               methods: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None) -> Grid:
+               methods: tuple[str, ...] | None = None, conditions: tuple[str, ...] | None = None,
+               peers: bool = False) -> Grid:
     """The cells of ``experiments`` under ``preset``; ``methods`` / ``conditions`` keep only those
-    (method names as in the figures, e.g. ``dqn (no demos)`` or ``dqn``; condition names such as ``30%``)."""
+    (method names as in the figures, e.g. ``dqn (no demos)`` or ``dqn``; condition names such as ``30%``);
+    ``peers`` adds d3rlpy's :data:`PEER_METHODS` to the baselines and imperfect experiments (state only)."""
     unknown = set(experiments) - set(EXPERIMENTS)
     if unknown:
         raise ValueError(f"unknown experiments {sorted(unknown)}; choose from {', '.join(EXPERIMENTS)}")
@@ -229,20 +237,22 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
         base = Cell("nac", bag_name, 0, preset.obs, reward=reward, train_preset=preset.train_preset,
                     pretrain_updates=preset.pretrain_updates, online_steps=preset.online_steps,
                     eval_interval=preset.eval_interval, eval_episodes=preset.eval_episodes)
-        out = [replace(base, method=m, seed=s) for m in names for s in seeds]
+        out = [replace(base, method=m, seed=s, online_steps=0 if m in PEER_METHODS else base.online_steps)
+               for m in names for s in seeds]
         out += [replace(base, method=m, seed=s, from_scratch=True, pretrain_updates=0) for m in scratch for s in seeds]
         return [c for c in out if methods is None or c.label in methods or c.method in methods]
 
     n = preset.demo_transitions
+    peer = PEER_METHODS if peers and preset.obs == "state" else ()
     out: list[Experiment] = []
     for name in experiments:
         if name == "baselines":
             e = Experiment(name, "(1) Can NAC benefit from both demonstrations and rewards? (paper Fig. 3)",
-                           [Condition("expert demonstrations", cells(bag("expert", n), DEMO_METHODS, SCRATCH_METHODS))])
+                           [Condition("expert demonstrations", cells(bag("expert", n), DEMO_METHODS + peer, SCRATCH_METHODS))])
         elif name == "imperfect":
             e = Experiment(name, "(2) Is NAC robust to ill-behaved demonstrations? (paper Fig. 5 left, appendix)",
                            [Condition(_percent(p), cells(bag("expert", n) if p == 0 else bag(f"p{round(p * 100)}", n, p),
-                                                         SUPERVISED_COMPARISON)) for p in IMPERFECT_LEVELS])
+                                                         SUPERVISED_COMPARISON + peer)) for p in IMPERFECT_LEVELS])
         elif name == "amount":
             e = Experiment(name, "(3) Can NAC learn with a limited amount of demonstrations? (Fig. 5 right, appendix)",
                            [Condition(f"{a} transitions", cells(bag("expert", a), SUPERVISED_COMPARISON))

@@ -70,6 +70,7 @@ class LearnerConfig:
     log_interval: int = 100  # updates between loss log rows
     checkpoint_interval: int = 10_000  # updates (pretraining) / env steps, at an episode end (finetuning); 0 = off
     device: str = "cpu"
+    torch_threads: int = 0  # torch's CPU threads; 0: one for the MLP and the table (more only contend), all cores for the CNN
     progress: bool = True  # tqdm progress bar
     tensorboard: bool = True
 
@@ -96,7 +97,8 @@ class LearnerConfig:
         for name in ("batch_size", "target_update_interval", "replay_capacity", "frame_stack", "num_envs",
                      "dqfd_n_step", "nac_n_step", "pcl_rollout", "eval_episodes", "log_interval"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
-        for name in ("pretrain_updates", "online_steps", "learning_starts", "eval_interval", "checkpoint_interval"):
+        for name in ("pretrain_updates", "online_steps", "learning_starts", "eval_interval", "checkpoint_interval",
+                     "torch_threads"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
         need(self.demo_fraction_online is None or 0 <= self.demo_fraction_online <= 1,
              "demo_fraction_online", "must be None or in [0, 1]")
@@ -105,6 +107,15 @@ class LearnerConfig:
         need(self.is_clip > 0, "is_clip", "must be > 0")
         need(self.dqfd_margin >= 0 and self.dqfd_l2 >= 0, "dqfd_margin", "and dqfd_l2 must be >= 0")
         need(self.eval_max_steps is None or self.eval_max_steps >= 1, "eval_max_steps", "must be None or >= 1")
+
+    @property
+    def cpu_threads(self) -> int:
+        """The torch CPU threads this run uses (``torch_threads``, or its default rule)."""
+        import os
+
+        if self.torch_threads > 0:
+            return self.torch_threads
+        return max(1, os.cpu_count() or 1) if self.network == "cnn" else 1
 
     @property
     def total_updates(self) -> int:

@@ -67,6 +67,9 @@ class Learner:
         self.n_actions = int(n_actions)
         self.device = torch.device(cfg.device)
         self.out_dir = Path(out_dir) if out_dir is not None else None
+        # A small MLP's update is fastest on one thread; more only contend with the envs and other runs
+        # (measured in bench/bench_finetune.py). Process-wide: torch has no per-network setting.
+        torch.set_num_threads(cfg.cpu_threads)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         frame_stack = cfg.frame_stack if cfg.network == "cnn" else 1
@@ -299,8 +302,10 @@ class Learner:
             bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'online'):.3g}")
 
     # Steps a vector env's running episode gathers before they go into the replay as an open-ended piece
-    # (episodes go in whole when they end; this bounds how long a very long episode's steps wait).
-    VECTOR_FLUSH_STEPS = 1000
+    # (the replay holds one episode stream; an episode goes in when it ends or every this many steps, so
+    # its steps wait at most that long to be learned from). A piece's last step bootstraps like a
+    # truncation; with stacked frames its first stack repeats its first frame, as at an episode start.
+    VECTOR_FLUSH_STEPS = 100
 
     def _fit_online_vector(self, venv: gym.vector.VectorEnv, eval_env, demos, n_demo: int, bar) -> None:
         """Alg. 1 with ``venv.num_envs`` environments: act on all of them at once, let them step in their
@@ -308,7 +313,7 @@ class Learner:
 
         Episode k (in the order episodes start) resets with :func:`episode_seed` (seed, k), as in the
         single-env loop. A resumed run starts fresh episodes: the steps of episodes still running at the
-        checkpoint are not in it (at most ``VECTOR_FLUSH_STEPS`` per env)."""
+        checkpoint are not in it (fewer than ``VECTOR_FLUSH_STEPS`` per env)."""
         cfg = self.cfg
         n = venv.num_envs
         stackers = [FrameStacker(self.frame_stack) for _ in range(n)]
