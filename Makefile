@@ -9,14 +9,16 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels results clean
+.PHONY: venv demo test bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators results inspect-results clean
 
-# The dev/test environment includes the optional Ray extra (requirements-ray.txt), so the tests cover
-# nac-repro's parallel path too; the package itself runs without it.
-$(BIN)/.installed: requirements.txt requirements-ray.txt setup.py
+# The dev/test environment includes the optional Ray, ONNX and d3rlpy extras (requirements-ray.txt,
+# requirements-onnx.txt, requirements-d3rlpy.txt), so the tests cover nac-repro's parallel path,
+# nac-export / policy_node's onnxruntime backend and the d3rlpy peers too; the package runs without them.
+$(BIN)/.installed: requirements.txt requirements-ray.txt requirements-onnx.txt requirements-d3rlpy.txt setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -r requirements.txt -r requirements-ray.txt
+	$(BIN)/python -m pip install -r requirements.txt -r requirements-ray.txt -r requirements-onnx.txt
+	$(BIN)/python -m pip install --no-deps -r requirements-d3rlpy.txt  # d3rlpy peers: see the file
 	$(BIN)/python -m pip install --no-deps --no-build-isolation -e .
 	touch $@
 
@@ -62,6 +64,11 @@ REPRO_SEEDS ?= 5
 repro: venv
 	$(BIN)/nac-repro --preset quick --seeds $(REPRO_SEEDS) --out runs/repro-quick
 
+# The estimator study (docs/LEARNING.md): NAC's V̂ / target / scale variants after the demonstrations,
+# held-out demonstrations (seed 1) and seeds (100-102); how nac_ros's NAC defaults were chosen.
+estimators: venv
+	$(BIN)/nac-repro --preset quick --experiments estimators --out runs/estimators
+
 repro-pixels: venv
 	$(BIN)/nac-repro --preset pixels --out runs/repro-pixels --experiments imperfect --conditions 30% \
 		--methods nac,dqfd,bc
@@ -70,6 +77,12 @@ repro-pixels: venv
 results:
 	for p in quick pixels; do rm -rf docs/results/$$p; mkdir -p docs/results/$$p; \
 		cp runs/repro-$$p/report/*.md runs/repro-$$p/report/*.png runs/repro-$$p/report/*.json docs/results/$$p/; done
+
+# nac-inspect against the demonstrator's marked mistakes (30 % / 50 % bags; AUROC, precision) and BC / NAC
+# trained on the cleaned vs the raw bags; table + PNG in docs/results/inspect/ (committed). Resumes run by run.
+INSPECT_SEEDS ?= 5
+inspect-results: venv
+	nice -n 10 $(BIN)/nac-inspect --measure docs/results/inspect --seeds $(INSPECT_SEEDS) --work runs/inspect-results
 
 test: venv
 	$(BIN)/python -m pytest -q test

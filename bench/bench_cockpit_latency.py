@@ -178,7 +178,11 @@ def main() -> None:
         sys.exit("bench_cockpit_latency: chromium is not installed (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
 
-    domain = str(60 + os.getpid() % 30)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+    from rosgraph import lease_domain  # a domain no test or other run holds (a lock per id, kept till exit)
+
+    lease = lease_domain()
+    domain = str(lease.domain_id)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain, PYTHONUNBUFFERED="1")
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain)
     rng = np.random.default_rng(0)

@@ -1,12 +1,23 @@
 """policy_node latency: camera image published → Twist received, across processes on one machine,
-side by side with the bare network forward time of the same policy in this process.
+torch vs ONNX (onnxruntime) side by side, against a bare rclpy relay in the same run, plus the bare
+network forward time of each runtime in this process.
 
-Target (issue 4): p99 ≤ 10 ms on these CPUs. Run: .venv/bin/python bench/bench_policy_latency.py [-n 300]
+policy_node is started exactly as a user starts it (the installed ``policy_node`` executable, only
+``-p checkpoint:=...``, no thread settings or environment variables of ours); the ONNX file comes
+from ``nac-export`` as a user runs it. Cameras: the sim's 84×84 mono8, and a 640×480 bgr8 and JPEG
+frame (the real-camera path: decode, crop, area resize, grey). Every process under test runs at
+once, each on a ROS domain of its own, and image i goes to each in turn: the rows are measured side by
+side in time, so a busy machine slows them alike. Images are best effort (sensor-data QoS): one that
+is lost gets no Twist within 0.3 s and counts as unanswered.
+
+Targets (issue 14): p50 ≤ the relay's p50 + 1.5 ms and p99 ≤ 10 ms.
+Run: .venv/bin/python bench/bench_policy_latency.py [-n 300]
 """
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,6 +29,26 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+
+# A bare rclpy process that answers each image with a Twist: the floor any node's latency stands on.
+RELAY = r"""
+import sys
+import rclpy
+from geometry_msgs.msg import Twist
+from sensor_msgs.msg import CompressedImage, Image
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
+rclpy.init()
+node = rclpy.create_node("relay")
+pub = node.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
+spec, msgtype = (topics.IMAGE_COMPRESSED, CompressedImage) if sys.argv[1] == "compressed" else (topics.IMAGE, Image)
+node.create_subscription(msgtype, spec.name, lambda m: pub.publish(Twist()), profile(spec))
+print("relay ready", flush=True)
+try:
+    rclpy.spin(node)
+except KeyboardInterrupt:
+    pass
+"""
 
 
 def make_policy(path: Path) -> None:
@@ -34,95 +65,189 @@ def make_policy(path: Path) -> None:
     env.close()
 
 
-def percentiles(ms: list[float]) -> str:
+def export_onnx(path: Path) -> Path:
+    """nac-export as a user runs it; the ONNX file beside the checkpoint."""
+    exe = Path(sys.executable).parent / "nac-export"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "nac_ros.cli.export"]
+    subprocess.run([*cmd, "--checkpoint", str(path), "--format", "onnx"], check=True, capture_output=True, cwd=ROOT)
+    return path.with_name("policy.onnx")
+
+
+def percentiles(ms: list[float]) -> tuple[float, float, float]:
     a = np.asarray(ms)
-    return f"p50 {np.percentile(a, 50):6.2f} ms   p99 {np.percentile(a, 99):6.2f} ms   max {a.max():6.2f} ms"
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())
 
 
-def bare_forward(path: Path, n: int) -> list[float]:
-    from nac_ros.learning.policy import Policy
-
-    policy = Policy.from_checkpoint(path)
+def bare_forward(policies: dict, n: int) -> dict[str, list[float]]:
+    """Policy.act on one frame, the runtimes alternating call by call (the same background load)."""
     frame = np.random.default_rng(0).integers(0, 256, (84, 84), dtype=np.uint8)
-    for _ in range(20):
-        policy.act(frame)
-    out = []
+    for policy in policies.values():
+        for _ in range(20):
+            policy.act(frame)
+    out: dict[str, list[float]] = {name: [] for name in policies}
     for _ in range(n):
-        t = time.perf_counter()
-        policy.act(frame)
-        out.append((time.perf_counter() - t) * 1e3)
+        for name, policy in policies.items():
+            t = time.perf_counter()
+            policy.act(frame)
+            out[name].append((time.perf_counter() - t) * 1e3)
     return out
 
 
-def across_processes(path: Path, n: int, env: dict) -> list[float]:
-    import rclpy
-    from geometry_msgs.msg import Twist
-    from sensor_msgs.msg import Image
-    from std_msgs.msg import UInt8
+def camera_message(camera: str):
+    """One image message of a camera kind (the stamp is set before each publish)."""
+    from sensor_msgs.msg import CompressedImage, Image
 
-    from nac_ros.bags import topics
-    from nac_ros.nodes.qos import profile
+    from nac_ros.bags.images import encode_compressed
 
-    log = open(Path(tempfile.gettempdir()) / "bench_policy_node.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "nac_ros.nodes.policy_node", "--ros-args", "-p", f"checkpoint:={path}"],
-                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
-    rclpy.init()
-    node = rclpy.create_node("bench_latency")
-    pub = node.create_publisher(Image, topics.IMAGE.name, profile(topics.IMAGE))
-    received: list[int] = []
-    node.create_subscription(Twist, topics.CMD_VEL.name, lambda m: received.append(time.perf_counter_ns()),
-                             profile(topics.CMD_VEL))
-    node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: None, profile(topics.CMD_ACTION))  # as the sim
-    try:
-        deadline = time.monotonic() + 60
-        while (pub.get_subscription_count() < 1 or node.count_publishers(topics.CMD_VEL.name) < 1):
-            if time.monotonic() > deadline:
-                raise RuntimeError("policy_node did not come up; see " + log.name)
-            rclpy.spin_once(node, timeout_sec=0.05)
-        time.sleep(1.0)
-        frame = np.random.default_rng(0).integers(0, 256, (84, 84), dtype=np.uint8).tobytes()
-        latencies = []
-        for i in range(n + 20):
-            msg = Image()
-            msg.header.stamp.sec, msg.header.stamp.nanosec = i + 1, 0
-            msg.height = msg.width = 84
-            msg.encoding, msg.step, msg.data = "mono8", 84, frame
-            before = len(received)
-            t0 = time.perf_counter_ns()
-            pub.publish(msg)
-            limit = time.monotonic() + 1.0
-            while len(received) == before and time.monotonic() < limit:
-                rclpy.spin_once(node, timeout_sec=0.001)
-            if len(received) > before and i >= 20:  # first 20: warm-up
-                latencies.append((received[before] - t0) / 1e6)
-            time.sleep(0.02)
-        return latencies
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        proc.send_signal(signal.SIGINT)
-        proc.wait(15)
+    if camera == "mono8 84x84":
+        frame = np.random.default_rng(0).integers(0, 256, (84, 84), dtype=np.uint8)
+        return Image(height=84, width=84, encoding="mono8", step=84, data=frame.tobytes())
+    yy, xx = np.mgrid[0:480, 0:640]  # a smooth, scene-like frame (noise would make JPEG unrealistically slow)
+    frame = np.dstack([xx * 255 // 639, yy * 255 // 479, (xx + yy) % 256]).astype(np.uint8)
+    if camera == "jpeg 640x480":
+        return CompressedImage(format="rgb8; jpeg compressed bgr8", data=encode_compressed(frame, "jpeg", 90))
+    return Image(height=480, width=640, encoding="bgr8", step=640 * 3, data=frame[..., ::-1].tobytes())
+
+
+class Target:
+    """One process under test (a node answering images with Twists) on a ROS domain of its own, and
+    this process's publisher and subscriber for it, in an rclpy context bound to that domain."""
+
+    def __init__(self, name: str, camera: str, args: list[str], env: dict, domain_id: int, k: int):
+        import rclpy
+        from geometry_msgs.msg import Twist
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import CompressedImage
+        from std_msgs.msg import UInt8
+
+        from nac_ros.bags import topics
+        from nac_ros.nodes.qos import profile
+
+        self.name, self.camera, self.latencies = name, camera, []
+        self.msg = camera_message(camera)
+        self.log = Path(tempfile.gettempdir()) / f"bench_policy_run{k}.log"
+        self.proc = subprocess.Popen(args, env=dict(env, ROS_DOMAIN_ID=str(domain_id)), stdout=open(self.log, "wb"),
+                                     stderr=subprocess.STDOUT, cwd=ROOT)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node(f"bench_latency_{k}", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        spec = topics.IMAGE_COMPRESSED if isinstance(self.msg, CompressedImage) else topics.IMAGE
+        self.pub = self.node.create_publisher(type(self.msg), spec.name, profile(spec))
+        self.received: list[int] = []
+        self.node.create_subscription(Twist, topics.CMD_VEL.name, lambda m: self.received.append(time.perf_counter_ns()),
+                                      profile(topics.CMD_VEL))
+        self.node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: None, profile(topics.CMD_ACTION))
+        self.cmd_vel = topics.CMD_VEL.name
+
+    def ready(self) -> bool:
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"{self.name} exited; see {self.log}")
+        self.executor.spin_once(timeout_sec=0.01)
+        return self.pub.get_subscription_count() >= 1 and self.node.count_publishers(self.cmd_vel) >= 1
+
+    def measure(self, i: int, keep: bool) -> None:
+        """Publish image ``i`` (stamp i + 1 s) and time its Twist; a lost image (best effort) gets none."""
+        self.msg.header.stamp.sec, self.msg.header.stamp.nanosec = i + 1, 0
+        before = len(self.received)
+        t0 = time.perf_counter_ns()
+        self.pub.publish(self.msg)
+        limit = time.monotonic() + 0.3
+        while len(self.received) == before and time.monotonic() < limit:
+            self.executor.spin_once(timeout_sec=0.001)
+        if keep and len(self.received) > before:
+            self.latencies.append((self.received[before] - t0) / 1e6)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.context.try_shutdown()
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def round_robin(targets: list[Target], n: int, warmup: int = 20) -> None:
+    """Image i goes to every target in turn (rotating who goes first), one at a time, so that all
+    rows share the same background load: side by side in time, not one after another."""
+    for i in range(n + warmup):
+        for k in range(len(targets)):
+            targets[(i + k) % len(targets)].measure(i, keep=i >= warmup)
+            time.sleep(0.01)
+
+
+def policy_node_command(checkpoint: Path, *params: str) -> list[str]:
+    """policy_node as the README starts it: the installed executable (``ros2 run`` runs the same one)."""
+    exe = shutil.which("policy_node", path=str(Path(sys.executable).parent))
+    base = [exe] if exe else [sys.executable, "-m", "nac_ros.nodes.policy_node"]
+    return [*base, "--ros-args", "-p", f"checkpoint:={checkpoint}", *[x for p in params for x in ("-p", p)]]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("-n", type=int, default=300, help="images (default 300)")
+    parser.add_argument("-n", type=int, default=300, help="images per row (default 300)")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    # policy_node is started as the README says: no thread settings of ours (it picks its own).
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(60 + os.getpid() % 30))
+    sys.path.insert(0, str(ROOT / "test"))
+    from rosgraph import lease_domain  # a domain no test or other run holds (a lock per id, kept till exit)
+
+    from nac_ros.learning.export import load_onnx_policy
+    from nac_ros.learning.policy import Policy
+
+    lease = lease_domain()
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(lease.domain_id))
     env.pop("OMP_NUM_THREADS", None)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "policy.pt"
         make_policy(path)
-        bare = bare_forward(path, args.n)
-        e2e = across_processes(path, args.n, env)
-    print(f"policy latency, {len(e2e)} of {args.n} images answered (torch threads: 1 here, policy_node's default)")
-    print(f"  bare Policy.act (frame stack + Nature CNN forward): {percentiles(bare)}")
-    print(f"  image published -> Twist received (2 processes):    {percentiles(e2e)}")
-    print(f"  overhead of ROS transport + node, p50: {np.percentile(e2e, 50) - np.percentile(bare, 50):.2f} ms; "
-          f"target p99 <= 10 ms: {'met' if np.percentile(e2e, 99) <= 10 else 'NOT met'}")
+        onnx = export_onnx(path)
+        # this process's bare forward passes on one thread, as policy_node's default (the Learner that
+        # made the policy set its own training threads)
+        torch.set_num_threads(1)
+        bare = bare_forward({"torch": Policy.from_checkpoint(path),
+                             "onnxruntime": load_onnx_policy(onnx, threads=1)[0]}, args.n)
+        relay = [sys.executable, "-c", RELAY]
+        runs = [("bare rclpy relay", "mono8 84x84", [*relay, "raw"]),
+                ("policy_node torch", "mono8 84x84", policy_node_command(path)),
+                ("policy_node onnxruntime", "mono8 84x84", policy_node_command(onnx)),
+                ("bare rclpy relay", "bgr8 640x480", [*relay, "raw"]),
+                ("policy_node torch", "bgr8 640x480", policy_node_command(path)),
+                ("policy_node onnxruntime", "bgr8 640x480", policy_node_command(onnx)),
+                ("bare rclpy relay", "jpeg 640x480", [*relay, "compressed"]),
+                ("policy_node torch", "jpeg 640x480", policy_node_command(path, "image_transport:=compressed")),
+                ("policy_node onnxruntime", "jpeg 640x480",
+                 policy_node_command(onnx, "image_transport:=compressed"))]
+        leases = [lease] + [lease_domain() for _ in runs[1:]]  # one domain per process under test
+        targets = []
+        try:
+            for k, ((name, camera, cmd), dom) in enumerate(zip(runs, leases)):
+                targets.append(Target(name, camera, cmd, env, dom.domain_id, k))
+            deadline = time.monotonic() + 120
+            while not all([t.ready() for t in targets]):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("not every node came up in 120 s; see the bench_policy_run*.log files")
+            time.sleep(1.0)
+            round_robin(targets, args.n)
+        finally:
+            for t in targets:
+                t.close()
+        rows = [(t.name, t.camera, t.latencies) for t in targets]
+    print(f"policy latency, {args.n} images per row, one at a time (policy_node as a user starts it)")
+    print(f"  {'bare forward in-process (frame stack + Nature CNN)':<52}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}")
+    for name, ms in bare.items():
+        print(f"  {name:<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))
+    t50, o50 = percentiles(bare["torch"])[0], percentiles(bare["onnxruntime"])[0]
+    print(f"  onnxruntime / torch, p50: {o50 / t50:.2f}x")
+    print(f"\n  {'image published -> Twist received (2 processes)':<40}{'answered':>9}{'p50 ms':>8}{'p99 ms':>8}"
+          f"{'max ms':>8}{'p50 - relay':>12}  target p50 <= relay + 1.5, p99 <= 10")
+    relay_p50 = {camera: percentiles(ms)[0] for name, camera, ms in rows if name.startswith("bare") and ms}
+    for name, camera, ms in rows:
+        p50, p99, mx = percentiles(ms) if ms else (float("nan"),) * 3
+        over = p50 - relay_p50.get(camera, float("nan"))  # against the relay of the same camera
+        verdict = "" if name.startswith("bare") else ("met" if over <= 1.5 and p99 <= 10 else "NOT met")
+        print(f"  {name:<24} {camera:<15}{len(ms):>9}{p50:8.2f}{p99:8.2f}{mx:8.2f}{over:12.2f}  {verdict}")
 
 
 if __name__ == "__main__":

@@ -12,8 +12,11 @@ angle ``δ = atan(ω'·wheelbase / max(v, v_min))`` with a PI correction on the 
 (``ω' = ω + kp·e + ki·∫e``; the tyres slip, so pure feed-forward understeers), clipped to
 ``±max_steer``. The yaw-rate set-point is first capped at ``max_lateral_accel / v``: a real car cannot
 turn harder than its grip allows, so at speed the car must brake before a curve. Physics runs at
-``physics_hz`` (≥ 100) with a fixed time step (deterministic in DIRECT mode); the world is rebuilt
-on every reset so no contact cache survives an episode.
+``physics_hz`` (≥ 100) with a fixed time step (deterministic in DIRECT mode). The static world
+(ground, walls, obstacles) is built once and kept; each reset removes the car and loads a fresh one,
+so no contact manifold or joint state survives an episode, and the episode is bit-identical to one in
+a freshly built world. (Rebuilding everything with ``resetSimulation`` on every reset leaked ≈ 0.3 MB
+per reset: PyBullet never frees the data of ``createVisualShape`` meshes.)
 """
 from __future__ import annotations
 
@@ -30,7 +33,12 @@ DRIVE_JOINTS = (2, 3)  # rear wheels (rear-wheel drive; the front wheels roll fr
 FREE_WHEEL_JOINTS = (5, 7)
 STEER_JOINTS = (4, 6)
 CAR_URDF = "racecar/racecar.urdf"
-_MAX_COMPOUND_CHILDREN = 16  # PyBullet's limit per createCollisionShapeArray
+_MAX_COMPOUND_CHILDREN = 16
+# A reset removes the car and loads a new one; PyBullet keeps each load's URDF importer (≈ 18 kB) until
+# resetSimulation, so the whole world is rebuilt once per this many loads (a rebuild itself strands
+# ≈ 0.3 MB of mesh data): RSS stays within a few MB however many resets run. Both paths give
+# bit-identical episodes (test_sim_node_hardening.py checks it).
+CAR_LOADS_PER_WORLD = 200  # PyBullet's limit per createCollisionShapeArray
 
 
 @dataclass(frozen=True)
@@ -69,6 +77,7 @@ class CarWorld:
         self.client = p.connect(p.DIRECT)
         self._texture_path = track.ground_texture_file()
         self.car = -1
+        self._car_loads = 0  # cars loaded into this world (see CAR_LOADS_PER_WORLD)
         self.walls: list[int] = []  # body ids
         self.obstacles: list[int] = []
         self._barriers: frozenset[int] = frozenset()
@@ -82,19 +91,35 @@ class CarWorld:
 
     # ----- building -------------------------------------------------------------------------------
     def build(self, x: float, y: float, yaw: float, speed: float = 0.0) -> None:
-        """(Re)build the whole world with the car at ``(x, y, yaw)`` rolling at ``speed`` m/s."""
+        """Put a fresh car at ``(x, y, yaw)`` rolling at ``speed`` m/s (the static world is built on the
+        first call and kept: see the module docstring)."""
         cid = self.client
-        p.resetSimulation(physicsClientId=cid)
-        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.drive.physics_hz, numSubSteps=0,
-                                    deterministicOverlappingPairs=1, physicsClientId=cid)
-        p.setGravity(0, 0, -9.81, physicsClientId=cid)
-        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
-        self._build_ground()
-        self.walls = self._build_walls()
-        self.obstacles = self._build_obstacles()
-        self._barriers = frozenset(self.walls + self.obstacles)
+        if self.car < 0 or self._car_loads >= CAR_LOADS_PER_WORLD:
+            self._car_loads = 0
+            p.resetSimulation(physicsClientId=cid)
+            p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.drive.physics_hz, numSubSteps=0,
+                                        deterministicOverlappingPairs=1, physicsClientId=cid)
+            p.setGravity(0, 0, -9.81, physicsClientId=cid)
+            p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
+            self._build_ground()
+            self.walls = self._build_walls()
+            self.obstacles = self._build_obstacles()
+            self._barriers = frozenset(self.walls + self.obstacles)
+        else:
+            p.removeBody(self.car, physicsClientId=cid)
+        self._load_car(x, y, yaw)
+        vx, vy = speed * math.cos(yaw), speed * math.sin(yaw)
+        p.resetBaseVelocity(self.car, (vx, vy, 0.0), (0, 0, 0), physicsClientId=cid)
+        for j in DRIVE_JOINTS + FREE_WHEEL_JOINTS:
+            p.resetJointState(self.car, j, 0.0, speed / self.drive.wheel_radius, physicsClientId=cid)
+        self.wheel_speed_cmd = float(speed)
+        self.yaw_integral = 0.0
+
+    def _load_car(self, x: float, y: float, yaw: float) -> None:
+        cid = self.client
         orn = p.getQuaternionFromEuler((0, 0, yaw))
         self.car = p.loadURDF(CAR_URDF, (x, y, 0.0), orn, physicsClientId=cid)
+        self._car_loads += 1
         for j in range(-1, p.getNumJoints(self.car, physicsClientId=cid)):
             p.changeDynamics(self.car, j, lateralFriction=self.drive.tyre_friction, physicsClientId=cid)
         p.setJointMotorControlArray(self.car, FREE_WHEEL_JOINTS, p.VELOCITY_CONTROL, targetVelocities=[0, 0],
@@ -103,12 +128,6 @@ class CarWorld:
         # The forward camera sits ahead of the chassis and never sees it, but the CPU renderer would
         # still spend ~40 % of a frame on the car's meshes: hide them (alpha 0) except for chase views.
         self.set_car_visible(False)
-        vx, vy = speed * math.cos(yaw), speed * math.sin(yaw)
-        p.resetBaseVelocity(self.car, (vx, vy, 0.0), (0, 0, 0), physicsClientId=cid)
-        for j in DRIVE_JOINTS + FREE_WHEEL_JOINTS:
-            p.resetJointState(self.car, j, 0.0, speed / self.drive.wheel_radius, physicsClientId=cid)
-        self.wheel_speed_cmd = float(speed)
-        self.yaw_integral = 0.0
 
     def _build_ground(self) -> None:
         cid = self.client

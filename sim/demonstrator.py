@@ -154,20 +154,40 @@ class ScriptedExpert:
         return score
 
     # ----- behaviour policy -----------------------------------------------------------------------
+    def _choices(self, sc: np.ndarray) -> tuple[int, int, int, float]:
+        """(best, worst, hesitant action, hesitation probability) at scores ``sc``."""
+        best = int(np.argmax(sc))  # ties → lowest index (deterministic)
+        worst = int(np.argmin(sc))
+        hesitant = actions.action_index(1, actions.decompose(best)[1])  # same throttle, no turn
+        h = self.episode_style["hesitation"]
+        if sc[hesitant] < sc[best] - HESITATION_TOLERANCE:
+            h = 0.0  # hesitant, not suicidal: no hesitation where going straight is much worse
+        return best, worst, hesitant, h
+
     def action_probs(self, env, scores: np.ndarray | None = None) -> np.ndarray:
         """μ(·|s): the exact distribution :meth:`act` samples from at this state."""
         sc = self.scores(env) if scores is None else scores
-        best = int(np.argmax(sc))  # ties → lowest index (deterministic)
-        worst = int(np.argmin(sc))
-        eps, p, h = self.epsilon, self.p, self.episode_style["hesitation"]
+        best, worst, hesitant, h = self._choices(sc)
+        eps, p = self.epsilon, self.p
         probs = np.full(actions.NUM_ACTIONS, eps / actions.NUM_ACTIONS)
-        hesitant = actions.action_index(1, actions.decompose(best)[1])  # same throttle, no turn
-        if sc[hesitant] < sc[best] - HESITATION_TOLERANCE:
-            h = 0.0  # hesitant, not suicidal: no hesitation where going straight is much worse
         probs[best] += (1 - eps) * (1 - p) * (1 - h)
         probs[hesitant] += (1 - eps) * (1 - p) * h
         probs[worst] += (1 - eps) * p
         return probs
+
+    def act_labelled(self, env, scores: np.ndarray | None = None) -> tuple[int, bool, np.ndarray]:
+        """(action, mistake, μ(·|s)): one draw from μ made the way μ is composed (ε random, else the
+        worst action with probability ``p``, else hesitant or best), so it is known whether the action
+        was the deliberate mistake — the worst-action draw, where the worst differs from the best. The
+        ground truth that nac-inspect is checked against; the action has the distribution of :meth:`act`."""
+        sc = self.scores(env) if scores is None else scores
+        best, worst, hesitant, h = self._choices(sc)
+        probs = self.action_probs(env, sc)
+        if self.rng.random() < self.epsilon:
+            return int(self.rng.integers(actions.NUM_ACTIONS)), False, probs
+        if self.rng.random() < self.p:
+            return worst, worst != best, probs
+        return (hesitant if self.rng.random() < h else best), False, probs
 
     def act(self, env, probs: np.ndarray | None = None) -> int:
         """Sample an action from μ(·|s); pass ``probs`` from :meth:`action_probs` to avoid re-scoring."""

@@ -18,3 +18,18 @@ def state_policy(tmp_path_factory):
     save_policy(path, learner.q_net, learner.net_kwargs, cfg)
     env.close()
     return path
+
+
+@pytest.fixture(autouse=True)
+def ros_domain():
+    """Every test's node processes get a ROS domain of their own, locked for the test's duration
+    (test/rosgraph.py: lease_domain), so runs side by side never see each other's nodes."""
+    import rosgraph
+
+    lease = rosgraph.lease_domain()
+    rosgraph._current = lease
+    try:
+        yield lease.domain_id
+    finally:
+        rosgraph._current = None
+        lease.release()

@@ -1,23 +1,76 @@
 """Helpers for tests that start real nac_ros nodes as separate processes on a private DDS domain."""
 from __future__ import annotations
 
-import itertools
+import fcntl
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 ROOT = Path(__file__).resolve().parents[1]
-_domain_counter = itertools.count()
+
+# ROS domain ids valid on Linux: 0-101 and 215-232. 0 is what every ROS user without ROS_DOMAIN_ID
+# gets and 42 is the Makefile's default, so neither is handed out. Tests and benchmarks take a domain
+# through lease_domain(): an exclusive lock file per id, held while the domain is in use, so two runs
+# at once (two sessions, a test beside a benchmark) never share one.
+RESERVED_DOMAINS = frozenset({0, 42})
+DOMAIN_IDS = tuple(d for d in (*range(0, 102), *range(215, 233)) if d not in RESERVED_DOMAINS)
+LOCK_DIR = Path(tempfile.gettempdir())
+
+
+@dataclass
+class DomainLease:
+    """One ROS domain id, ours until release() (or until this process exits)."""
+    domain_id: int
+    _file: IO[bytes]
+
+    def release(self) -> None:
+        if not self._file.closed:
+            self._file.close()  # closing the file drops the flock
+
+
+_next_start = (os.getpid() * 7) % len(DOMAIN_IDS)  # where the scan starts: different runs rarely race
+_current: DomainLease | None = None  # the running test's domain (conftest.py); None outside a test
+_process_lease: DomainLease | None = None
+
+
+def lease_domain() -> DomainLease:
+    """Lock the next free domain id (``LOCK_DIR/nac_ros-domain-<id>.lock``, fcntl.flock, non-blocking)."""
+    global _next_start
+    for k in range(len(DOMAIN_IDS)):
+        i = (_next_start + k) % len(DOMAIN_IDS)
+        domain = DOMAIN_IDS[i]
+        f = open(LOCK_DIR / f"nac_ros-domain-{domain}.lock", "ab")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        _next_start = i + 1  # the next lease moves on: a straggler of the last test meets nobody
+        return DomainLease(domain, f)
+    raise RuntimeError(f"no free ROS domain id: all {len(DOMAIN_IDS)} lock files in {LOCK_DIR} are held")
+
+
+def current_domain() -> int:
+    """The running test's domain; outside a test, one leased for the life of this process."""
+    global _process_lease
+    if _current is not None:
+        return _current.domain_id
+    if _process_lease is None:
+        _process_lease = lease_domain()
+    return _process_lease.domain_id
 
 
 def ros_env(**extra: str) -> dict[str, str]:
-    """Environment for a node process: localhost-only discovery and a domain of its own."""
+    """Environment for a node process: localhost-only discovery and a domain nobody else uses."""
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(10 + (os.getpid() * 7 + next(_domain_counter)) % 90)
+    env["ROS_DOMAIN_ID"] = str(current_domain())
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra)
     return env
@@ -56,3 +109,52 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
 def log_has(path: Path, text: str) -> bool:
     """Whether a node's log file exists and contains ``text`` yet."""
     return path.exists() and text.encode() in path.read_bytes()
+
+
+_WAIT_IDLE = r"""
+import sys, time, rclpy
+from nav_msgs.msg import Odometry
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
+rclpy.init(); node = rclpy.create_node("wait_sim_idle"); stamps = []
+node.create_subscription(Odometry, topics.ODOM.name, lambda m: stamps.append((m.header.stamp.sec, m.header.stamp.nanosec)),
+                         profile(topics.ODOM))
+end = time.monotonic() + float(sys.argv[1])
+while not (len(stamps) >= 2 and stamps[-1] == stamps[-2]) and time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+sys.exit(0 if len(stamps) >= 2 and stamps[-1] == stamps[-2] else 1)
+"""
+
+
+def wait_sim_idle(env: dict[str, str], timeout: float = 60.0) -> None:
+    """Wait until sim_node re-sends an observation (odometry, reliable) with the stamp it already had: it is
+    idle, and everything of its last step went out a republish period (0.5 s) before — a condition for
+    "the last step's messages had time to arrive", not a sleep."""
+    out = subprocess.run([sys.executable, "-c", _WAIT_IDLE, str(timeout)], env=env, capture_output=True, text=True,
+                         timeout=timeout + 60)
+    if out.returncode != 0:
+        raise AssertionError(f"sim_node did not go idle within {timeout:.0f} s: {out.stderr[-1000:]}")
+
+
+_WAIT_STEPS = r"""
+import sys, time, rclpy
+from std_msgs.msg import String
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
+rclpy.init(); node = rclpy.create_node("wait_steps"); got = []
+node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: got.append(1), profile(topics.EPISODE_STEP))
+end = time.monotonic() + float(sys.argv[2])
+while len(got) < int(sys.argv[1]) and time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(len(got))
+sys.exit(0 if len(got) >= int(sys.argv[1]) else 1)
+"""
+
+
+def wait_steps(env: dict[str, str], n: int, timeout: float = 120.0) -> None:
+    """Wait until a subscriber of its own has seen ``n`` episode/step records on the graph of ``env``."""
+    out = subprocess.run([sys.executable, "-c", _WAIT_STEPS, str(n), str(timeout)], env=env, capture_output=True,
+                         text=True, timeout=timeout + 60)
+    if out.returncode != 0:
+        raise AssertionError(f"timed out after {timeout:.0f} s waiting for {n} steps (saw {out.stdout.strip() or 0}): "
+                             f"{out.stderr[-1000:]}")

@@ -138,13 +138,19 @@ def test_phase_diagram_reads_routes_during_fine_tuning(tmp_path, short_pretraini
     assert r60.finetuned.route == next(r["route"] for r in rows if r["method"] == "nac" and r["steps"] == 60)
 
 
+def exit_code(argv) -> int:
+    """nac-gridworld's exit status whether main returns it or raises SystemExit (argparse does)."""
+    try:
+        return cli.main(argv)
+    except SystemExit as e:
+        return e.code
+
+
 def test_cli_rejects_a_map_without_a_path(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("SWG\n")
-    with pytest.raises(SystemExit) as e:
-        cli.main(["--map", str(bad), "--out", str(tmp_path / "o")])
-    assert e.value.code == 2
+    assert exit_code(["--map", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "no path" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli.main(["--maps-only", "--out", str(tmp_path / "o")])
+    assert exit_code(["--maps-only", "--out", str(tmp_path / "o")]) == 2
     assert "--maps-only needs --generate" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "results.json").exists()

@@ -10,7 +10,7 @@ import sys
 import time
 
 import numpy as np
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_steps
 
 from nac_ros.bags import reader as R
 from nac_ros.bags.reader import read_bags
@@ -19,9 +19,12 @@ from nac_ros.bags.reader import read_bags
 def record_for(env, bag, log, seconds: float, sig: int) -> None:
     rec = start_node("recorder_node", f"output:={bag}", env=env, log=log)
     try:
-        # From the sim's first image on (discovery of a busy sim can take seconds), then an arbitrary moment.
-        wait_for(lambda: log_has(log, "first message on /camera/image_raw"), 60, f"{bag.name}: the sim's images")
-        time.sleep(seconds)
+        # From the recorder's first step record on (discovery of a busy sim can take seconds) and three more
+        # steps (so that the bag holds at least one complete transition however loaded the machine is),
+        # then an arbitrary moment.
+        wait_for(lambda: log_has(log, "first message on /episode/step"), 60, f"{bag.name}: the sim's steps")
+        wait_steps(env, 3)
+        time.sleep(seconds)  # the moment to stop at (the test's input), not a synchronisation
     finally:
         rc = stop(rec, sig)
     assert rc == 0, log.read_text()
@@ -65,7 +68,7 @@ def test_a_recorder_stopped_at_any_moment_leaves_a_bag_that_trains(tmp_path, sta
                                 log=tmp_path / "policy.log"))
         wait_for(lambda: log_has(tmp_path / "sim.log", "sim_node ready"), 60, "sim start")
         wait_for(lambda: log_has(tmp_path / "policy.log", "policy_node ready"), 60, "policy start")
-        time.sleep(3.0)
+        wait_steps(env, 15)  # the loop runs: 15 steps went by (the recorder saw them too)
         assert stop(rec, signal.SIGINT) == 0, (tmp_path / "rec-first.log").read_text()
         drops = {first.name: check_trains(first)}
         # Then the recorder joins the running loop and is stopped at arbitrary moments.

@@ -3,27 +3,27 @@ processes: nac-loop starts the nodes itself)."""
 import signal
 import subprocess
 import sys
-import time
 
-from rosgraph import ROOT, ros_env, wait_for
+from rosgraph import ROOT, ros_env, wait_for, wait_steps
 
 from nac_ros.bags.reader import read_bags
 
 
-def start_loop(args, log):
+def start_loop(args, log, env=None):
     out = open(log, "w")
-    return subprocess.Popen([sys.executable, "-m", "nac_ros.cli.loop", *map(str, args)], cwd=ROOT, env=ros_env(),
-                            stdout=out, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen([sys.executable, "-m", "nac_ros.cli.loop", *map(str, args)], cwd=ROOT,
+                            env=env or ros_env(), stdout=out, stderr=subprocess.STDOUT, text=True)
 
 
 def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_policy):
     bag, log = tmp_path / "drive", tmp_path / "loop.log"
+    env = ros_env()
     loop = start_loop(["drive", "--checkpoint", state_policy, "--no-cockpit", "--sample",
-                       "--record", bag], log)
+                       "--record", bag], log, env)
     try:
         wait_for(lambda: "the policy drives" in log.read_text(), 180, "nac-loop drive start")
         wait_for(lambda: "first message on /episode/step" in log.read_text(), 120, "the recorder's first step")
-        time.sleep(3.0)
+        wait_steps(env, 20)  # a subscriber of our own saw 20 steps of the loop (its recorder too)
     finally:
         loop.send_signal(signal.SIGINT)
         rc = loop.wait(60)

@@ -65,3 +65,23 @@ def test_node_executables_start(colcon_install, exe, tmp_path):
     assert out.returncode == 2, out.stdout + out.stderr
     assert "error:" in out.stderr and "Traceback" not in out.stderr
     assert exe in out.stderr
+
+
+@pytest.mark.parametrize("exe", ["sim_node", "nac-gridworld"])
+def test_installed_executables_import_the_package_from_the_install_tree(colcon_install, exe, tmp_path):
+    """The editable install of the venv also provides nac_ros: an exit code alone cannot tell which copy
+    ran. Here the installed script runs as ros2 run would and reports the file its nac_ros came from."""
+    path = ros2_run_path(colcon_install, exe)
+    args = ["--ros-args", "-p", NODES[exe]] if exe in NODES else ["--help"]
+    probe = ("import atexit, runpy, sys\n"
+             "atexit.register(lambda: print('NAC_ROS_FROM', sys.modules['nac_ros'].__file__, file=sys.stderr))\n"
+             f"sys.argv = [{str(path)!r}, *{args!r}]\n"
+             f"runpy.run_path({str(path)!r}, run_name='__main__')\n")
+    (tmp_path / "probe.py").write_text(probe)
+    script = f"source {colcon_install}/setup.bash && exec {sys.executable} {tmp_path / 'probe.py'}"
+    out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=60, env=ros_env(),
+                         cwd=tmp_path, stdin=subprocess.DEVNULL)
+    origin = [line.split(" ", 1)[1] for line in out.stderr.splitlines() if line.startswith("NAC_ROS_FROM ")]
+    assert len(origin) == 1, out.stdout + out.stderr
+    assert Path(origin[0]).resolve().is_relative_to(colcon_install.resolve()), origin[0]
+    assert not Path(origin[0]).resolve().is_relative_to((ROOT / "nac_ros").resolve()), origin[0]

@@ -1,12 +1,13 @@
 """policy_node drives the lock-step sim with a checkpoint from a short training (all real processes)."""
 import json
-import time
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import log_has, ros_env, start_node, stop, wait_for
+from rosgraph import log_has, ros_env, start_node, stop, wait_for, wait_sim_idle
 
 from nac_ros.bags.schema import stamp_ns
 
@@ -63,9 +64,13 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
                             log=logs["policy"])
         procs.append(policy)
         wait_for(lambda: log_has(logs["rec"], "first message on /cmd_vel"), 60, "the policy's first command")
-        time.sleep(6.0)
+        # conditions, not a sleep: two episodes over (time_limit 25) and at least 45 steps seen
+        watch = subprocess.run([sys.executable, "-c", WATCH_STEPS, "45"], env=env, capture_output=True, text=True,
+                               timeout=300)
+        assert int(watch.stdout) >= 45, logs["policy"].read_text()
+        wait_for(lambda: log_has(logs["sim"], "episode 1 ended"), 120, "two episodes")
         assert stop(policy) == 0, logs["policy"].read_text()
-        time.sleep(1.0)
+        wait_sim_idle(env)  # the last step's messages went out a republish period ago
     finally:
         for proc in reversed(procs):
             stop(proc)
@@ -79,7 +84,7 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
     for topic, m in msgs:
         if topic == "/camera/image_raw":
             images[stamp_ns(m.header)] = np.frombuffer(m.data, np.uint8).reshape(m.height, m.width)
-    assert len(steps) >= 40, f"only {len(steps)} lock-step steps in 6 s"
+    assert len(steps) >= 40, f"only {len(steps)} lock-step steps recorded"
     episodes = sorted({s["episode"] for s in steps})
     assert len(episodes) >= 2, "no episode ended: time_limit 25 should end several"
     # one command per step, never two for one observation (no double stepping across resets)
@@ -95,6 +100,20 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
             policy.start_episode()
         replayed.append(policy.act(images[s["obs_stamp_ns"]]))
     assert replayed == [s["action"] for s in steps]
+
+
+WATCH_STEPS = """
+import sys, time, rclpy
+from std_msgs.msg import String
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
+rclpy.init(); node = rclpy.create_node("watch"); got = []
+node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: got.append(1), profile(topics.EPISODE_STEP))
+end = time.monotonic() + 240
+while len(got) < int(sys.argv[1]) and time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(len(got))
+"""
 
 
 def test_bad_checkpoint_is_one_clear_line(tmp_path):
@@ -129,10 +148,11 @@ def test_wrong_images_are_converted_or_dropped_and_the_node_survives(tmp_path, p
     results = {r["spec"]: r["actions"] for r in map(json.loads, out.stdout.splitlines())}
     assert len(results["84:84:mono8"]) == 1
     assert len(results["168:168:rgb8"]) == 1  # colour and 2x size: converted
-    assert len(results["64:64:bgr8"]) == 1  # resized (nearest) and converted
-    assert results["100:50:mono8"] == [] and results["84:84:yuv422"] == []  # not square / unknown: dropped
+    assert len(results["64:64:bgr8"]) == 1  # area-resized and converted
+    assert len(results["100:50:mono8"]) == 1  # not square: centre-cropped (image_fit's default), issue 14
+    assert results["84:84:yuv422"] == []  # unknown encoding: dropped
     text = log.read_text()
-    assert "dropping camera image" in text and "not square" in text  # later drops: rate-limited (5 s)
+    assert "dropping camera image" in text and "unsupported image encoding" in text  # later drops: rate-limited
     assert text.count("dropping camera image") == 1
 
 

@@ -11,7 +11,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags import topics
 from nac_ros.bags.writer import spec_qos
-from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -30,7 +30,7 @@ def test_records_in_order_with_sim_time_and_qos(tmp_path, storage):
     rec = start_node("recorder_node", f"output:={bag}", f"storage:={storage}", env=env, log=tmp_path / "rec.log")
     try:
         pub = subprocess.run(
-            [sys.executable, str(ROOT / "test" / "publish_sequence.py"), "--count", "25"],
+            [sys.executable, str(ROOT / "test" / "publish_sequence.py"), "--count", "25", "--period", "0.2"],
             env=env, capture_output=True, text=True, timeout=60,
         )
         assert pub.returncode == 0, pub.stderr
@@ -56,20 +56,20 @@ def test_sigterm_leaves_readable_bag(tmp_path):
     env = ros_env()
     bag = tmp_path / "bag"
     rec = start_node("recorder_node", f"output:={bag}", env=env, log=tmp_path / "rec.log")
+    pub_log = tmp_path / "pub.log"
     pub = subprocess.Popen(
         [sys.executable, str(ROOT / "test" / "publish_sequence.py"), "--count", "400", "--period", "0.02"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        env=env, stdout=open(pub_log, "wb"), stderr=subprocess.STDOUT,
     )
     try:
-        wait_for(lambda: b"subscribed /episode/step" in (tmp_path / "rec.log").read_bytes(), 30, "recorder subscription")
-        import time
-        time.sleep(2.0)  # mid-stream
+        # mid-stream: 50 steps acknowledged by the recorder, far from the end
+        wait_for(lambda: log_has(pub_log, "published 50\n"), 120, "50 steps published")
         assert stop(rec, signal.SIGTERM) == 0, (tmp_path / "rec.log").read_text()
     finally:
         stop(pub, signal.SIGINT)
     _, msgs = read_bag(bag)
     steps = [json.loads(m.data)["step"] for topic, _, m in msgs if topic == "/episode/step"]
-    assert 10 < len(steps) < 400
+    assert 50 <= len(steps) < 400
     assert steps == list(range(len(steps)))
 
 
@@ -90,3 +90,33 @@ def test_bad_storage_is_refused(tmp_path):
     log = (tmp_path / "rec.log").read_text()
     assert "'storage'" in log and "zip" in log and "Traceback" not in log
     assert not (tmp_path / "b").exists()
+
+
+def test_a_foreign_topic_that_appears_later_is_recorded_with_its_publishers_qos(tmp_path):
+    """README: the recorder subscribes to other topics when they appear, with a QoS compatible with all
+    their publishers, and writes the offered QoS into the bag. Here a best-effort topic (a reliable
+    subscription would match nothing) appears after the recording started."""
+    env = ros_env()
+    bag = tmp_path / "bag"
+    rec_log = tmp_path / "rec.log"
+    rec = start_node("recorder_node", f"output:={bag}", "topics:=[episode/step,/extra/chatter]", env=env, log=rec_log)
+    try:
+        wait_for(lambda: log_has(rec_log, "recording"), 30, "recorder start")
+        pub = subprocess.run(
+            [sys.executable, str(ROOT / "test" / "publish_sequence.py"), "--count", "30", "--extra-topic",
+             "/extra/chatter", "--extra-after", "5"], env=env, capture_output=True, text=True, timeout=120)
+        assert pub.returncode == 0, pub.stdout + pub.stderr
+    finally:
+        rc = stop(rec, signal.SIGINT)
+    log = rec_log.read_text()
+    assert rc == 0, log
+    # not there at start-up (so not subscribed then), subscribed once it appeared
+    assert log.index("subscribed /extra/chatter [std_msgs/msg/String]") > log.index("first message on /episode/step")
+    conns, msgs = read_bag(bag)
+    extra = [json.loads(m.data)["extra"] for topic, _, m in msgs if topic == "/extra/chatter"]
+    # best effort on one machine: the first messages may go before the match completes both ways
+    assert len(extra) >= 15 and extra == list(range(extra[0], 30)), extra
+    offered = conns["/extra/chatter"].ext.offered_qos_profiles
+    # what discovery tells about the publisher (history depth is not announced, as in ros2 bag record)
+    assert len(offered) == 1 and offered[0].reliability.name == "BEST_EFFORT"
+    assert offered[0].durability.name == "VOLATILE"

@@ -3,6 +3,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -182,19 +183,29 @@ def test_ctrl_c_stops_running_cells_at_a_checkpoint_and_the_rerun_resumes_them(t
     import signal
     import time
 
-    out = tmp_path / "stopped"
-    args = ["--preset", "quick", "--out", out, "--experiments", "baselines", "--methods", "nac", "--seeds", "1",
-            "--jobs", "2", "--pretrain-steps", "4000", "--online-steps", "50", "--demo-transitions", "120",
-            "--eval-interval", "4000", "--eval-episodes", "1"]
-    proc = subprocess.Popen([sys.executable, "-m", "nac_ros.cli.repro", *map(str, args)], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    cell = out / "cells" / "expert_120-nac-s0"
-    deadline = time.time() + 120
-    while not (cell / "checkpoint.pt").exists() and time.time() < deadline:  # first checkpoint: update 1000
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stdout + stderr
+    def interrupted_run(out, pretrain_steps: int):
+        args = ["--preset", "quick", "--out", out, "--experiments", "baselines", "--methods", "nac", "--seeds", "1",
+                "--jobs", "2", "--pretrain-steps", str(pretrain_steps), "--online-steps", "50",
+                "--demo-transitions", "120", "--eval-interval", str(pretrain_steps), "--eval-episodes", "1"]
+        proc = subprocess.Popen([sys.executable, "-m", "nac_ros.cli.repro", *map(str, args)], cwd=ROOT, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        cell = out / "cells" / "expert_120-nac-s0"
+        deadline = time.monotonic() + 300
+        while not (cell / "checkpoint.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)  # polling for the first checkpoint (update 1000), with a deadline
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=300)
+        return args, cell, proc.returncode, stdout, stderr
+
+    # The signal must land between the first checkpoint and the end of the cell: a machine so fast that
+    # the cell finished first gets a budget ten times larger (a fresh folder), until the signal wins.
+    for attempt, steps in enumerate((4000, 40_000, 400_000)):
+        out = tmp_path / f"stopped-{attempt}"
+        args, cell, rc, stdout, stderr = interrupted_run(out, steps)
+        if not (rc == 0 and (cell / "results.json").exists()):
+            break
+    assert rc == 130, stdout + stderr
     assert "stopped with" in stderr and "resumes the rest" in stderr
     record = json.loads((cell / "cell.json").read_text())
     assert record["status"] == "stopped" and not (cell / "results.json").exists()
@@ -204,4 +215,69 @@ def test_ctrl_c_stops_running_cells_at_a_checkpoint_and_the_rerun_resumes_them(t
     assert res.returncode == 0, res.stdout + res.stderr
     assert "resuming" in (cell / "train.log").read_text()
     assert json.loads((cell / "cell.json").read_text())["status"] == "done"
-    assert json.loads((cell / "results.json").read_text())["pretrain_updates"] == 4000
+    assert json.loads((cell / "results.json").read_text())["pretrain_updates"] == steps
+
+
+def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
+    """--dry-run (README): the bags' nac-demos and the cells' nac-train commands of the whole quick grid,
+    each one the real CLI accepts; nothing is run or written."""
+    import shlex
+
+    out = tmp_path / "dry"
+    res = nac_repro("--preset", "quick", "--out", out, "--dry-run", timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    grid = build_grid(PRESETS["quick"])
+    lines = [shlex.split(line) for line in res.stdout.splitlines() if line.startswith("nac-")]
+    demos = [a for a in lines if a[0] == "nac-demos"]
+    trains = [a for a in lines if a[0] == "nac-train"]
+    assert len(demos) == len(grid.bags) and len(trains) == len(grid.cells)
+    assert [a for a in lines if a[0] == "nac-gridworld"] == [grid.gridworld.command(out / "cells" / "minecraft")]
+    assert f"{len(grid.bags)} bags, {len(grid.cells) + 1} cells" in res.stdout
+    for a in trains:
+        args = train_cli.build_parser().parse_args(a[1:])
+        assert args.obs == "state" and str(args.out).startswith(str(out / "cells"))
+    assert sorted(train_cli.build_parser().parse_args(a[1:]).seed for a in trains) == sorted(c.seed for c in grid.cells)
+    for a in demos:
+        demos_cli.build_parser().parse_args(a[1:])
+    assert not out.exists()  # nothing ran
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_report_only_redraws_the_same_report_byte_for_byte(tiny_run):
+    """--report-only (README: "redraws"): in the run's own folder (the report names its paths), the
+    report is drawn again from the cells, byte for byte the same, and no cell runs."""
+    import shutil
+
+    out, args, _ = tiny_run
+    report_before, cells_before = _files(out / "report"), _files(out / "cells")
+    shutil.rmtree(out / "report")
+    res = nac_repro(*args, "--report-only", timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert _files(out / "report") == report_before  # every PNG, report.md and summary.json, byte for byte
+    assert _files(out / "cells") == cells_before and "done" not in res.stdout  # no cell ran
+
+
+def test_more_seeds_after_fewer_run_only_the_new_seeds(tiny_run, tmp_path):
+    """--seeds 2 after --seeds 1 (README: "--seeds 5 after --seeds 3 adds only the new seeds"): the
+    seed-0 cells and the bag are kept untouched, only the seed-1 cells run."""
+    import shutil
+
+    serial_out, args, _ = tiny_run
+    out = tmp_path / "copy"
+    shutil.copytree(serial_out, out)
+    kept = _files(out / "cells") | {Path("bags") / k: v for k, v in _files(out / "bags").items()}
+    more = [str(out) if a == serial_out else a for a in args]
+    more[more.index("--seeds") + 1] = "2"
+    res = nac_repro(*more)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "2 done, 3 already finished" in res.stdout, res.stdout
+    after = _files(out / "cells") | {Path("bags") / k: v for k, v in _files(out / "bags").items()}
+    assert {k: after[k] for k in kept} == kept  # nothing of the first run was redone or rewritten
+    for cid in ("expert_120-nac-s1", "expert_120-dqn-scratch-s1"):
+        cell = json.loads((out / "cells" / cid / "cell.json").read_text())
+        assert cell["status"] == "done" and cell["cell"]["seed"] == 1 and not cell["resumed"]
+    summary = json.loads((out / "report" / "summary.json").read_text())
+    assert len(summary["experiments"]["baselines"]["expert demonstrations"]["nac"]["final"]) == 2

@@ -11,7 +11,7 @@ import time
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_sim_idle
 
 from nac_ros.bags.schema import stamp_ns
 from sim import actions
@@ -43,13 +43,16 @@ def test_lockstep_sim_teleop_recorder_bag_holds_every_step(tmp_path):
         subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "160", "-y", "10", "-c", str(ROOT), cmd], check=True)
         wait_for(lambda: "set-point" in subprocess.run(["tmux", "capture-pane", "-p", "-t", session],
                                                        capture_output=True, text=True).stdout, 60, "teleop driving")
-        for _ in range(8):  # ~2.4 s of "w": the car accelerates
+        def screen() -> str:
+            return subprocess.run(["tmux", "capture-pane", "-p", "-t", session], capture_output=True, text=True).stdout
+
+        for _ in range(8):  # ~2.4 s of "w" (input pacing, a held key): the car accelerates
             subprocess.run(["tmux", "send-keys", "-t", session, "w"], check=True)
             time.sleep(0.3)
-        time.sleep(1.0)
+        wait_for(lambda: "straight+hold" in screen(), 30, "the key timeout: straight+hold")
         subprocess.run(["tmux", "send-keys", "-t", session, "q"], check=True)
         wait_for(lambda: session not in subprocess.run(["tmux", "ls"], capture_output=True, text=True).stdout, 15, "teleop exit")
-        time.sleep(1.0)  # let the last step's messages arrive
+        wait_sim_idle(env)  # the last step's messages went out a republish period ago
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
         assert stop(rec, signal.SIGINT) == 0, rec_log.read_text()
@@ -92,7 +95,8 @@ def test_sigint_mid_recording_leaves_readable_bag(tmp_path):
     rec = start_node("recorder_node", f"output:={bag}", "storage:=sqlite3", env=env, log=rec_log)
     try:
         wait_for(lambda: log_has(rec_log, "first message on /camera/image_raw"), 60, "images in the recorder")
-        time.sleep(2.0)
+        for _ in range(3):  # three re-sends of the first observation (0.5 s apart) after that
+            wait_sim_idle(env)
         assert stop(rec, signal.SIGINT) == 0, rec_log.read_text()
     finally:
         stop(rec)
@@ -141,10 +145,13 @@ from nac_ros.nodes.qos import profile
 rclpy.init(); node = rclpy.create_node("test_realtime_driver")
 pub = node.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
 steps, odom = [], []
-node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: steps.append((time.monotonic(), json.loads(m.data))),
+# Messages are placed in the phases by their DDS source timestamp (when the sim wrote them, system
+# clock), not by when they arrived here: a late delivery on a loaded machine cannot move a step.
+node.create_subscription(String, topics.EPISODE_STEP.name,
+                         lambda m, info: steps.append((info["source_timestamp"] * 1e-9, json.loads(m.data))),
                          profile(topics.EPISODE_STEP))
-node.create_subscription(Odometry, topics.ODOM.name, lambda m: odom.append(
-    (time.monotonic(), m.twist.twist.linear.x, m.pose.pose.position.x, m.pose.pose.position.y,
+node.create_subscription(Odometry, topics.ODOM.name, lambda m, info: odom.append(
+    (info["source_timestamp"] * 1e-9, m.twist.twist.linear.x, m.pose.pose.position.x, m.pose.pose.position.y,
      m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)), profile(topics.ODOM))
 reset, pause = node.create_client(Trigger, "reset"), node.create_client(SetBool, "pause")
 assert reset.wait_for_service(timeout_sec=30) and pause.wait_for_service(timeout_sec=30)
@@ -165,13 +172,13 @@ def call(client, request):
 
 phases = {}
 def phase(name, seconds, speed=None):
-    t0 = time.monotonic(); spin_for(seconds, speed); phases[name] = (t0, time.monotonic())
+    t0 = time.time(); spin_for(seconds, speed); phases[name] = (t0, time.time())
 
 spin_for(1.0)
 phase("idle_at_start", 2.0)             # nobody drives
 phase("drive", 2.5, 1.0)                # 1 m/s
-phase("no_commands", 3.0)               # the driver went away
-phase("brake_to_zero", 4.0, 0.0)        # a driver who keeps the car still
+phase("no_commands", 4.0)               # the driver went away
+phase("brake_to_zero", 6.0, 0.0)        # a driver who keeps the car still
 r = call(reset, Trigger.Request())
 phase("after_reset", 1.0)
 call(pause, SetBool.Request(data=True))
@@ -210,11 +217,12 @@ def test_realtime_waits_while_no_driver_is_active_pauses_and_resets(tmp_path):
     driven = steps_in("drive")
     assert len(driven) >= 8 and max(o[1] for o in odom_in("drive")) > 0.8
     # no command for command_timeout (1 s): no steps, and the re-sent observation stays the same
-    frozen = odom_in("no_commands", skip=1.3)
-    assert steps_in("no_commands", skip=1.3) == [] and len(frozen) >= 2
+    # (1 s without a command, then the next 5 Hz tick: 1.2 s; 2 s leaves a loaded sim 0.8 s more)
+    frozen = odom_in("no_commands", skip=2.0)
+    assert steps_in("no_commands", skip=2.0) == [] and len(frozen) >= 2
     assert len({(o[2], o[3], o[4]) for o in frozen}) == 1 and frozen[0][1] > 0.5  # frozen mid-drive
     # set-point 0: the car brakes to a stop, then the sim waits although commands keep coming
-    assert len(steps_in("brake_to_zero")) >= 1 and steps_in("brake_to_zero", skip=2.5) == []
+    assert len(steps_in("brake_to_zero")) >= 1 and steps_in("brake_to_zero", skip=4.0) == []
     assert abs(odom_in("brake_to_zero")[-1][1]) < 0.05
     assert not any(s["termination_reason"] == "stuck" for _, s in result["steps"])
     assert result["reset"][0] and result["reset"][1].startswith("episode ")

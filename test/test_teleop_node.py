@@ -34,16 +34,19 @@ def test_keys_drive_actions_and_timeout_returns_to_hold(tmp_path):
     try:
         wait_for(lambda: "set-point" in tmux("capture-pane", "-p", "-t", session), 30, "teleop status line")
         wait_for(lambda: b"subscribed /cmd_action" in (tmp_path / "rec.log").read_bytes(), 30, "recorder")
-        for _ in range(4):  # hold "w" for ~1.2 s: accelerate ticks
+        def screen_shows(text: str) -> bool:
+            return text in tmux("capture-pane", "-p", "-t", session)
+
+        for _ in range(4):  # hold "w" for ~1.2 s (input pacing, a held key): accelerate ticks
             tmux("send-keys", "-t", session, "w")
             time.sleep(0.3)
-        time.sleep(1.2)  # key timeout -> straight+hold
+        wait_for(lambda: screen_shows("straight+hold"), 30, "key timeout -> straight+hold")
         for _ in range(3):  # hold left arrow
             tmux("send-keys", "-t", session, "Left")
             time.sleep(0.3)
         screen = tmux("capture-pane", "-p", "-t", session)
         assert "left+hold" in screen or "straight+hold" in screen, screen
-        time.sleep(1.2)
+        wait_for(lambda: screen_shows("straight+hold"), 30, "key timeout -> straight+hold again")
         tmux("send-keys", "-t", session, "q")
         wait_for(lambda: session not in subprocess.run(["tmux", "ls"], capture_output=True, text=True).stdout, 15, "teleop exit")
     finally:
@@ -87,8 +90,15 @@ def test_set_point_restarts_with_each_episode_and_the_status_line_says_why_it_en
         wait_for(lambda: log_has(tmp_path / "rec.log", "subscribed /cmd_action"), 30, "recorder")
         tmux("new-session", "-d", "-s", session, "-x", "200", "-y", "10", "-c", str(ROOT), cmd)
         wait_for(lambda: "set-point" in tmux("capture-pane", "-p", "-t", session), 30, "teleop status line")
-        deadline = time.monotonic() + 8.0  # 12 steps at 5 Hz = 2.4 s per episode: about three episodes
-        while time.monotonic() < deadline:
+        # hold "w" (a key press every 0.1 s, as a terminal repeats a held key) through three episode ends
+        # (and until the status line shows why the last one ended); then q at once, while "w" still holds,
+        # so that no episode starts with the hold that follows the key timeout
+        def done() -> bool:
+            return log_has(tmp_path / "sim.log", "episode 2 ended") and \
+                "(time_limit)" in tmux("capture-pane", "-p", "-t", session)
+
+        deadline = time.monotonic() + 120
+        while not done() and time.monotonic() < deadline:
             tmux("send-keys", "-t", session, "w")
             time.sleep(0.1)
         screen = tmux("capture-pane", "-p", "-t", session)

@@ -26,5 +26,9 @@ def test_nac_beats_dqn_and_random_on_imperfect_demos():
                       env.observation_space, 9)
         lrn.fit(demos)
         returns[method] = evaluate(lrn.q_net, env, 3, seed=1000).mean_return
-    assert returns["nac"] > 1.5 * returns["dqn"], returns
-    assert returns["nac"] > returns["random"] + 30.0, returns
+    # README (bench_track_sanity.py, more seeds and updates): NAC 157, DQN 23, random 3.2. This run's budget
+    # (2500 updates, 3 episodes) gave NAC 91, DQN 21, random 3.2 (2026-12-16): the thresholds sit below
+    # that with room for the seed, and fail a NAC that is merely "better than DQN".
+    assert returns["nac"] > 60.0, returns
+    assert returns["nac"] > 3.0 * max(returns["dqn"], 1.0), returns
+    assert returns["nac"] > returns["random"] + 50.0, returns

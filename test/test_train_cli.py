@@ -118,8 +118,18 @@ def test_train_then_policy_node_drives_the_sim(tmp_path, small_bag):
     # the same --out again is refused (no silent overwrite); --resume of a finished run does no more work
     again = nac_train("--bag", small_bag, "--obs", "state", "--out", run, "--no-progress")
     assert again.returncode == 2 and "--resume" in again.stderr
+    def work_done():  # metrics.csv is cut back to the checkpoint and results.json rewritten by the final
+        # (deterministic) evaluation on resume: the same bytes when no training ran
+        return {name: ((run / name).stat().st_mtime_ns if name.endswith(".pt") else None, (run / name).read_bytes())
+                for name in ("checkpoint.pt", "metrics.csv", "policy.pt", "results.json")}
+
+    work = work_done()
+    updates = torch_load(run / "checkpoint.pt")["updates"]
     resumed = nac_train("--bag", small_bag, "--obs", "state", "--out", run, "--resume", "--no-progress")
     assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr[-2000:]
+    # no update, no environment step, no evaluation row, no checkpoint or policy written again
+    assert work_done() == work
+    assert torch_load(run / "checkpoint.pt")["updates"] == updates >= 200
 
     # policy_node on that checkpoint drives the lock-step sim (state policy: odometry + track description)
     env = ros_env()
@@ -134,7 +144,16 @@ def test_train_then_policy_node_drives_the_sim(tmp_path, small_bag):
         stop(sim)
     steps = json.loads(watched)
     assert len(steps) >= 30, (logs["policy"].read_text(), logs["sim"].read_text())
-    assert sum(s["reward_terms"].get("speed", 0.0) for s in steps) > 0  # it moved
+    # it drove: metres covered along its heading over the 30 steps (0.2 s each), not one forward tick
+    distance = sum(max(s["reward_terms"]["speed"], 0.0) * 0.2 for s in steps)
+    moving = sum(s["reward_terms"]["speed"] > 0.25 for s in steps)
+    assert distance > 1.0 and moving >= 5, (distance, moving)
+
+
+def torch_load(path):
+    import torch
+
+    return torch.load(path, weights_only=True)
 
 
 WATCH_STEPS = """
@@ -241,7 +260,8 @@ def test_a_crash_between_the_replay_and_its_checkpoint_resumes_the_old_pair(tmp_
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     paired = ReplayBuffer.load(run / state["replay_file"])
     newer = ReplayBuffer.load(run / state["replay_file"])
-    newer.add(0, 0.0, np.zeros(13, np.float32), False, False)  # one step more, as the next checkpoint's would be
+    newer.start_episode(np.zeros(13, np.float32))  # one step more, as the next checkpoint's would be
+    newer.add(0, 0.0, np.zeros(13, np.float32), False, False)
     newer.save(run / "replay-9999999999.npz")  # ... killed here, before checkpoint.pt was replaced
     from nac_ros.learning.learner import Learner
     from sim.env import TrackEnv

@@ -56,6 +56,7 @@ class Rollout:
 
     pixel_episodes: list[Episode]
     state_episodes: list[Episode]
+    mistakes: list[np.ndarray]  # per episode, (T,) bool: the step's action was the deliberate worst-action draw
 
 
 def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = True) -> Rollout:
@@ -67,7 +68,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
                    image_size=cfg.image_size, time_limit=cfg.time_limit)
     experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
                for k, p in enumerate(cfg.corrupt)]
-    pixel_eps, state_eps = [], []
+    pixel_eps, state_eps, mistakes = [], [], []
     total, episode, offset_ns = 0, 0, 0
     bar = tqdm(total=cfg.transitions, desc="nac-demos", unit="tr", disable=not progress, dynamic_ncols=True)
     with DemoBagWriter(path, storage=cfg.storage) as bag:
@@ -79,15 +80,14 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
             expert = experts[episode % len(experts)]
             expert.reset(env, seed=int(np.random.SeedSequence([cfg.seed, episode]).generate_state(1)[0]))
             frames, states = [frame], [env.state_observation()]
-            acts, rews, mus = [], [], []
+            acts, rews, mus, slips = [], [], [], []
             obs_stamp = offset_ns
             bag.write_observation(env, obs_stamp, frame)
             setpoint = 0.0
             terminated = truncated = False
             step = 0
             while not (terminated or truncated):
-                mu = expert.action_probs(env)
-                a = expert.act(env, mu)
+                a, mistake, mu = expert.act_labelled(env)
                 twist = actions.action_to_twist(a, setpoint)  # what env.step(a) commands
                 bag.write_command(a, twist.linear_x, twist.angular_z, obs_stamp)
                 frame, reward, terminated, truncated, info = env.step(a)
@@ -97,6 +97,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
                     episode=episode, step=step, obs_stamp_ns=obs_stamp, next_obs_stamp_ns=next_stamp, action=a,
                     linear_x=twist.linear_x, angular_z=twist.angular_z, reward=reward, reward_kind=cfg.reward,
                     info=info, terminated=terminated, truncated=truncated, behaviour_prob=float(mu[a]),
+                    mistake=mistake,
                 )
                 bag.write_step(record, next_stamp)
                 bag.write_observation(env, next_stamp, frame)
@@ -105,6 +106,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
                 acts.append(a)
                 rews.append(reward)
                 mus.append(mu[a])
+                slips.append(mistake)
                 obs_stamp = next_stamp
                 step += 1
                 bar.update(1)
@@ -114,7 +116,8 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
             for store, obs in ((pixel_eps, frames), (state_eps, states)):
                 store.append(Episode(np.stack(obs), np.asarray(acts, np.int64), np.asarray(rews, np.float32),
                                      bool(terminated), bool(truncated), np.asarray(mus, np.float32), source))
+            mistakes.append(np.asarray(slips, dtype=bool))
             episode += 1
     bar.close()
     env.close()
-    return Rollout(pixel_eps, state_eps)
+    return Rollout(pixel_eps, state_eps, mistakes)

@@ -24,6 +24,11 @@ odometry after the step, the recorded damage and the track description (``sim.re
 ``obs="state"`` rebuilds the state vectors from odometry and the track description
 (``sim.env.state_observation``), with the speed set-point from the previous command.
 
+Camera images may be ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage`` (JPEG/PNG, e.g.
+``--topic-image /camera/image_raw/compressed``); any size or encoding becomes the policy's square
+mono8 frame by nac_ros/bags/images.py's rule (``image_fit``, default ``center_crop``), the same rule
+policy_node applies to live images.
+
 Every problem is a :class:`BagError` whose message starts with the bag's path.
 """
 from __future__ import annotations
@@ -39,7 +44,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags import topics
-from nac_ros.bags.images import ImageFormatError, convert_image
+from nac_ros.bags.images import DEFAULT_IMAGE_FIT, ImageFormatError, check_fit, convert_message, image_format
 from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError, check_step_record, parse_json,
                                  stamp_ns)
 from sim import actions
@@ -59,6 +64,15 @@ class BagError(ValueError):
     """A bag that cannot be turned into demonstrations; the message names the file and the problem."""
 
 
+@dataclass
+class BagEpisode(Episode):
+    """An episode read from a bag, with where it is in the bag (for nac-inspect's timelines and frames)."""
+
+    obs_stamps_ns: np.ndarray | None = None  # (T+1,) int64 header stamps of s_0 .. s_T
+    mistakes: np.ndarray | None = None  # (T,) bool: the step record's optional ``mistake`` flag; None if absent
+    record_ids: np.ndarray | None = None  # (T, 2) int64 (episode, step) of each step record; None by arrival
+
+
 # What a bag is read from: each BagTopics field is one of topics.py's topics (name and type fixed there).
 READ_TOPICS = {
     "image": topics.IMAGE,
@@ -70,6 +84,9 @@ READ_TOPICS = {
     "track": topics.TRACK_DESCRIPTION,
 }
 EXPECTED_TYPES = {key: spec.msgtype for key, spec in READ_TOPICS.items()}
+# the camera topic may also be image_transport's compressed one (JPEG/PNG: a real camera's bag)
+ACCEPTED_TYPES = {**{key: (t,) for key, t in EXPECTED_TYPES.items()},
+                  "image": (topics.IMAGE.msgtype, topics.IMAGE_COMPRESSED.msgtype)}
 
 
 @dataclass(frozen=True)
@@ -145,16 +162,30 @@ def _open(path: Path) -> AnyReader:
     if path.is_dir() and not (path / "metadata.yaml").exists():
         if not any(path.glob("*.mcap")) and not any(path.glob("*.db3")):
             raise BagError(f"{path}: not a rosbag2 folder (no metadata.yaml, .mcap or .db3 file)")
+        raise BagError(f"{path}: the recording was never closed (no metadata.yaml: recorder killed?); "
+                       f"repair it with `nac-bag reindex {path}`")
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
         reader.open()
     except Exception as exc:  # rosbags raises several types for unreadable storage
+        if "end magic is invalid" in str(exc):  # an MCAP file without its summary (crashsafe.py repairs it)
+            raise BagError(f"{path}: cannot open bag: the recording was never closed (no MCAP summary); repair "
+                           f"it with `nac-bag reindex {path if path.is_dir() else path.parent}`") from exc
         raise BagError(f"{path}: cannot open bag: {exc}") from exc
     return reader
 
 
+def bag_topic_names(path: str | Path) -> set[str]:
+    """The topics a bag holds; :class:`BagError` if it cannot be opened."""
+    reader = _open(Path(path))
+    try:
+        return {c.topic for c in reader.connections}
+    finally:
+        reader.close()
+
+
 def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),
-             image_size: int = 84) -> tuple[list[Episode], dict | None, dict[str, int]]:
+             image_size: int = 84, image_fit: str = DEFAULT_IMAGE_FIT) -> tuple[list[Episode], dict | None, dict[str, int]]:
     """Episodes of one bag, its track description (or None), and how many step records were dropped
     for want of their observation, by reason."""
     path = Path(path)
@@ -162,20 +193,24 @@ def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topi
         raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
     if reward not in REWARD_SOURCES:
         raise ValueError(f"reward must be one of {REWARD_SOURCES}, got {reward!r}")
+    check_fit(image_fit)  # images.IMAGE_FITS: the crop/resize rule policy_node applies too
     reader = _open(path)
     try:
-        return _read(reader, path, obs, reward, topics, image_size)
+        return _read(reader, path, obs, reward, topics, image_size, image_fit)
     except BagError:
         raise
     except Exception as exc:  # a truncated chunk or a message that does not deserialize
+        if "checksum mismatch" in str(exc):  # rosbags checks the MCAP chunk CRCs our writers record
+            raise BagError(f"{path}: corrupt bag: a chunk fails its CRC check (flipped bytes?); refusing to "
+                           f"read altered data") from exc
         raise BagError(f"{path}: cannot read messages: {type(exc).__name__}: {exc}") from exc
     finally:
         reader.close()
 
 
-def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int):
+def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int, image_fit: str):
     present = _check_topics(reader, path, obs, reward, names)
-    decoded = _collect(reader, path, names, names.episode_step in present, image_size)
+    decoded = _collect(reader, path, names, names.episode_step in present, image_size, image_fit)
     ctx = _Context(path, obs, reward, decoded.images, decoded.odoms, _track_of(decoded.description, path))
     if decoded.records:
         episodes = _lossless(ctx, decoded.records)
@@ -198,10 +233,10 @@ def _check_topics(reader: AnyReader, path: Path, obs: str, reward: str, names: B
     the expected types, and that the observation topic is not empty (before decoding anything)."""
     present = {c.topic: c.msgtype for c in reader.connections}
     listing = ", ".join(f"{t} [{m}]" for t, m in sorted(present.items())) or "no topics"
-    for key, msgtype in EXPECTED_TYPES.items():
+    for key, msgtypes in ACCEPTED_TYPES.items():
         topic = getattr(names, key)
-        if topic in present and present[topic] != msgtype:
-            raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {msgtype}")
+        if topic in present and present[topic] not in msgtypes:
+            raise BagError(f"{path}: topic {topic} has type {present[topic]}, expected {' or '.join(msgtypes)}")
     obs_topic = names.image if obs == "pixels" else names.odom
     need = [obs_topic] + ([names.odom, names.track] if obs == "state" else [])
     if reward != "bag":
@@ -231,8 +266,11 @@ class _Decoded:
     description: dict | None = None
     image_format: tuple[int, int, str] | None = None  # (width, height, encoding) of the first image
 
-    def add_image(self, path: Path, msg, t: int, image_size: int) -> None:
-        fmt = (msg.width, msg.height, msg.encoding)
+    def add_image(self, path: Path, msg, t: int, image_size: int, image_fit: str) -> None:
+        try:  # an Image's fields, or a CompressedImage's size and kind from its header
+            fmt = image_format(msg)
+        except ImageFormatError as exc:
+            raise BagError(f"{path}: image at {t} ns: {exc}") from exc
         if self.image_format is None:
             self.image_format = fmt
         elif fmt != self.image_format:
@@ -242,8 +280,7 @@ class _Decoded:
         stamp = stamp_ns(msg.header)
         if stamp not in self.images:  # decode each frame once, however often it was sent
             try:
-                self.images[stamp] = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data,
-                                                   size=image_size, target="mono8")
+                self.images[stamp] = convert_message(msg, size=image_size, target="mono8", fit=image_fit)
             except ImageFormatError as exc:
                 raise BagError(f"{path}: image at {t} ns: {exc}") from exc
         self.arrivals.append((t, "obs_image", stamp))
@@ -255,7 +292,8 @@ class _Decoded:
         self.arrivals.append((t, "obs_odom", stamp))
 
 
-def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, image_size: int) -> _Decoded:
+def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, image_size: int,
+             image_fit: str) -> _Decoded:
     """Decode the topics this read uses, in one pass in bag order."""
     wanted = {getattr(names, k) for k in EXPECTED_TYPES}
     if lossless:  # lossless rule: commands and rewards are in the records
@@ -266,7 +304,7 @@ def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, im
         msg = reader.deserialize(raw, conn.msgtype)
         topic = conn.topic
         if topic == names.image:
-            got.add_image(path, msg, t, image_size)
+            got.add_image(path, msg, t, image_size, image_fit)
         elif topic == names.odom:
             got.add_odom(msg, t)
         elif topic == names.episode_step:
@@ -344,9 +382,16 @@ class _Context:
         return float(r)
 
 
-def _episode(ctx: _Context, obs: list, acts: list, rews: list, mus: list, terminated: bool, truncated: bool) -> Episode:
-    return Episode(np.stack(obs), np.asarray(acts, dtype=np.int64), np.asarray(rews, dtype=np.float32),
-                   terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path))
+def _episode(ctx: _Context, obs: list, acts: list, rews: list, mus: list, terminated: bool, truncated: bool,
+             stamps: list[int], steps: list[dict] | None = None) -> BagEpisode:
+    mistakes = record_ids = None
+    if steps is not None:
+        record_ids = np.array([(int(r["episode"]), int(r["step"])) for r in steps], dtype=np.int64)
+        if any("mistake" in r for r in steps):
+            mistakes = np.array([bool(r.get("mistake", False)) for r in steps], dtype=bool)
+    return BagEpisode(np.stack(obs), np.asarray(acts, dtype=np.int64), np.asarray(rews, dtype=np.float32),
+                      terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path),
+                      np.asarray(stamps, dtype=np.int64), mistakes, record_ids)
 
 
 def _setpoint_before(record: dict) -> float:
@@ -446,7 +491,8 @@ def _lossless_episode(ctx: _Context, steps: list[dict]) -> Episode:
             ctx.images.pop(int(r["obs_stamp_ns"]), None)
         ctx.images.pop(int(steps[-1]["next_obs_stamp_ns"]), None)
     terminated = bool(steps[-1].get("terminated", False))
-    return _episode(ctx, obs, acts, rews, mus, terminated, not terminated)
+    stamps = [int(steps[0]["obs_stamp_ns"])] + [int(r["next_obs_stamp_ns"]) for r in steps]
+    return _episode(ctx, obs, acts, rews, mus, terminated, not terminated, stamps, steps)
 
 
 def _by_arrival(ctx: _Context, arrivals: list[tuple[int, str, object]]) -> list[Episode]:
@@ -465,11 +511,11 @@ def _by_arrival(ctx: _Context, arrivals: list[tuple[int, str, object]]) -> list[
         if ep.chain is not None and latest != ep.chain and _reset_between(index, ep.chain, latest):
             ep.close()  # the car jumped: the sim was reset between the two commands
         if ep.chain is None:
-            ep.open(ctx.observation(arrivals[latest][2], 0.0))
+            ep.open(ctx.observation(arrivals[latest][2], 0.0), arrivals[latest][2])
         action, linear_x = _command_action(twist, action, ep.prev_linear)
         ep.prev_linear = linear_x
         next_obs = ctx.observation(arrivals[nxt][2], min(max(float(linear_x), 0.0), actions.MAX_SPEED))
-        ep.add(nxt, next_obs, action, _arrival_reward(ctx, index, pos, hi, nxt))
+        ep.add(nxt, next_obs, action, _arrival_reward(ctx, index, pos, hi, nxt), arrivals[nxt][2])
     ep.close()
     return ep.episodes
 
@@ -581,15 +627,18 @@ class _EpisodeBuilder:
     acts: list = field(default_factory=list)
     rews: list = field(default_factory=list)
     mus: list = field(default_factory=list)
+    stamps: list = field(default_factory=list)  # header stamps of the observations
     chain: int | None = None
     prev_linear: float = 0.0  # the previous command's speed, for decoding Twists and set-points
 
-    def open(self, first_obs: np.ndarray) -> None:
+    def open(self, first_obs: np.ndarray, stamp: int) -> None:
         self.prev_linear = 0.0
         self.obs.append(first_obs)
+        self.stamps.append(int(stamp))
 
-    def add(self, next_position: int, next_obs: np.ndarray, action: int, reward: float) -> None:
+    def add(self, next_position: int, next_obs: np.ndarray, action: int, reward: float, stamp: int) -> None:
         self.obs.append(next_obs)
+        self.stamps.append(int(stamp))
         self.acts.append(int(action))
         self.rews.append(reward)
         self.mus.append(float("nan"))  # no behaviour probabilities without episode/step
@@ -597,19 +646,20 @@ class _EpisodeBuilder:
 
     def close(self) -> None:
         if self.acts:  # the bag cannot tell a terminal: every episode ends truncated
-            self.episodes.append(_episode(self.ctx, self.obs, self.acts, self.rews, self.mus, False, True))
-        self.obs, self.acts, self.rews, self.mus, self.chain = [], [], [], [], None
+            self.episodes.append(_episode(self.ctx, self.obs, self.acts, self.rews, self.mus, False, True, self.stamps))
+        self.obs, self.acts, self.rews, self.mus, self.stamps, self.chain = [], [], [], [], [], None
 
 
 def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),
-              image_size: int = 84) -> DemoDataset:
+              image_size: int = 84, image_fit: str = DEFAULT_IMAGE_FIT) -> DemoDataset:
     """All episodes of one or more bags (each a rosbag2 folder or a single .mcap / .db3 file)."""
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise BagError("no bag given")
     episodes, description, dropped = [], None, Counter()
     for path in paths:
-        eps, desc, drops = read_bag(path, obs=obs, reward=reward, topics=topics, image_size=image_size)
+        eps, desc, drops = read_bag(path, obs=obs, reward=reward, topics=topics, image_size=image_size,
+                                    image_fit=image_fit)
         episodes += eps
         description = description if description is not None else desc
         dropped.update(drops)

@@ -58,12 +58,14 @@ def image_fields(frame: np.ndarray) -> ImageFields:
 def step_record(
     *, episode: int, step: int, obs_stamp_ns: int, next_obs_stamp_ns: int, action: int, linear_x: float,
     angular_z: float, reward: float, reward_kind: str, info: dict, terminated: bool, truncated: bool,
-    behaviour_prob: float | None = None,
+    behaviour_prob: float | None = None, mistake: bool | None = None,
 ) -> dict:
     """The ``episode/step`` JSON object (field list: ``nac_ros.bags.topics.EPISODE_STEP_FIELDS``)."""
     if not 0 <= int(action) < actions.NUM_ACTIONS:
         raise ValueError(f"action must be 0..{actions.NUM_ACTIONS - 1}, got {action}")
     extra = {} if behaviour_prob is None else {"behaviour_prob": float(behaviour_prob)}
+    if mistake is not None:  # optional ground truth: the demonstrator's deliberate worst action (nac-demos)
+        extra["mistake"] = bool(mistake)
     return {
         "episode": int(episode),
         "step": int(step),
@@ -159,6 +161,8 @@ def check_step_record(record) -> dict:
     if "behaviour_prob" in record and not (isinstance(record["behaviour_prob"], (int, float))
                                            and 0.0 < record["behaviour_prob"] <= 1.0):
         raise RecordError(f"field 'behaviour_prob' must be in (0, 1], got {record['behaviour_prob']!r}")
+    if "mistake" in record and not isinstance(record["mistake"], bool):
+        raise RecordError(f"field 'mistake' must be true or false, got {record['mistake']!r}")
     return record
 
 

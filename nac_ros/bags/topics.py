@@ -7,6 +7,7 @@ profiles in ``nac_ros/nodes/qos.py`` and to rosbag2 ``offered_qos_profiles`` in 
 | topic | type | QoS | who publishes |
 |---|---|---|---|
 | ``camera/image_raw`` | sensor_msgs/msg/Image | sensor data (best effort, keep last 5, volatile) | sim_node |
+| ``camera/image_raw/compressed`` | sensor_msgs/msg/CompressedImage | sensor data | a real camera (read, never published here) |
 | ``odom`` | nav_msgs/msg/Odometry | reliable, keep last 10, volatile | sim_node |
 | ``/clock`` | rosgraph_msgs/msg/Clock | reliable, keep last 10 (as ``ros2 bag play --clock``) | sim_node |
 | ``reward`` | std_msgs/msg/Float32 | reliable, keep last 100 | sim_node, once per control step |
@@ -41,6 +42,9 @@ class TopicSpec:
 
 
 IMAGE = TopicSpec("camera/image_raw", "sensor_msgs/msg/Image", "sensor_data", 5)
+# image_transport's "compressed" transport of the same camera (JPEG/PNG): policy_node with
+# image_transport:=compressed, and the bag reader when its image topic has this type (e.g. real cameras' bags)
+IMAGE_COMPRESSED = TopicSpec("camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "sensor_data", 5)
 ODOM = TopicSpec("odom", "nav_msgs/msg/Odometry", "reliable", 10)
 CLOCK = TopicSpec("/clock", "rosgraph_msgs/msg/Clock", "reliable", 10)
 REWARD = TopicSpec("reward", "std_msgs/msg/Float32", "reliable", 100)

@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
-from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags import schema, topics
+from nac_ros.bags.crashsafe import CrashSafeWriter
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 _ZERO = QosTime(0, 0)
@@ -48,7 +49,8 @@ class DemoBagWriter:
             raise FileExistsError(f"{self.path} already exists; refusing to overwrite it")
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self.types = self.typestore.types
-        self.writer = Writer(self.path, version=9, storage_plugin=STORAGES[storage])
+        # The recorder's writer: chunk CRCs (the reader checks them), a readable prefix after a crash.
+        self.writer = CrashSafeWriter(self.path, version=9, storage_plugin=STORAGES[storage])
         if compress and storage == "mcap":
             self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.writer.open()

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
 from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.figures import plot_learning_curve
@@ -43,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bag", action="append", required=True, type=Path, help="demonstration bag (repeatable)")
     p.add_argument("--algo", default="nac", help=f"one of {', '.join(METHODS)} (softq = soft_q)")
     p.add_argument("--obs", choices=("pixels", "state"), default="pixels")
+    p.add_argument("--image-fit", choices=IMAGE_FITS, default=DEFAULT_IMAGE_FIT,
+                   help="how non-square camera frames become square (policy_node's image_fit must match)")
     p.add_argument("--reward", choices=("bag", "lane", "speed2"), default="bag",
                    help="take the reward from the bag, or recompute it from odometry + track description")
     p.add_argument("--preset", choices=TRAIN_PRESETS, default="quick")
@@ -56,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override one LearnerConfig field of the preset (repeatable), e.g. --set nac_n_step=10 "
                         "--set target_tau=0.005; docs/LEARNING.md lists them")
+    p.add_argument("--drop-flagged", type=float, default=None, metavar="FRACTION",
+                   help="train on the demonstrations without this fraction of their steps, those with the lowest "
+                        "soft advantage under NAC trained on the bag first (nac-inspect's score; in OUT/flagged-by)")
+    p.add_argument("--flagged-by", type=Path, default=None, metavar="POLICY",
+                   help="--drop-flagged: score with this policy.pt instead of training NAC first")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="torch device: auto (cuda when there is one), cpu, cuda, cuda:1")
     p.add_argument("--out", type=Path, required=True, help="run folder")
@@ -92,6 +100,13 @@ def check_args(args: argparse.Namespace, method: str) -> str | None:
         return f"{args.out} already holds a run; pass --resume to continue it or choose another --out"
     if args.resume and not (args.out / "checkpoint.pt").exists():
         return f"--resume: no checkpoint.pt in {args.out}"
+    if args.drop_flagged is not None and not 0.0 <= args.drop_flagged < 1.0:
+        return f"--drop-flagged must be a fraction in [0, 1), got {args.drop_flagged}"
+    if args.drop_flagged is not None and args.from_scratch:
+        return "--from-scratch has no demonstrations to clean; drop --drop-flagged"
+    if args.flagged_by is not None and (args.drop_flagged is None or not args.flagged_by.is_file()):
+        return (f"--flagged-by {args.flagged_by}: no such file" if args.drop_flagged is not None
+                else "--flagged-by scores the steps --drop-flagged drops; pass --drop-flagged FRACTION")
     return None
 
 
@@ -134,6 +149,25 @@ def new_config(args: argparse.Namespace, method: str) -> LearnerConfig:
         overrides["pretrain_updates"] = 0
     overrides.update(parse_overrides(args.overrides))  # --set last: it names the field explicitly
     return replace(cfg, **overrides)
+
+
+def drop_flagged(args: argparse.Namespace, data: DemoDataset, env: TrackEnv) -> DemoDataset:
+    """--drop-flagged: the demonstrations without their most suspect steps, scored by --flagged-by or by
+    NAC trained on the bag with the run's preset, observations and seed (kept in OUT/flagged-by, which a
+    --resume reuses)."""
+    from nac_ros.experiments import inspect
+
+    scorer = args.flagged_by if args.flagged_by is not None else args.out / "flagged-by" / "policy.pt"
+    if scorer.is_file():
+        q_net, scorer_cfg = inspect.load_scorer(scorer, data)
+        alpha = scorer_cfg.alpha
+    else:
+        scorer_cfg = replace(new_config(args, "nac"), eval_interval=0, checkpoint_interval=0)
+        q_net, alpha = inspect.train_on_bag(data, scorer_cfg, scorer.parent, env), scorer_cfg.alpha
+    cleaned, dropped = inspect.clean_dataset(data, q_net, alpha, args.drop_flagged)
+    print(f"--drop-flagged {args.drop_flagged:g}: dropped {dropped} of {data.transitions} steps, those with the lowest "
+          f"soft advantage under {scorer}; {len(data.episodes)} episodes -> {len(cleaned.episodes)} pieces")
+    return cleaned
 
 
 def start_learner(args: argparse.Namespace, cfg: LearnerConfig | None, data: DemoDataset, env: TrackEnv,
@@ -232,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(PROG, problem)
     topics = bag_topics(args)
     try:
-        data = read_bags(args.bag, obs=args.obs, reward=args.reward, topics=topics)
+        data = read_bags(args.bag, obs=args.obs, reward=args.reward, topics=topics, image_fit=args.image_fit)
     except (BagError, ValueError) as exc:
         return fail(PROG, str(exc))
     print(data.summary())
@@ -246,6 +280,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = None if args.resume else new_config(args, method)  # a resumed run keeps its own config
     except ValueError as exc:
         return fail(PROG, str(exc))
+    if args.drop_flagged:
+        try:
+            data = drop_flagged(args, data, env)
+        except ValueError as exc:  # inspect.InspectError: a --flagged-by policy that cannot score the bag
+            return fail(PROG, str(exc))
     try:
         learner, demos = start_learner(args, cfg, data, env, argv)
     except CheckpointError as exc:

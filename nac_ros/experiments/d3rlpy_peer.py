@@ -23,11 +23,10 @@ INSTALL_HINT = ("d3rlpy is an optional extra: pip install --no-deps -r requireme
 
 
 def have_d3rlpy() -> bool:
-    try:
-        import d3rlpy  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether the extra is installed (without importing it: d3rlpy imports gym, which warns on import)."""
+    import importlib.util
+
+    return importlib.util.find_spec("d3rlpy") is not None
 
 
 def mdp_dataset(episodes):

@@ -32,8 +32,11 @@ def plot_learning_curve(metrics: list[dict], pretrain_updates: int, demo_return:
     plt = pyplot()
     rows = [r for r in metrics if r["name"] == "charts/eval_return"]
     x = [r["update"] if r["phase"] == "pretrain" else pretrain_updates + r["env_step"] for r in rows]
+    half = {(r["phase"], r["update"], r["env_step"]): r["value"] for r in metrics if r["name"] == "charts/eval_return_ci95"}
+    err = [half.get((r["phase"], r["update"], r["env_step"]), float("nan")) for r in rows]
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(x, [r["value"] for r in rows], marker="o", label="greedy evaluation (mean return)")
+    ax.errorbar(x, [r["value"] for r in rows], yerr=np.nan_to_num(err), marker="o", capsize=3,
+                label="greedy evaluation (mean return, 95 % interval)")
     online = [r for r in metrics if r["name"] == "charts/episodic_return" and r["phase"] == "online"]
     if online:
         ax.plot([pretrain_updates + r["env_step"] for r in online], [r["value"] for r in online], ".", alpha=0.4,

@@ -71,7 +71,7 @@ class ReproPreset:
 PRESETS = {
     # state observations: the whole grid in about an hour on 2 CPU cores
     "quick": ReproPreset("quick", obs="state", train_preset="quick", seeds=5, pretrain_updates=5000,
-                         online_steps=2000, eval_interval=1000, eval_episodes=20, demo_transitions=3000,
+                         online_steps=20_000, eval_interval=2500, eval_episodes=20, demo_transitions=3000,
                          amounts=(300, 1500, 3000), time_limit=200, gridworld_seeds=3,
                          gridworld_maps=20, note="state observations (MLP), CPU budgets"),
     # the camera: CPU budgets scaled to ~20 CNN updates/s; meant for a subset (--experiments/--conditions)

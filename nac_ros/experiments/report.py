@@ -1,7 +1,7 @@
 """Figures and tables of a reproduction run (``nac-repro``), read back from its cell folders.
 
-Learning curves follow the paper's figures: the mean greedy evaluation return over seeds, ±1 standard
-deviation shaded, x = updates on the demonstrations and then environment steps, with a vertical line
+Learning curves follow the paper's figures: the mean greedy evaluation return over seeds, its 95 %
+t-interval shaded, x = updates on the demonstrations and then environment steps, with a vertical line
 where fine-tuning starts. Runs without demonstrations start at that line. Tables give the mean over
 seeds with a 95 % Student-t confidence interval, after the demonstrations and at the end.
 """
@@ -88,6 +88,14 @@ def mean_std_curve(curves: list[tuple[list[int], list[float]]]) -> tuple[np.ndar
     return np.array(common), ys.mean(0), ys.std(0)
 
 
+def mean_ci_curve(curves: list[tuple[list[int], list[float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and the half-width of its 95 % t-interval at the x values every seed has (0 for one seed)."""
+    x, m, sd = mean_std_curve(curves)
+    n = len(curves)
+    half = sd * math.sqrt(n / (n - 1)) * t95(n - 1) / math.sqrt(n) if n > 1 else np.zeros_like(m)
+    return x, m, half
+
+
 # One colour per method in every figure (the order of the paper's legend).
 METHOD_ORDER = ("nac", "nac_is", "dqfd", "dqn", "soft_q", "bc", "pcl", "pcl_r")
 
@@ -110,12 +118,12 @@ def plot_experiment(exp: Experiment, results: dict[str, CellResult], pretrain_up
     for ax, cond in zip(axes[0], exp.conditions):
         summaries = summarise(cond.cells, results)
         for label, s in summaries.items():
-            x, m, sd = mean_std_curve(s.curves)
+            x, m, half = mean_ci_curve(s.curves)
             if x.size == 0:
                 continue
             style = method_style(label)
             (line,) = ax.plot(x, m, **style)
-            ax.fill_between(x, m - sd, m + sd, color=style["color"], alpha=0.13, lw=0)
+            ax.fill_between(x, m - half, m + half, color=style["color"], alpha=0.13, lw=0)
             handles.setdefault(label, line)
         demo = next((s.demo_return for s in summaries.values() if not math.isnan(s.demo_return)), math.nan)
         if not math.isnan(demo):
@@ -241,7 +249,8 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_
           f"{p.note}. Observations `{p.obs}`; per cell {p.pretrain_updates} updates on the demonstrations, then "
           f"{p.online_steps} environment steps; greedy evaluation every {p.eval_interval} with "
           f"{p.eval_episodes} episodes; demonstrations {p.demo_transitions} transitions, episodes of at most "
-          f"{p.time_limit} steps. Returns: mean over seeds ± 95 % t-interval; curves: mean ± 1 std.", ""]
+          f"{p.time_limit} steps. Returns: mean over seeds ± 95 % t-interval; curves: mean over seeds, shaded its 95 % "
+          f"t-interval.", ""]
     summary: dict = {"preset": p.to_dict(), "experiments": {}}
     for exp in grid.experiments:
         md += [f"## {exp.name}", "", exp.question, ""]

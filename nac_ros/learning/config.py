@@ -257,12 +257,15 @@ def gridworld_config(method: str = "nac", demo_steps: int = DEFAULT_MAP_DEMO_STE
 
 
 TRAIN_PRESETS = ("quick", "paper")
+QUICK_ONLINE_STEPS = 20_000  # fine-tuning long enough to judge the paper's fine-tuning claims (docs/LEARNING.md)
 
 
 def train_preset(preset: str, obs: str, method: str = "nac") -> LearnerConfig:
     """``nac-train --preset``. ``paper``: the paper's hyperparameters (Nature CNN, 1M replay, T = 10k; for
-    a GPU). ``quick``: CPU-sized budgets — state: an MLP, 5000 updates on the demos + 2000 environment
-    steps (~3 min); pixels: the Nature CNN on 4 stacked frames, 1500 + 500 (~20 updates/s on 2 cores)."""
+    a GPU). ``quick``: CPU-sized budgets — state: an MLP, 5000 updates on the demos, then 20 000
+    environment steps (100 episodes of the bundled bag's 200 steps) in 2 environment processes, greedy
+    evaluations of 20 episodes every 2500 updates / steps (~6 min on 2 cores); pixels: the Nature CNN on 4
+    stacked frames, 1500 + 500 (~20 updates/s on 2 cores)."""
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"preset must be one of {TRAIN_PRESETS}, got {preset!r}")
     if obs not in ("pixels", "state"):
@@ -270,8 +273,8 @@ def train_preset(preset: str, obs: str, method: str = "nac") -> LearnerConfig:
     if preset == "paper":
         return paper_config(method) if obs == "pixels" else paper_config(method, network="mlp", frame_stack=1)
     if obs == "state":
-        return track_state_config(method, pretrain_updates=5000, online_steps=2000, learning_starts=200,
-                                  eval_interval=1000, eval_episodes=5, checkpoint_interval=1000)
+        return track_state_config(method, pretrain_updates=5000, online_steps=QUICK_ONLINE_STEPS, learning_starts=200,
+                                  eval_interval=2500, eval_episodes=20, checkpoint_interval=2500, num_envs=2)
     return paper_config(method, replay_capacity=50_000, target_update_interval=500, pretrain_updates=1500,
                         online_steps=500, learning_starts=200, eval_interval=500, eval_episodes=2,
                         checkpoint_interval=500, lr_start=2.5e-4, lr_end=1e-4)

@@ -144,6 +144,8 @@ class Learner:
         res = evaluate(self.q_net, env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
                        frame_stack=self.frame_stack, max_steps=self.cfg.eval_max_steps, device=self.device)
         self.logger.log(phase, self.updates, self.env_steps, "charts/eval_return", res.mean_return)
+        if res.returns and len(res.returns) > 1:
+            self.logger.log(phase, self.updates, self.env_steps, "charts/eval_return_ci95", res.ci95_return)
         self.logger.log(phase, self.updates, self.env_steps, "charts/eval_length", res.mean_length)
         if res.successes:
             self.logger.log(phase, self.updates, self.env_steps, "charts/eval_success", res.success_rate)

@@ -8,7 +8,8 @@ The page (plain files in nac_ros/web/, nothing fetched off this machine) shows t
 with the car, its trail and the obstacles, and speed / set-point / reward / episode return / why the
 last episode ended (from ``odom`` and ``episode/step``). Buttons start and stop a recording, reset the
 episode (sim_node's ``reset``) and pause it (sim_node's ``pause``); the bags in ``bag_dir`` are listed
-with a summary each (nac_ros/bags/summary.py).
+with a summary each (nac_ros/bags/summary.py), and a link to a bag's ``nac-inspect`` report where one lies
+beside it (``BAG.inspect/report.html``, served at ``/report/BAG``).
 
 Driving: arrows or WASD, space brakes — held keys act, released keys are neutral (straight + hold),
 using the browser's real keydown/keyup; or a gamepad (browser Gamepad API: left stick / d-pad steer,
@@ -69,6 +70,7 @@ from nac_ros.bags import topics
 from nac_ros.bags.images import ImageFormatError, decode_image
 from nac_ros.bags.schema import MAX_DESCRIPTION_BYTES, RecordError, parse_json, parse_step_record
 from nac_ros.bags.summary import list_bags, summarize_bag
+from nac_ros.experiments.inspect_files import report_of
 from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
 from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.qos import profile
@@ -474,6 +476,7 @@ class CockpitWeb:
         app.router.add_get("/", _file_handler(web_dir / "index.html"))
         app.router.add_get("/ws", self._websocket)
         app.router.add_get("/api/bags", self._api_bags)
+        app.router.add_get("/report/{bag}", self._report)
         for name in STATIC_FILES:  # exactly the page's files, not whatever else lies in the folder
             app.router.add_get(f"/static/{name}", _file_handler(web_dir / name))
         self._runner = web.AppRunner(app, handle_signals=False)  # rclpy owns SIGINT / SIGTERM
@@ -623,8 +626,20 @@ class CockpitWeb:
                 continue
             if key not in self._summaries:
                 self._summaries[key] = summarize_bag(path).as_dict()
-            out.append(self._summaries[key])
+            entry = self._summaries[key]
+            if report_of(path) is not None:  # nac-inspect wrote a report beside the bag: the page links it
+                entry = {**entry, "report": f"/report/{path.name}"}
+            out.append(entry)
         return out
+
+    async def _report(self, request: web.Request) -> web.StreamResponse:
+        """The nac-inspect report of a bag in bag_dir (one self-contained HTML file), by the bag's name."""
+        name = request.match_info["bag"]
+        bag = self.node.bag_dir / name
+        report = report_of(bag) if name not in ("", ".", "..") and "/" not in name and "\\" not in name else None
+        if report is None:
+            raise web.HTTPNotFound(text=f"no nac-inspect report for a bag {name!r} in {self.node.bag_dir}")
+        return web.FileResponse(report, headers={"Content-Type": "text/html; charset=utf-8"})
 
     # --- page connection -------------------------------------------------------------------------
     def state(self) -> dict:

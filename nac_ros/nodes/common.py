@@ -13,6 +13,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
+from nac_ros.nodes.dds import apply_dds_defaults, wants_network
+
 HELP_FLAGS = ("-h", "--help")
 
 
@@ -84,7 +86,8 @@ def run_node(
 ) -> int:
     """Init rclpy, build the node, spin until Ctrl-C / SIGTERM, always run ``on_shutdown``.
 
-    ``-h`` / ``--help`` prints ``usage`` (default: the node module's docstring) and returns 0 without
+    DDS binds loopback only unless lifted (nac_ros/nodes/dds: ``-p dds_network:=true`` or
+    ``NAC_ROS_DDS=network``). ``-h`` / ``--help`` prints ``usage`` (default: the node module's docstring) and returns 0 without
     starting anything. rclpy's own signal handlers turn SIGINT and SIGTERM into a context shutdown,
     which ends ``spin`` with ExternalShutdownException (or KeyboardInterrupt); either way we clean up.
     """
@@ -92,6 +95,8 @@ def run_node(
     if wants_help(argv):
         _print_usage(usage if usage is not None else usage_of(make_node))
         return 0
+    # Before rclpy.init: the rmw reads the DDS profile and discovery range from the environment.
+    apply_dds_defaults(os.environ, network=wants_network(argv))
     try:
         rclpy.init(args=ros_args_with_defaults(argv, param_defaults or {}))
     except (RCLError, UnknownROSArgsError) as exc:  # e.g. a malformed `--ros-args -p name:=value`
@@ -118,4 +123,5 @@ def run_node(
                 on_shutdown(node)
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    # A node that stopped itself on an error (recorder_node on a full disk) sets exit_status.
+    return int(getattr(node, "exit_status", 0))

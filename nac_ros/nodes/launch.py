@@ -5,8 +5,9 @@ one of them dies.
 Each node runs as ``python -m nac_ros.nodes.<name> --ros-args -p k:=v ...`` in a session of its own,
 so a Ctrl-C in the terminal reaches only the launcher, which then stops the nodes in reverse start
 order (a recorder started first records to the end; a cockpit started after the sim closes its
-recording before the sim goes away): SIGINT, then SIGTERM after ``grace_s``, then SIGKILL. DDS stays on this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set to
-``LOCALHOST`` unless the caller's environment sets it.
+recording before the sim goes away): SIGINT, then SIGTERM after ``grace_s``, then SIGKILL. DDS stays on this machine: the nodes get the loopback-only Fast DDS profile
+(nac_ros/nodes/dds) unless the caller's environment names a profile or sets ``NAC_ROS_DDS=network``
+(then ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to ``LOCALHOST``, as before).
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from typing import IO
+
+from nac_ros.nodes.dds import apply_dds_defaults
 
 
 @dataclass
@@ -37,7 +40,8 @@ class NodeSpec:
 
 def loop_environment(env: dict[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ if env is None else env)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if apply_dds_defaults(env) == "network":  # NAC_ROS_DDS=network: the rmw's defaults, discovery as the user set it
+        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"  # node output reaches the terminal as it happens
     return env
 

@@ -5,12 +5,15 @@ policies act on every new ``odom``, rebuilding the state vector from it and the 
 ``track/description`` exactly as training does (``sim.env.state_observation``). Each action goes
 out as ``cmd_action`` (UInt8) and then ``cmd_vel`` (Twist), see sim/actions.py.
 
-Robust to bad input: an image of another size or encoding is converted when that is sensible
-(colour → grey, integer down-scaling, nearest-neighbour resize of square images); otherwise it is
-dropped with a rate-limited warning. Which observations it acts on is :class:`ObservationGate`'s
-rule: one command per lock-step observation, none for the observation after an episode's last step
-(the sim publishes it for recorders, then resets), none twice for a repeated stamp. The frame stack
-and speed set-point restart with each new episode.
+Cameras: ``sensor_msgs/Image`` (mono8, rgb8, bgr8, rgba8, bgra8) of any size on ``camera/image_raw``,
+or with ``image_transport:=compressed`` ``sensor_msgs/CompressedImage`` (JPEG/PNG) on
+``camera/image_raw/compressed`` (remap either to a real camera's topic). Every frame becomes the
+policy's square mono8 frame by nac_ros/bags/images.py's rule — the bag reader's, so training and
+acting see the same pixels: made square by ``image_fit``, area-resized, then grey. An image that
+cannot be decoded is dropped with a rate-limited warning. Which observations it acts on is
+:class:`ObservationGate`'s rule: one command per lock-step observation, none for the observation
+after an episode's last step (the sim publishes it for recorders, then resets), none twice for a
+repeated stamp. The frame stack and speed set-point restart with each new episode.
 
 Every message is untrusted: step records and the track description are parsed with limits
 (nac_ros/bags/schema.py), odometry must be finite, frames above 4K are refused, stamps are checked
@@ -21,7 +24,13 @@ false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_
 (int, 1): commands start once ``cmd_vel`` has that many subscribers (a robot base listens to
 ``cmd_vel`` alone), so none is lost; while it waits, only the newest observation is kept;
 torch_threads (int, 1; 0 = torch's default): the network answers one image at a time, for which one
-thread is fastest.
+thread is fastest (also onnxruntime's intra-op threads). The checkpoint may be an ONNX file from
+nac-export (``policy.onnx``, its ``policy.onnx.json`` spec beside it): then onnxruntime runs it (the
+optional extra requirements-onnx.txt). image_fit (string, center_crop; or stretch, pad): how a
+non-square camera frame is made square, as nac-train's bag reader does (center_crop by default in
+both). image_transport (string, raw; or compressed). publish_input (bool, false): also publish each
+frame the network is given (the newest of its stack, mono8) on ``policy/input_image``, to see what
+the policy sees.
 """
 from __future__ import annotations
 
@@ -35,12 +44,12 @@ from nav_msgs.msg import Odometry
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String, UInt8
 
 from nac_ros.bags import topics
 from nac_ros.learning.checkpoint import CheckpointError
-from nac_ros.bags.images import ImageFormatError, convert_image
+from nac_ros.bags.images import DEFAULT_IMAGE_FIT, MAX_IMAGE_PIXELS, ImageFormatError, check_fit, convert_message
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from nac_ros.learning.policy import Policy
@@ -50,7 +59,8 @@ from sim.observation import yaw_from_quaternion
 from sim.observation import state_observation
 from sim.track import Track
 
-MAX_IMAGE_PIXELS = 3840 * 2160  # a 4K camera; larger frames are refused before any conversion
+IMAGE_TRANSPORTS = ("raw", "compressed")
+INPUT_IMAGE_TOPIC = "policy/input_image"  # publish_input:=true; reliable, so any subscriber matches it
 
 
 class ObservationGate:
@@ -155,6 +165,9 @@ class PolicyNode(Node):
         self.declare_parameter("seed", 0)
         self.declare_parameter("wait_for_subscribers", 1)
         self.declare_parameter("torch_threads", 1)
+        self.declare_parameter("image_fit", DEFAULT_IMAGE_FIT)
+        self.declare_parameter("image_transport", "raw")
+        self.declare_parameter("publish_input", False)
         threads = int(self.get_parameter("torch_threads").value)
         if threads < 0:
             raise NodeConfigError(f"policy_node: parameter 'torch_threads' must be >= 0, got {threads}")
@@ -162,11 +175,18 @@ class PolicyNode(Node):
             torch.set_num_threads(threads)
         path = self.get_parameter("checkpoint").value
         if not path:
-            raise NodeConfigError("policy_node: parameter 'checkpoint' is required (a policy.pt from nac-train)")
+            raise NodeConfigError("policy_node: parameter 'checkpoint' is required (a policy.pt from nac-train "
+                                  "or a policy.onnx from nac-export)")
+        self.image_fit = str(self.get_parameter("image_fit").value)
+        self.image_transport = str(self.get_parameter("image_transport").value)
         try:
-            self.policy = Policy.from_checkpoint(path, seed=int(self.get_parameter("seed").value))
-        except (CheckpointError, ValueError, OSError) as exc:
-            raise NodeConfigError(f"policy_node: cannot load checkpoint: {exc}") from exc
+            check_fit(self.image_fit)
+        except ImageFormatError as exc:
+            raise NodeConfigError(f"policy_node: parameter {exc}") from exc
+        if self.image_transport not in IMAGE_TRANSPORTS:
+            raise NodeConfigError(f"policy_node: parameter 'image_transport' must be raw or compressed, "
+                                  f"got {self.image_transport!r}")
+        self.policy, self.runtime = self._load(path, int(self.get_parameter("seed").value), threads)
         self.sample = bool(self.get_parameter("sample").value)
         self.wait_for_subscribers = int(self.get_parameter("wait_for_subscribers").value)
         self.setpoint = 0.0
@@ -179,13 +199,35 @@ class PolicyNode(Node):
         self.pub_twist = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
         self.create_subscription(String, topics.EPISODE_STEP.name, self._on_episode_step, profile(topics.EPISODE_STEP))
         spec = self.policy.spec
+        self.pub_input = None
         if spec.mode == "pixels":
-            self.create_subscription(Image, topics.IMAGE.name, self._on_image, profile(topics.IMAGE))
+            camera = topics.IMAGE_COMPRESSED if self.image_transport == "compressed" else topics.IMAGE
+            msgtype = CompressedImage if self.image_transport == "compressed" else Image
+            self.create_subscription(msgtype, camera.name, self._on_image, profile(camera))
+            if self.get_parameter("publish_input").value:
+                self.pub_input = self.create_publisher(Image, INPUT_IMAGE_TOPIC, 10)
         else:
             self.create_subscription(String, topics.TRACK_DESCRIPTION.name, self._on_track, profile(topics.TRACK_DESCRIPTION))
             self.create_subscription(Odometry, topics.ODOM.name, self._on_odom, profile(topics.ODOM))
         mode = "sampling π_Q" if self.sample else "greedy"
-        self.get_logger().info(f"policy_node ready: {path} ({spec.mode} observations, {mode})")
+        camera = (f", camera {self.image_transport} {spec.image_size}x{spec.image_size} mono8 by {self.image_fit}"
+                  if spec.mode == "pixels" else "")
+        self.get_logger().info(f"policy_node ready: {path} ({spec.mode} observations, {mode}, {self.runtime}{camera})")
+
+    @staticmethod
+    def _load(path: str, seed: int, threads: int) -> tuple[Policy, str]:
+        """(policy, runtime name): a policy.pt through torch, an exported .onnx through onnxruntime."""
+        if path.endswith(".onnx"):
+            from nac_ros.learning.export import ExportError, load_onnx_policy  # onnxruntime only when asked for
+
+            try:
+                return load_onnx_policy(path, seed=seed, threads=threads)[0], "onnxruntime"
+            except ExportError as exc:
+                raise NodeConfigError(f"policy_node: cannot load checkpoint: {exc}") from exc
+        try:
+            return Policy.from_checkpoint(path, seed=seed), "torch"
+        except (CheckpointError, ValueError, OSError) as exc:
+            raise NodeConfigError(f"policy_node: cannot load checkpoint: {exc}") from exc
 
     # --- inputs ----------------------------------------------------------------------------
     def _on_episode_step(self, msg: String) -> None:
@@ -203,18 +245,27 @@ class PolicyNode(Node):
         except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
             self.get_logger().error(f"cannot use track/description: {exc}", throttle_duration_sec=5.0)
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, msg: Image | CompressedImage) -> None:
         size = self.policy.spec.image_size
-        if msg.width * msg.height > MAX_IMAGE_PIXELS:
+        if isinstance(msg, Image) and msg.width * msg.height > MAX_IMAGE_PIXELS:
             self.get_logger().warn(f"dropping a {msg.width}x{msg.height} camera image: more than {MAX_IMAGE_PIXELS} "
                                    "pixels", throttle_duration_sec=5.0)
             return
-        try:
-            frame = convert_image(msg.height, msg.width, msg.encoding, msg.step, msg.data, size=size, target="mono8")
+        try:  # a CompressedImage's size is read from its header and checked before decoding
+            frame = convert_message(msg, size=size, target="mono8", fit=self.image_fit)
         except ImageFormatError as exc:
             self.get_logger().warn(f"dropping camera image: {exc}", throttle_duration_sec=5.0)
             return
+        if self.pub_input is not None:
+            self._publish_input(msg.header, frame)
         self._offer(stamp_ns(msg.header), frame)
+
+    def _publish_input(self, header, frame) -> None:
+        out = Image()
+        out.header = header
+        out.height, out.width = frame.shape
+        out.encoding, out.step, out.data = "mono8", frame.shape[1], frame.tobytes()
+        self.pub_input.publish(out)
 
     def _on_odom(self, msg: Odometry) -> None:
         if self.track is None:

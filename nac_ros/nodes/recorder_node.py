@@ -15,21 +15,31 @@ Parameters (read at start-up; set_parameters on a running node refuses them):
   topics (string[])           topics to record; default: everything training needs (nac_ros/bags/topics.py)
   discovery_period (double, 0.5)  seconds between graph scans for the topics not yet subscribed
 
-Ctrl-C or SIGTERM closes the bag, which then reads back with any rosbag2 reader. The recording
-itself is :class:`BagRecorder`, which cockpit_node uses too (same topics, QoS metadata and closing).
+Ctrl-C or SIGTERM closes the bag, which then reads back with any rosbag2 reader. The writer is
+nac_ros/bags/crashsafe.py's: what was received is on disk within about a second (MCAP chunks with
+CRCs, or sqlite3 commits), so a SIGKILL or a power-less stop loses at most the last second; such a
+bag lacks metadata.yaml until ``nac-bag reindex BAG`` repairs it. When the disk fills (or the
+file-size limit is reached) recording stops with one line, the bag is closed in the space kept free
+and stays readable, and the node exits with status 1. An output that exists (or appears while
+starting: two recorders on one path), a read-only folder or a file where a folder should be is one
+line and exit status 2. The recording itself is :class:`BagRecorder`, which cockpit_node uses too
+(same topics, QoS metadata and closing).
 """
 from __future__ import annotations
 
 import importlib
+import os
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import StoragePlugin, WriterError
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags import topics
+from nac_ros.bags.crashsafe import CHUNK_SECONDS, CrashSafeWriter, DiskFullError
 from nac_ros.bags.writer import spec_qos
 from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
 from nac_ros.nodes.qos import profile, subscription_profile, to_rosbag_qos
@@ -57,7 +67,8 @@ class BagRecorder:
     """
 
     def __init__(self, node: Node, path: str | Path, storage: str = "mcap",
-                 topic_names=DEFAULT_TOPICS, discovery_period: float = 0.5) -> None:
+                 topic_names=DEFAULT_TOPICS, discovery_period: float = 0.5,
+                 on_failure: Callable[[str], None] | None = None) -> None:
         self.node = node
         self.path = Path(path)
         self.storage = storage
@@ -65,14 +76,20 @@ class BagRecorder:
             raise RecorderError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
         if not topic_names:
             raise RecorderError("no topics to record")
-        if self.path.exists():
-            raise RecorderError(f"output {self.path} already exists; refusing to overwrite it")
+        _check_output(self.path)
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
-        self.writer = Writer(self.path, version=9, storage_plugin=STORAGES[storage])
         try:
+            self.writer = CrashSafeWriter(self.path, version=9, storage_plugin=STORAGES[storage])
             self.writer.open()
-        except (WriterError, OSError) as exc:
-            raise RecorderError(f"cannot create bag {self.path}: {exc}") from exc
+        except FileExistsError as exc:  # another recorder created it between the check and here
+            raise RecorderError(f"output {self.path} already exists; refusing to overwrite it") from exc
+        except WriterError as exc:
+            raise RecorderError(f"output {self.path} already exists; refusing to overwrite it"
+                                if "exists already" in str(exc) else f"cannot create bag {self.path}: {exc}") from exc
+        except OSError as exc:
+            raise RecorderError(f"cannot create bag {self.path}: {exc.strerror or exc}") from exc
+        self.on_failure = on_failure
+        self.failure: str | None = None  # why recording stopped early (a full disk), once it has
         self.wanted = {node.resolve_topic_name(name): name for name in topic_names}
         self._resolved = {name: resolved for resolved, name in self.wanted.items()}  # count() makes no rcl call
         self.connections: dict[str, object] = {}
@@ -81,7 +98,10 @@ class BagRecorder:
         self._lock = threading.Lock()
         self._closed = False
         # Graph scans run on the steady clock: with use_sim_time a timer would wait for /clock.
-        self._timer = node.create_timer(discovery_period, self._discover, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = node.create_timer(discovery_period, self._discover, clock=steady)
+        # A quiet topic's last messages reach the disk within CHUNK_SECONDS too, not only at the next write.
+        self._flush_timer = node.create_timer(CHUNK_SECONDS, self._flush, clock=steady)
         self._discover()
 
     @property
@@ -136,24 +156,79 @@ class BagRecorder:
         with self._lock:
             if self._closed:
                 return
-            self.writer.write(connection, self.node.get_clock().now().nanoseconds, data)
+            try:
+                self.writer.write(connection, self.node.get_clock().now().nanoseconds, data)
+            except OSError as exc:
+                self._stop_on_error(exc, in_flight=1)
+                return
             self.counts[topic] += 1
         if self.counts[topic] == 1:
             self.node.get_logger().info(f"first message on {topic}")
+
+    def _flush(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self.writer.flush()
+            except OSError as exc:
+                self._stop_on_error(exc, in_flight=0)
+
+    def _stop_on_error(self, exc: OSError, in_flight: int) -> None:
+        """A full disk (or any write error): close the bag in the room kept free, say so once, and tell
+        the owner (recorder_node exits; cockpit_node stays up). Called with the lock held."""
+        reason = exc.strerror if isinstance(exc, DiskFullError) else f"cannot write {self.path}: {exc.strerror or exc}"
+        received = sum(self.counts.values()) + in_flight  # and the message being written, if any
+        try:
+            self._close_writer()
+            kept = sum(self.writer.counts.values())
+            outcome = (f"closed {self.path}, readable, with the {kept} messages written before "
+                       f"(the last {received - kept} received did not fit)")
+        except OSError as close_exc:
+            outcome = (f"{self.path} could not be closed ({close_exc.strerror or close_exc}): free some space "
+                       f"and run `nac-bag reindex {self.path}`")
+        self.failure = f"stopped recording: {reason}; {outcome}"
+        self.node.get_logger().error(self.failure)
+        if self.on_failure is not None:
+            self.on_failure(self.failure)
+
+    def _close_writer(self) -> None:
+        self._closed = True
+        self.node.destroy_timer(self._timer)
+        self.node.destroy_timer(self._flush_timer)
+        for sub in self._subscriptions:
+            self.node.destroy_subscription(sub)
+        self._subscriptions = []
+        self.writer.close()
 
     def close(self) -> str:
         """Stop recording and close the bag; returns a one-line summary (the same text every call)."""
         with self._lock:
             if not self._closed:
-                self._closed = True
-                self.writer.close()
-                self.node.destroy_timer(self._timer)
-                for sub in self._subscriptions:
-                    self.node.destroy_subscription(sub)
-                self._subscriptions = []
+                try:
+                    self._close_writer()
+                except OSError as exc:  # the disk filled while closing: what reached it is repairable
+                    self.failure = (f"{self.path} could not be closed ({exc.strerror or exc}): free some space "
+                                    f"and run `nac-bag reindex {self.path}`")
+                    self.node.get_logger().error(self.failure)
+        if self.failure is not None:
+            return self.failure
         summary = ", ".join(f"{t}: {n}" for t, n in sorted(self.counts.items())) or "no messages"
         missing = sorted(set(self.wanted) - set(self.connections))
         return f"closed {self.path} ({summary})" + (f"; never seen: {missing}" if missing else "")
+
+
+def _check_output(path: Path) -> None:
+    """One clear reason why a bag cannot be created at ``path`` (RecorderError), before touching it."""
+    if path.exists() or path.is_symlink():
+        raise RecorderError(f"output {path} already exists; refusing to overwrite it")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent  # the first existing ancestor: the bag's missing parents are created
+    if not parent.is_dir():
+        raise RecorderError(f"cannot create bag {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RecorderError(f"cannot create bag {path}: folder {parent} is not writable")
 
 
 class RecorderNode(Node):
@@ -175,7 +250,8 @@ class RecorderNode(Node):
         if not wanted:
             raise NodeConfigError("recorder_node: parameter 'topics' is empty")
         try:
-            self.recorder = BagRecorder(self, output, storage, wanted, float(self.get_parameter("discovery_period").value))
+            self.recorder = BagRecorder(self, output, storage, wanted, float(self.get_parameter("discovery_period").value),
+                                        on_failure=self._on_failure)
         except RecorderError as exc:
             raise NodeConfigError(f"recorder_node: {exc}") from exc
         self.path = self.recorder.path
@@ -184,8 +260,14 @@ class RecorderNode(Node):
             f"use_sim_time={self.get_parameter('use_sim_time').value})"
         )
 
+    def _on_failure(self, reason: str) -> None:
+        self.exit_status = 1  # run_node returns it once spin ends
+        self.context.try_shutdown()
+
     def close(self) -> None:
-        print(f"recorder_node: {self.recorder.close()}", flush=True)
+        summary = self.recorder.close()
+        if self.recorder.failure is None or summary != self.recorder.failure:  # logged once already
+            print(f"recorder_node: {summary}", flush=True)
 
 
 def main(args=None) -> int:

@@ -8,7 +8,10 @@ Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step
 as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule. In
 lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives first waits up to
 20 ms for its index). Services: ``reset`` (std_srvs/Trigger) starts a new episode; ``pause``
-(std_srvs/SetBool, data=true pauses, false resumes) stops stepping until resumed.
+(std_srvs/SetBool, data=true pauses, false resumes) stops stepping until resumed. Service requests
+are served one at a time, in arrival order, each answered (``episode N started``); up to
+``SERVICE_QUEUE`` (256) may wait at once (the services' QoS depth), beyond that DDS itself drops the
+oldest waiting request, whose client then waits in vain.
 
 Modes (parameter ``mode``):
   * ``realtime`` — one control step every 1/rate_hz wall seconds (5 Hz, for human teleop) with the
@@ -22,9 +25,13 @@ Modes (parameter ``mode``):
     So standing idle produces no steps and no ``stuck`` episodes; the first accelerate starts the clock.
     (A driver that sends only on a new observation — policy_node — belongs on the lock-step sim: while
     it holds the car still here, no new observation comes.)
-  * ``lockstep`` — one control step per received ``cmd_vel``, as fast as the commands come. While
-    paused the latest command is held and applied on resume (a lock-step driver waits for the
-    observation it produces, so dropping it would stall the loop).
+  * ``lockstep`` — one control step per received ``cmd_vel``, as fast as the commands come: a burst
+    of Twists makes one step each, in order (a Twist still waiting for its ``cmd_action`` index steps,
+    decoded, when the next Twist arrives). The subscription keeps up to ``CMD_QUEUE`` (100) unread
+    Twists; a sender's own QoS (``cmd_vel``: reliable, keep last 10) may drop older ones if it
+    publishes more than that before they are delivered. While paused the latest command is held and
+    applied on resume (a lock-step driver waits for the observation it produces, so dropping it
+    would stall the loop).
 
 While it waits (either mode) the last observation is sent again every ``republish_period`` s with
 its original stamps, so late subscribers (a recorder, the cockpit) get the current picture;
@@ -52,6 +59,7 @@ from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32, String, UInt8
@@ -67,6 +75,8 @@ from sim.track import TrackConfig
 MODES = ("realtime", "lockstep")
 INDEX_WAIT_S = 0.02  # lock-step: how long a Twist waits for its cmd_action index
 STILL_SPEED = 0.05  # m/s: below this the car counts as standing still (the real-time waiting rule)
+SERVICE_QUEUE = 256  # requests that may wait for reset/pause (the default depth of 10 dropped the rest)
+CMD_QUEUE = 100  # unread commands the lock-step sim keeps (one step each)
 
 
 def _stamp(msg_stamp, t_ns: int) -> None:
@@ -155,10 +165,14 @@ class SimNode(Node):
         self.pub_track = self.create_publisher(String, topics.TRACK_DESCRIPTION.name, profile(topics.TRACK_DESCRIPTION))
         # cmd_action first: senders publish the index before the Twist, and when both wait the executor
         # serves subscriptions in creation order, so the index is there when the Twist triggers a step.
-        self.create_subscription(UInt8, topics.CMD_ACTION.name, self._on_cmd_action, profile(topics.CMD_ACTION))
-        self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, profile(topics.CMD_VEL))
-        self.create_service(Trigger, "reset", self._on_reset)
-        self.create_service(SetBool, "pause", self._on_pause)
+        # A deeper reader queue than the senders' (compatible): a lock-step burst is stepped, not dropped.
+        deep = {name: QoSProfile(depth=CMD_QUEUE, reliability=ReliabilityPolicy.RELIABLE)
+                for name in (topics.CMD_ACTION.name, topics.CMD_VEL.name)}
+        self.create_subscription(UInt8, topics.CMD_ACTION.name, self._on_cmd_action, deep[topics.CMD_ACTION.name])
+        self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, deep[topics.CMD_VEL.name])
+        services = QoSProfile(depth=SERVICE_QUEUE, reliability=ReliabilityPolicy.RELIABLE)
+        self.create_service(Trigger, "reset", self._on_reset, qos_profile=services)
+        self.create_service(SetBool, "pause", self._on_pause, qos_profile=services)
 
     def _init_state(self) -> None:
         self.episode = -1
@@ -269,6 +283,9 @@ class SimNode(Node):
         self.last_command_wall = self.steady.now()
         if self.mode != "lockstep":
             return
+        if self.waiting_twist is not None:  # the one before never got its index: it steps first, decoded
+            earlier, self.waiting_twist = self.waiting_twist, None
+            self._lockstep_command(earlier)
         if self.pending_action is None and self.count_publishers(topics.CMD_ACTION.name) > 0:
             # The sender also publishes the index, on another topic with no ordering against this
             # one: give it INDEX_WAIT_S to arrive, then step with the Twist decoded.

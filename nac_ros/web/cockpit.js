@@ -325,6 +325,11 @@
       const tr = document.createElement("tr");
       const cell = (text, cls) => { const td = document.createElement("td"); td.textContent = text; if (cls) td.className = cls; tr.appendChild(td); };
       cell(b.name);
+      if (b.report) {  // nac-inspect's report beside the bag (nac-inspect --bag BAG writes BAG.inspect/)
+        const link = document.createElement("a");
+        link.href = b.report; link.target = "_blank"; link.textContent = "report"; link.className = "report";
+        tr.lastChild.append(" ", link);
+      }
       if (b.error) {
         cell(b.error, "error"); tr.lastChild.colSpan = 5;
       } else {

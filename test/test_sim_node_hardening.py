@@ -1,0 +1,143 @@
+"""sim_node under load: 100 concurrent resets from another process are all answered, a lock-step
+burst of Twists steps once per Twist, and resets neither leak memory (TrackEnv, 1000 resets) nor
+change the episode a seed gives (a reused world drives exactly like a fresh one)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
+from sim import car
+from sim.env import TrackEnv
+
+RESET_CLIENT = r"""
+import json, sys, time
+import rclpy
+from std_srvs.srv import Trigger
+n = int(sys.argv[1])
+rclpy.init(); node = rclpy.create_node("reset_storm")
+clients = [node.create_client(Trigger, "reset") for _ in range(n)]  # n callers, default QoS each
+for c in clients:
+    assert c.wait_for_service(timeout_sec=60)
+futures = [c.call_async(Trigger.Request()) for c in clients]  # all at once
+deadline = time.monotonic() + 90
+while not all(f.done() for f in futures) and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+answers = [f.result().message for f in futures if f.done() and f.result() is not None and f.result().success]
+print(json.dumps({"answered": len(answers), "messages": answers}), flush=True)
+"""
+
+BURST = r"""
+import json, sys, time
+import rclpy
+from geometry_msgs.msg import Twist
+from std_msgs.msg import String, UInt8
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
+n = int(sys.argv[1])
+rclpy.init(); node = rclpy.create_node("burst")
+twist_pub = node.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))  # as teleop / policy do
+action_pub = node.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
+steps = []
+node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: steps.append(json.loads(m.data)),
+                         profile(topics.EPISODE_STEP))
+deadline = time.monotonic() + 60
+while (twist_pub.get_subscription_count() < 1 or node.count_publishers(topics.EPISODE_STEP.name) < 1) \
+        and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.05)  # until the sim is matched both ways
+for _ in range(20):
+    rclpy.spin_once(node, timeout_sec=0.05)  # let the sim's reader of episode/step match too
+for i in range(n):  # straight + hold: the car stays put, so no episode ends in between
+    action_pub.publish(UInt8(data=4))
+    twist_pub.publish(Twist())
+deadline = time.monotonic() + 60
+while len(steps) < n and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+for _ in range(10):  # a few more spins: a step too many would show up here
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(json.dumps({"steps": len(steps), "actions": sorted({s["action"] for s in steps})}), flush=True)
+"""
+
+
+def _run(script: str, arg: int, env) -> dict:
+    out = subprocess.run([sys.executable, "-c", script, str(arg)], env=env, cwd=ROOT, capture_output=True,
+                         text=True, timeout=240)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _against_lockstep_sim(tmp_path, script: str, arg: int) -> dict:
+    """Run a client script against a fresh lock-step sim_node; the sim must stop cleanly after."""
+    env = ros_env()
+    log = tmp_path / "sim.log"
+    sim = start_node("sim_node", "mode:=lockstep", env=env, log=log)
+    try:
+        wait_for(lambda: log_has(log, "sim_node ready"), 120, "the sim to start")
+        return _run(script, arg, env)
+    finally:
+        assert stop(sim, signal.SIGINT) == 0
+
+
+def test_100_concurrent_resets_are_all_answered(tmp_path):
+    result = _against_lockstep_sim(tmp_path, RESET_CLIENT, 100)
+    assert result["answered"] == 100, result
+    episodes = sorted(int(m.split()[1]) for m in result["messages"])
+    assert episodes == list(range(1, 101))  # served one at a time, each a new episode
+
+
+def test_lockstep_burst_steps_once_per_twist(tmp_path):
+    result = _against_lockstep_sim(tmp_path, BURST, 50)
+    assert result == {"steps": 50, "actions": [4]}, result
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def test_rss_stays_flat_over_1000_resets():
+    env = TrackEnv(obs_mode="pixels")
+    try:
+        for i in range(100):
+            env.reset(seed=i)  # warm up: the world, the renderer's buffers, the allocator's pools
+        start = _rss_mb()
+        for i in range(100, 1100):
+            env.reset(seed=i)
+        grown = _rss_mb() - start
+    finally:
+        env.close()
+    # rebuilding the world on every reset grew 0.30 MB per reset (300 MB here); now a few MB in all
+    assert grown < 10.0, f"RSS grew {grown:.1f} MB over 1000 resets"
+
+
+def _episode(env: TrackEnv, seed: int, steps: int = 60) -> list:
+    env.reset(seed=seed)
+    actions = np.random.default_rng(7).integers(0, 9, size=steps)
+    trace = []
+    for a in actions:
+        obs, reward, term, trunc, _ = env.step(int(a))
+        trace.append((env.car_pose(), float(reward), obs.tobytes()))
+        if term or trunc:
+            break
+    return trace
+
+
+def test_a_reset_world_drives_exactly_like_a_fresh_one():
+    fresh = TrackEnv(obs_mode="pixels")
+    used = TrackEnv(obs_mode="pixels")
+    try:
+        reference = _episode(fresh, 5)
+        for seed in (0, 1, 2):
+            _episode(used, seed, steps=30)  # crashes and contacts in earlier episodes
+        assert _episode(used, 5) == reference
+        used.world._car_loads = car.CAR_LOADS_PER_WORLD  # the next reset rebuilds the whole world
+        assert _episode(used, 5) == reference
+        assert used.world._car_loads == 1
+    finally:
+        fresh.close()
+        used.close()
