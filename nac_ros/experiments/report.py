@@ -167,8 +167,9 @@ def plot_bars(exp: Experiment, results: dict[str, CellResult], path: Path, title
         ax.set_yticks(range(len(summaries)), [s.label for s in summaries], fontsize=8)
         ax.invert_yaxis()
         seeds = max((len(s.final) for s in summaries), default=0)
-        ax.set_title(f"{cond.name} demonstrations{title_suffix}, {seeds} seeds", fontsize=9)
-        ax.set_xlabel("greedy return after the demonstrations (dotted: demonstrations)", fontsize=8)
+        ax.set_title(f"{cond.name} imperfect demonstrations{title_suffix}, {seeds} seeds", fontsize=9)
+        ax.set_xlabel("greedy return after the demonstrations\n(bar: mean, 95 % interval; dots: seeds; "
+                      "dotted: demonstrations)", fontsize=8)
         ax.tick_params(labelsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
