@@ -11,7 +11,7 @@ import pytest
 from nac_ros.cli import demos as demos_cli
 from nac_ros.cli import gridworld as gridworld_cli
 from nac_ros.cli import train as train_cli
-from nac_ros.experiments.grid import EXPERIMENTS, PRESETS, build_grid
+from nac_ros.experiments.grid import ESTIMATOR_LEVELS, ESTIMATOR_VARIANTS, EXPERIMENTS, PRESETS, build_grid
 from nac_ros.experiments.report import mean_ci, mean_std_curve, t95
 from rosgraph import ROOT
 
@@ -30,17 +30,19 @@ def test_quick_grid_covers_the_papers_experiments_once_per_cell(tmp_path):
     seeds = PRESETS["quick"].seeds
     # 8 methods with demos + 3 without (Fig. 3); 3 methods x 3 more imperfection levels; 3 x 2 more amounts;
     # 6 methods with speed^2; 6 with human-like demos: the expert bag's cells are shared, not repeated
-    assert len(grid.cells) == (11 + 9 + 6 + 6 + 6) * seeds
+    study = [c for c in grid.cells if c.variant]  # the estimator study: its own bags and seeds
+    assert len(study) == len(ESTIMATOR_VARIANTS) * len(ESTIMATOR_LEVELS) * PRESETS["quick"].study_seeds
+    assert len(grid.cells) - len(study) == (11 + 9 + 6 + 6 + 6) * seeds
     assert len({c.id for c in grid.cells}) == len(grid.cells)
     shared = [e.name for e in grid.experiments if any(c.id == "expert_3000-nac-s0" for c in e.cells)]
     assert shared == ["baselines", "imperfect", "amount"]
-    assert sorted(grid.bags) == ["expert_1500", "expert_300", "expert_3000", "human_3000", "p30_3000", "p50_3000",
-                                 "p80_3000"]
+    assert sorted(grid.bags) == ["expert_1500", "expert_300", "expert_3000", "expert_3000_d1", "human_3000",
+                                 "p30_3000", "p30_3000_d1", "p50_3000", "p50_3000_d1", "p80_3000"]
     assert grid.bags["p80_3000"].corrupt == 0.8 and grid.bags["human_3000"].style == "human-like"
     # every command is one the real CLIs accept, with the cell's budget and seed
     for c in grid.cells:
         args = train_cli.build_parser().parse_args(c.command(tmp_path / "bags" / c.bag, tmp_path / c.id)[1:])
-        assert args.seed == c.seed and args.online_steps == 2000 and args.obs == "state"
+        assert args.seed == c.seed and args.online_steps == (0 if c.variant else 20_000) and args.obs == "state"
         assert args.from_scratch == c.from_scratch
         assert args.pretrain_steps == (None if c.from_scratch else 5000)
         assert args.reward == ("speed2" if c.bag == "expert_3000" and c.reward == "speed2" else "bag")
@@ -226,17 +228,22 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     out = tmp_path / "dry"
     res = nac_repro("--preset", "quick", "--out", out, "--dry-run", timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
-    grid = build_grid(PRESETS["quick"])
+    from nac_ros.experiments.d3rlpy_peer import have_d3rlpy
+
+    grid = build_grid(PRESETS["quick"], peers=have_d3rlpy())  # the d3rlpy peers when the extra is installed
     lines = [shlex.split(line) for line in res.stdout.splitlines() if line.startswith("nac-")]
     demos = [a for a in lines if a[0] == "nac-demos"]
     trains = [a for a in lines if a[0] == "nac-train"]
-    assert len(demos) == len(grid.bags) and len(trains) == len(grid.cells)
+    peers = [a for a in lines if a[0] == "nac-d3rlpy"]
+    assert len(demos) == len(grid.bags) and len(trains) + len(peers) == len(grid.cells)
+    assert len(peers) == sum(c.method.startswith("d3rlpy_") for c in grid.cells)
     assert [a for a in lines if a[0] == "nac-gridworld"] == [grid.gridworld.command(out / "cells" / "minecraft")]
     assert f"{len(grid.bags)} bags, {len(grid.cells) + 1} cells" in res.stdout
     for a in trains:
         args = train_cli.build_parser().parse_args(a[1:])
         assert args.obs == "state" and str(args.out).startswith(str(out / "cells"))
-    assert sorted(train_cli.build_parser().parse_args(a[1:]).seed for a in trains) == sorted(c.seed for c in grid.cells)
+    assert sorted(train_cli.build_parser().parse_args(a[1:]).seed for a in trains) == \
+        sorted(c.seed for c in grid.cells if not c.method.startswith("d3rlpy_"))
     for a in demos:
         demos_cli.build_parser().parse_args(a[1:])
     assert not out.exists()  # nothing ran
