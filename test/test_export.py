@@ -199,3 +199,13 @@ def test_policy_node_imports_onnxruntime_only_for_an_onnx_checkpoint():
     loaded = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
                                 timeout=120, check=True).stdout.split())
     assert "onnxruntime" not in loaded and "nac_ros.learning.export" not in loaded and "onnx" not in loaded
+
+
+def test_the_spec_knows_every_crop_rule_the_camera_pipeline_has():
+    """learning/ may not import bags/: the spec's rule texts are kept beside images.IMAGE_FITS, checked here."""
+    from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
+    from nac_ros.learning.export import FIT_RULES, export_policy
+    import inspect
+
+    assert set(FIT_RULES) == set(IMAGE_FITS)
+    assert inspect.signature(export_policy).parameters["image_fit"].default == DEFAULT_IMAGE_FIT
