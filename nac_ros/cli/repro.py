@@ -103,7 +103,7 @@ def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = N
         return {"id": cell.id, "status": bag_status["status"], "why": f"bag {bag_status['id']} {bag_status['status']}"}
     if (root / STOP_FILE).exists():
         return {"id": cell.id, "status": "stopped"}
-    if (out / "cell.json").exists() and json.loads((out / "cell.json").read_text()).get("status") == "never":
+    if (out / "cell.json").exists() and json.loads((out / "cell.json").read_text()).get("status") == "done":
         return {"id": cell.id, "status": "cached"}
     cmd = cell.argv(root)
     if isinstance(cell, GridworldCell):
