@@ -164,9 +164,10 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
     page, errors = open_page(browser, graph["url"])
 
     # Connected but nobody drives: the page sends straight+hold and the sim waits (no steps).
-    time.sleep(2.0)
+    t_open = time.time()
+    wait_for(lambda: len(watcher.events("action", since=t_open)) >= 3, 60, "the page's periodic commands")
     t_idle = time.time()
-    time.sleep(2.0)
+    time.sleep(2.0)  # the window in which nothing may happen (an absence has no event to wait for)
     assert watcher.events("step", since=t_idle) == [], "the sim stepped while nobody drove"
     idle_actions = {e["data"] for e in watcher.events("action", since=t_idle)}
     assert idle_actions == {NEUTRAL}, idle_actions
@@ -186,7 +187,7 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
     assert camera_pixels(page) != before, "the camera image did not change while driving"
 
     # Released: the throttle goes neutral (straight+hold) at once and stays there.
-    time.sleep(1.5)
+    wait_for(lambda: len(watcher.events("action", since=t_up + 0.3)) >= 6, 30, "6 commands after the release")
     after = watcher.events("action", since=t_up + 0.3)
     assert after and {e["data"] for e in after} == {NEUTRAL}, after
     assert page.evaluate("cockpit.state.command.action") == NEUTRAL
@@ -206,7 +207,7 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
     assert re.fullmatch(r"teleop-\d{8}-\d{6}(-\d+)?", name), name
     drive_pattern(page, 20.0)
     page.keyboard.down("Space")
-    time.sleep(1.0)
+    wait_for(lambda: page.evaluate("Math.abs(cockpit.state.odom.speed) < 0.05"), 30, "the car to stop")
     page.keyboard.up("Space")
     steps_shown = page.evaluate("cockpit.state.recording.steps")
     assert steps_shown > 20, steps_shown
@@ -267,9 +268,10 @@ def test_reset_pause_and_sigterm_while_recording(browser, graph):
     new_episode = int(reset["message"].split()[1])
     t_reset = time.time()
     page.keyboard.down("ArrowUp")
-    time.sleep(0.8)
+    time.sleep(0.8)  # held for 0.8 s: the input, not a synchronisation
     page.keyboard.up("ArrowUp")
-    time.sleep(0.5)
+    wait_for(lambda: [e for e in watcher.events("step", since=t_reset) if e["episode"] == new_episode], 30,
+             "the new episode's steps")
     steps = [e for e in watcher.events("step", since=t_reset) if e["episode"] == new_episode]
     assert steps and steps[0]["step"] == 0 and steps[0]["linear_x"] == pytest.approx(actions.SPEED_STEP)
     assert steps[0]["action"] == ACCELERATE

@@ -62,10 +62,14 @@ def test_make_demo_command_trains_on_the_bundled_bag(tmp_path):
     assert results["method"] == "nac" and results["obs"] == "state" and results["seed"] == 0
     assert round(results["demonstrations"]["mean_return"]) == 159  # README: "against the demonstrations' 159"
     assert np.isfinite(results["final_eval"]["mean_return"]) and results["final_eval"]["episodes"] == 2
-    # the quick preset's budget the README states: 5000 updates on the demos, then 2000 environment steps
+    # the quick preset's budget the README states: 5000 updates on the demos, then 20 000 environment steps
+    # in 2 environment processes, 20 greedy episodes per evaluation every 2500
     from nac_ros.learning.config import train_preset
     quick = train_preset("quick", "state", "nac")
-    assert (quick.pretrain_updates, quick.online_steps) == (5000, 2000)
+    assert (quick.pretrain_updates, quick.online_steps, quick.num_envs) == (5000, 20_000, 2)
+    assert (quick.eval_episodes, quick.eval_interval) == (20, 2500)
+    readme = (ROOT / "README.md").read_text()
+    assert "5000 updates on the demos, then\n20 000 environment steps" in readme
     assert (out / "learning_curve.png").stat().st_size > 10_000
 
 
