@@ -14,12 +14,13 @@ from typing import IO
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# ROS domain ids valid on Linux: 0-101 and 215-232. 0 is what every ROS user without ROS_DOMAIN_ID
-# gets and 42 is the Makefile's default, so neither is handed out. Tests and benchmarks take a domain
+# ROS domain ids 0-101 (215-232 are valid on Linux too, but Fast DDS runs out of ports there with a few
+# participants: "Calculated port number is too high", seen in the suite). 0 is what every ROS user
+# without ROS_DOMAIN_ID gets and 42 is the Makefile's default, so neither is handed out. Tests and benchmarks take a domain
 # through lease_domain(): an exclusive lock file per id, held while the domain is in use, so two runs
 # at once (two sessions, a test beside a benchmark) never share one.
 RESERVED_DOMAINS = frozenset({0, 42})
-DOMAIN_IDS = tuple(d for d in (*range(0, 102), *range(215, 233)) if d not in RESERVED_DOMAINS)
+DOMAIN_IDS = tuple(d for d in range(0, 102) if d not in RESERVED_DOMAINS)
 LOCK_DIR = Path(tempfile.gettempdir())
 
 

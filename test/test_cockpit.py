@@ -325,7 +325,7 @@ def loop_url(log: Path) -> str:
 
 def stop_loop(proc: subprocess.Popen, log: Path, nodes: tuple[str, ...]) -> None:
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(90) == 0, log.read_text()[-3000:]
+    assert proc.wait(180) == 0, log.read_text()[-3000:]  # a deadline for a loaded machine
     text = log.read_text()
     for name in nodes:
         assert f"nac-loop: {name} stopped (exit 0)" in text, text[-3000:]

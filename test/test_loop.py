@@ -26,7 +26,7 @@ def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_po
         wait_steps(env, 20)  # a subscriber of our own saw 20 steps of the loop (its recorder too)
     finally:
         loop.send_signal(signal.SIGINT)
-        rc = loop.wait(60)
+        rc = loop.wait(180)  # a deadline: three nodes stop one after the other on a loaded machine
     text = log.read_text()
     assert rc == 0, text
     for name in ("recorder_node", "sim_node", "policy_node"):

@@ -1,6 +1,7 @@
 """nac-repro: the experiment grid, its statistics, and real tiny runs (serial, resumed, through Ray)."""
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -238,7 +239,8 @@ def test_dry_run_prints_every_command_and_runs_nothing(tmp_path):
     assert len(demos) == len(grid.bags) and len(trains) + len(peers) == len(grid.cells)
     assert len(peers) == sum(c.method.startswith("d3rlpy_") for c in grid.cells)
     assert [a for a in lines if a[0] == "nac-gridworld"] == [grid.gridworld.command(out / "cells" / "minecraft")]
-    assert f"{len(grid.bags)} bags, {len(grid.cells) + 1} cells" in res.stdout
+    counted = re.search(r"(\d+) bags, (\d+) cells", res.stdout)
+    assert counted and (int(counted.group(1)), int(counted.group(2))) == (len(demos), len(lines) - len(demos))
     for a in trains:
         args = train_cli.build_parser().parse_args(a[1:])
         assert args.obs == "state" and str(args.out).startswith(str(out / "cells"))

@@ -16,7 +16,7 @@ lease = rosgraph.lease_domain(); print(lease.domain_id, flush=True); sys.stdin.r
 
 def test_domains_are_valid_and_skip_the_default_and_the_makefiles():
     assert 0 not in DOMAIN_IDS and 42 not in DOMAIN_IDS
-    assert all(0 < d <= 101 or 215 <= d <= 232 for d in DOMAIN_IDS)
+    assert all(0 < d <= 101 for d in DOMAIN_IDS)
 
 
 def test_a_held_domain_is_never_handed_out_again_until_released(tmp_path, monkeypatch, ros_domain):
