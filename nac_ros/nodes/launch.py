@@ -123,7 +123,10 @@ class Launcher:
 def run_until_interrupted(launcher: Launcher, poll_s: float = 0.2) -> int:
     """Block until Ctrl-C / SIGTERM (exit 0 after a clean stop) or until a node dies (exit 1)."""
     stop = threading.Event()
+    # Both signals get a handler of ours: a process started in the background of a non-interactive shell
+    # inherits SIGINT ignored, and Python then never raises KeyboardInterrupt (seen in CI-like runs).
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    previous_int = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
         while not stop.is_set():
             dead = launcher.exited()
@@ -136,4 +139,5 @@ def run_until_interrupted(launcher: Launcher, poll_s: float = 0.2) -> int:
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
     return 0
