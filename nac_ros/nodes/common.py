@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import signal
 import sys
 from collections.abc import Callable, Iterable, Sequence
 
@@ -89,7 +90,11 @@ def run_node(
     DDS binds loopback only unless lifted (nac_ros/nodes/dds: ``-p dds_network:=true`` or
     ``NAC_ROS_DDS=network``). ``-h`` / ``--help`` prints ``usage`` (default: the node module's docstring) and returns 0 without
     starting anything. rclpy's own signal handlers turn SIGINT and SIGTERM into a context shutdown,
-    which ends ``spin`` with ExternalShutdownException (or KeyboardInterrupt); either way we clean up.
+    which ends ``spin`` (ExternalShutdownException, or RCLError from the next wait set); either way we
+    clean up. Python's own SIGINT handler is replaced by one that only notes the signal (rclpy's C
+    handler chains to it): its KeyboardInterrupt would otherwise surface wherever the main thread
+    happens to be, e.g. inside a message conversion as pybind11's "Unable to convert call argument"
+    RuntimeError, and the node would exit 1 on an ordinary Ctrl-C (seen in CI, cockpit_node and policy_node).
     """
     argv = list(sys.argv if args is None else args)
     if wants_help(argv):
@@ -97,11 +102,17 @@ def run_node(
         return 0
     # Before rclpy.init: the rmw reads the DDS profile and discovery range from the environment.
     apply_dds_defaults(os.environ, network=wants_network(argv))
+    stop_signals: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, _frame: stop_signals.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         rclpy.init(args=ros_args_with_defaults(argv, param_defaults or {}))
     except (RCLError, UnknownROSArgsError) as exc:  # e.g. a malformed `--ros-args -p name:=value`
         print(f"error: bad ROS arguments: {exc} (see --help)", file=sys.stderr)
         return 2
+    if stop_signals:  # stopped before rclpy's handlers were in place: nothing started, nothing to clean
+        rclpy.try_shutdown()
+        return 0
     node: Node | None = None
     try:
         try:
@@ -111,17 +122,19 @@ def run_node(
             return 2
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RCLError:
-        # A signal can shut the context down between two spins; rclpy then fails to build its wait
-        # set ("the given context is not valid"). That is the same clean stop, not an error.
-        if node is None or node.context.ok():
+        pass  # KeyboardInterrupt: a node's own quit (teleop_node's q key)
+    except Exception:
+        # A signal shuts the context down between two spins; rclpy then fails to build its wait set
+        # ("the given context is not valid") or to take a message. That is the same clean stop.
+        if not stop_signals and (node is None or node.context.ok()):
             raise
     finally:
         if node is not None:
             if on_shutdown is not None:
-                on_shutdown(node)
+                on_shutdown(node)  # a second Ctrl-C is only noted: it cannot cut a bag's close short
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     # A node that stopped itself on an error (recorder_node on a full disk) sets exit_status.
     return int(getattr(node, "exit_status", 0))
