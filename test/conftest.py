@@ -1,4 +1,6 @@
 """Fixtures shared by the test modules."""
+import warnings
+
 import pytest
 
 
@@ -32,4 +34,9 @@ def ros_domain():
         yield lease.domain_id
     finally:
         rosgraph._current = None
+        # A node the test did not stop would go on publishing into whichever test leases the domain next
+        # (lease_domain skips a domain in use, but a straggler can also start late): reap it, and say so.
+        left = rosgraph.reap_domain(lease.domain_id)
         lease.release()
+        if left:
+            warnings.warn(f"the test left {len(left)} process(es) on ROS domain {lease.domain_id}, killed: {left}")

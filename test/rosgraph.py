@@ -52,9 +52,43 @@ def lease_domain() -> DomainLease:
         except OSError:
             f.close()
             continue
+        if processes_on_domain(domain):  # a process a finished test left behind still talks on it
+            f.close()
+            continue
         _next_start = i + 1  # the next lease moves on: a straggler of the last test meets nobody
         return DomainLease(domain, f)
     raise RuntimeError(f"no free ROS domain id: all {len(DOMAIN_IDS)} lock files in {LOCK_DIR} are held")
+
+
+def processes_on_domain(domain: int) -> list[tuple[int, str]]:
+    """Live processes started with ``ROS_DOMAIN_ID=<domain>`` in their environment: (pid, command line).
+    A lock file says who leased a domain; this says who still uses it (a node a test failed to stop)."""
+    needle = f"ROS_DOMAIN_ID={domain}".encode()
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if needle in (entry / "environ").read_bytes().split(b"\0"):
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+                if cmd:  # a zombie has none: it is gone, only not yet reaped
+                    found.append((int(entry.name), cmd))
+        except OSError:  # exited meanwhile, or not ours to read
+            continue
+    return found
+
+
+def reap_domain(domain: int, grace_s: float = 10.0) -> list[str]:
+    """Wait up to ``grace_s`` for the processes on ``domain`` to exit, SIGKILL the rest; their command lines."""
+    deadline = time.monotonic() + grace_s
+    while (left := processes_on_domain(domain)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for pid, _ in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    return [cmd[:200] for _, cmd in left]
 
 
 def current_domain() -> int:

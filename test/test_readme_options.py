@@ -192,8 +192,6 @@ def tmux(*args: str) -> str:
     return subprocess.run(["tmux", *args], check=True, capture_output=True, text=True).stdout
 
 
-@pytest.mark.skip(reason="fails in the full suite (2 of 2 .ci/run runs on 2026-12-16: the set-point never reaches "
-                         "1.5 within 30 s), passes alone; left for issue 17 to find the interaction")
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux not installed (.ci/run installs it)")
 def test_teleop_space_brakes(tmp_path):
     """teleop_node (README): space brakes. After a few accelerate ticks, space sends the brake action and
@@ -211,14 +209,17 @@ def test_teleop_space_brakes(tmp_path):
         tmux("new-session", "-d", "-s", session, "-x", "160", "-y", "10", "-c", str(ROOT), cmd)
         wait_for(lambda: "set-point" in tmux("capture-pane", "-p", "-t", session), 60, "teleop status line")
 
-        def press_until(key: str, setpoint: str, what: str) -> None:
+        def press_until(key: str, reached, what: str) -> None:
             def pressed():  # a terminal repeats a held key; here one key press per poll until it shows
                 tmux("send-keys", "-t", session, key)
-                return re.search(rf"set-point\s+{re.escape(setpoint)} m/s", tmux("capture-pane", "-p", "-t", session))
+                shown = re.findall(r"set-point\s+([0-9.]+) m/s", tmux("capture-pane", "-p", "-t", session))
+                return shown and reached(float(shown[-1]))
             wait_for(pressed, 30, what, interval=0.25)
 
-        press_until("w", "1.5", "accelerate to 1.5 m/s")
-        press_until("Space", "0.0", "brake to 0 m/s with space")
+        # "at least": the set-point climbs 0.5 m/s a tick (5 Hz) while w is held, so any one value is on the
+        # screen for 0.2 s only, and a poll on a loaded machine missed exactly 1.5 (2 of 2 full-suite runs)
+        press_until("w", lambda v: v >= 1.5, "accelerate to at least 1.5 m/s")
+        press_until("Space", lambda v: v == 0.0, "brake to 0 m/s with space")
         tmux("send-keys", "-t", session, "q")
         wait_for(lambda: session not in subprocess.run(["tmux", "ls"], capture_output=True, text=True).stdout, 15,
                  "teleop exit")

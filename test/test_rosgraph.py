@@ -22,6 +22,7 @@ def test_domains_are_valid_and_skip_the_default_and_the_makefiles():
 def test_a_held_domain_is_never_handed_out_again_until_released(tmp_path, monkeypatch, ros_domain):
     # In a lock folder of its own: taking every domain of /tmp would starve the sessions running beside.
     monkeypatch.setattr(rosgraph, "LOCK_DIR", tmp_path)
+    monkeypatch.setattr(rosgraph, "processes_on_domain", lambda domain: [])  # the lock files alone here
     holders = [subprocess.Popen([sys.executable, "-c", HOLD, str(ROOT / "test"), str(tmp_path)],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(3)]
     try:
@@ -47,3 +48,27 @@ def test_a_held_domain_is_never_handed_out_again_until_released(tmp_path, monkey
     # a domain whose holder exited is free again
     assert held <= {lease_domain().domain_id for _ in range(len(DOMAIN_IDS))}
     assert ros_env()["ROS_DOMAIN_ID"] == str(ros_domain) == str(rosgraph.current_domain())
+
+
+def test_a_domain_with_a_live_process_on_it_is_skipped_and_reaped(tmp_path, monkeypatch):
+    """A node a finished test failed to stop still talks on its domain: lease_domain passes over it, and
+    reap_domain (the fixture's teardown) kills it."""
+    monkeypatch.setattr(rosgraph, "LOCK_DIR", tmp_path)
+    domain = DOMAIN_IDS[-1]
+    straggler = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"],
+                                 env={"ROS_DOMAIN_ID": str(domain), "PATH": "/usr/bin:/bin"})
+    try:
+        rosgraph.wait_for(lambda: rosgraph.processes_on_domain(domain), 30, "the straggler's environment")
+        monkeypatch.setattr(rosgraph, "_next_start", len(DOMAIN_IDS) - 1)
+        lease = lease_domain()
+        assert lease.domain_id != domain
+        lease.release()
+        assert rosgraph.reap_domain(domain, grace_s=0.5) == [f"{sys.executable} -c import time; time.sleep(120)"]
+        assert straggler.wait(10) == -9
+    finally:
+        straggler.kill()
+        straggler.wait()
+    monkeypatch.setattr(rosgraph, "_next_start", len(DOMAIN_IDS) - 1)
+    lease = lease_domain()
+    assert lease.domain_id == domain  # free again once its process is gone
+    lease.release()
