@@ -34,6 +34,15 @@ def test_target_soft_v_hat_is_the_target_networks_soft_value():
     assert np.abs(g - g_one).max() > 0.01
 
 
+@pytest.mark.parametrize("w", [0.0, 0.25, 1.0])
+def test_mix_v_hat_weighs_the_two_targets(w):
+    g, _ = grad(L.nac_loss, batch(**B2), nac_v_hat="mix", nac_v_hat_mix=w)
+    qh = q_hat_np("soft")
+    one = qh + ALPHA * h_np(QT)[np.array(B2["obs"])]
+    soft = v_np(QT)[np.array(B2["obs"])]
+    np.testing.assert_allclose(g, nac_reference(qh, (1 - w) * one + w * soft), rtol=1e-5, atol=1e-7)
+
+
 def test_expectation_identity_behind_target_soft():
     q = QT
     assert (pi_np(q) * q).sum(-1) + ALPHA * h_np(q) == pytest.approx(v_np(q), rel=1e-9)

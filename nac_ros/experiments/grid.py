@@ -31,6 +31,7 @@ EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft
 ESTIMATOR_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "paper": ("nac", ("nac_v_hat=one_sample", "nac_n_step=1", "nac_actor_scale=one", "target_tau=0", "alpha=0.1")),
     "target_soft": ("nac", ("nac_v_hat=target_soft",)),
+    "mix_half": ("nac", ("nac_v_hat=mix", "nac_v_hat_mix=0.5")),  # half of each: added after the first study
     "n_step_10": ("nac", ("nac_v_hat=one_sample", "nac_n_step=10")),
     "inv_alpha": ("nac", ("nac_v_hat=one_sample", "nac_actor_scale=inv_alpha")),
     "polyak": ("nac", ("nac_v_hat=one_sample", "target_tau=0.005")),

@@ -17,8 +17,9 @@ NETWORKS = ("cnn", "mlp", "table")
 OPTIMIZERS = ("adam", "sgd")
 # NAC's critic target V̂(s) (nac_ros/learning/targets.py; docs/LEARNING.md, the estimator study):
 # one_sample: Q̂(s,a) + alpha H(pi_Q'(.|s)), the paper's eq. 11 with the sampled action standing in for the
-#   expectation; target_soft: V_Q'(s), that expectation taken exactly through the target network.
-V_HAT_ESTIMATORS = ("one_sample", "target_soft")
+#   expectation; target_soft: V_Q'(s), that expectation taken exactly through the target network;
+# mix: (1 - w) one_sample + w target_soft, w = nac_v_hat_mix.
+V_HAT_ESTIMATORS = ("one_sample", "target_soft", "mix")
 ACTOR_SCALES = ("one", "inv_alpha")  # NAC's actor term as in eq. 9 (1) or in the appendix's derivation (1/alpha)
 
 
@@ -54,6 +55,7 @@ class LearnerConfig:
     epsilon: float = 0.01  # epsilon-greedy for Q methods while finetuning (paper: constant 0.01)
     # --- method-specific
     nac_v_hat: str = "one_sample"  # NAC / NAC+IS critic target, one of V_HAT_ESTIMATORS
+    nac_v_hat_mix: float = 0.5  # nac_v_hat "mix": the weight of target_soft (1 - it: of one_sample)
     nac_n_step: int = 1  # NAC / NAC+IS: Q̂ (and the V̂ built on it) from n-step returns of the stored trajectory
     nac_actor_scale: str = "one"  # one of ACTOR_SCALES
     is_clip: float = 10.0  # c in beta = min(pi_Q/mu, c) (NAC+IS)
@@ -87,6 +89,7 @@ class LearnerConfig:
         need(self.network in NETWORKS, "network", f"must be one of {NETWORKS}")
         need(self.optimizer in OPTIMIZERS, "optimizer", f"must be one of {OPTIMIZERS}")
         need(self.nac_v_hat in V_HAT_ESTIMATORS, "nac_v_hat", f"must be one of {V_HAT_ESTIMATORS}")
+        need(0 <= self.nac_v_hat_mix <= 1, "nac_v_hat_mix", "must be in [0, 1]")
         need(self.nac_actor_scale in ACTOR_SCALES, "nac_actor_scale", f"must be one of {ACTOR_SCALES}")
         need(0 <= self.target_tau <= 1, "target_tau", "must be in [0, 1] (0: hard copies every target_update_interval)")
         need(self.alpha > 0, "alpha", "must be > 0")

@@ -35,7 +35,7 @@ def nac_loss(batch: Batch, q_net: nn.Module, target_net: nn.Module, cfg: Learner
         q_hat = targets.nstep_q_hat(batch, target_net, cfg.alpha, "soft")
     else:
         q_hat = targets.q_hat(batch, target_net, cfg.gamma, cfg.alpha, "soft")
-    v_hat = targets.v_hat(batch, q_hat, target_net, cfg.alpha, cfg.nac_v_hat)
+    v_hat = targets.v_hat(batch, q_hat, target_net, cfg.alpha, cfg.nac_v_hat, cfg.nac_v_hat_mix)
     td = (q_sa - q_hat).detach()
     # The one difference from soft Q: "- v_q" in the actor's first factor (the normalisation, sec. 3.2).
     # The appendix's derivation carries a factor 1/alpha on it (nac_actor_scale = "inv_alpha").

@@ -11,6 +11,8 @@
            = V_Q'(s)                          "target_soft": the same expectation plus entropy taken
                                               exactly, through the target network's Q'(s, .)
                                               (E_{pi_Q'}[Q'(s, a)] + alpha H(pi_Q') = V_Q'(s)).
+           = (1 - w) one_sample + w target_soft  "mix": the critic learns the demonstrations' returns in
+                                              part (one_sample) and the target's own value in part.
   n-step    Q̂(s, a) = sum_{k<m} gamma^k r_{t+k} + gamma^m V_Q'(s_{t+m})  (m = n, or fewer at an episode end)
 
 Targets are computed without gradient: the losses treat them as constants.
@@ -69,15 +71,18 @@ def nstep_q_hat(batch: Batch, target_net: nn.Module, alpha: float, kind: str = "
 
 @torch.no_grad()
 def v_hat(batch: Batch, q_hat_sa: torch.Tensor, target_net: nn.Module, alpha: float,
-          estimator: str = "one_sample") -> torch.Tensor:
+          estimator: str = "one_sample", mix: float = 0.5) -> torch.Tensor:
     """V̂(s), by ``estimator`` (see the module docstring): ``one_sample`` Q̂(s, a) + alpha H(pi_Q'(.|s)),
-    ``target_soft`` V_Q'(s)."""
+    ``target_soft`` V_Q'(s), ``mix`` (1 - mix) one_sample + mix target_soft."""
     q_target = target_net(batch.obs)
+    one_sample = q_hat_sa + alpha * soft_entropy(q_target, alpha)
     if estimator == "one_sample":
-        return q_hat_sa + alpha * soft_entropy(q_target, alpha)
+        return one_sample
     if estimator == "target_soft":
         return soft_value(q_target, alpha)
-    raise ValueError(f"V̂ estimator must be 'one_sample' or 'target_soft', got {estimator!r}")
+    if estimator == "mix":
+        return (1.0 - mix) * one_sample + mix * soft_value(q_target, alpha)
+    raise ValueError(f"V̂ estimator must be 'one_sample', 'target_soft' or 'mix', got {estimator!r}")
 
 
 @torch.no_grad()
