@@ -47,7 +47,7 @@ gridworld-maps: venv
 
 gridworld-phase: venv
 	$(BIN)/nac-gridworld --phase-diagram --default-map --map sim/maps/gen1000_000.txt sim/maps/gen1000_005.txt \
-		--seeds 1 --gammas 0.5,0.6,0.7 --alpha-scales 0.5,1,2 --steps 2500,5000,10000 --jobs 2 --out runs/gridworld-phase
+		--seeds 3 --gammas 0.5,0.6,0.7 --alpha-scales 0.5,1,2 --steps 2500,5000,10000 --jobs 2 --out runs/gridworld-phase
 
 # Copies the three grid-world runs' figures and tables into docs/results/gridworld/ (committed).
 gridworld-results: gridworld gridworld-maps gridworld-phase
