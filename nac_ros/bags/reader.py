@@ -29,6 +29,13 @@ Camera images may be ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage`` (J
 mono8 frame by nac_ros/bags/images.py's rule (``image_fit``, default ``center_crop``), the same rule
 policy_node applies to live images.
 
+Memory. Each frame is decoded once, straight into one array preallocated for all the bags of a read
+(one row per camera message, from the bags' metadata; the rows of re-sent frames are never touched,
+so the OS never backs them), and that array is then put in replay slot order in place: the episodes'
+``observations`` are consecutive views of it, which ``ReplayBuffer.from_episodes(..., release=True)``
+adopts as its frame store instead of copying. Topics a read does not use are not decoded (no images
+for ``obs="state"``, no odometry for lossless ``pixels`` with the bag's reward).
+
 Every problem is a :class:`BagError` whose message starts with the bag's path.
 """
 from __future__ import annotations
@@ -105,7 +112,9 @@ class BagTopics:
 @dataclass
 class DemoDataset:
     """The episodes of one or more bags, with statistics taken when it was read: they stay valid when
-    the episodes are moved into a replay buffer (``ReplayBuffer.from_episodes(..., release=True)``)."""
+    the episodes are moved into a replay buffer (``ReplayBuffer.from_episodes(..., release=True)``).
+    ``read_bags`` gives the episodes' observations as consecutive rows of one array (module docstring,
+    "Memory")."""
 
     episodes: list[Episode]
     obs_mode: str
@@ -188,15 +197,15 @@ def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topi
              image_size: int = 84, image_fit: str = DEFAULT_IMAGE_FIT) -> tuple[list[Episode], dict | None, dict[str, int]]:
     """Episodes of one bag, its track description (or None), and how many step records were dropped
     for want of their observation, by reason."""
-    path = Path(path)
-    if obs not in OBS_MODES:
-        raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
-    if reward not in REWARD_SOURCES:
-        raise ValueError(f"reward must be one of {REWARD_SOURCES}, got {reward!r}")
-    check_fit(image_fit)  # images.IMAGE_FITS: the crop/resize rule policy_node applies too
-    reader = _open(path)
+    data = read_bags([path], obs=obs, reward=reward, topics=topics, image_size=image_size, image_fit=image_fit)
+    return data.episodes, data.track_description, data.dropped
+
+
+def _read_guarded(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int,
+                  image_fit: str, store: _Observations):
+    """:func:`_read` with every failure turned into one :class:`BagError` naming the bag."""
     try:
-        return _read(reader, path, obs, reward, topics, image_size, image_fit)
+        return _read(reader, path, obs, reward, names, image_size, image_fit, store)
     except BagError:
         raise
     except Exception as exc:  # a truncated chunk or a message that does not deserialize
@@ -204,18 +213,17 @@ def read_bag(path: str | Path, *, obs: str = "pixels", reward: str = "bag", topi
             raise BagError(f"{path}: corrupt bag: a chunk fails its CRC check (flipped bytes?); refusing to "
                            f"read altered data") from exc
         raise BagError(f"{path}: cannot read messages: {type(exc).__name__}: {exc}") from exc
-    finally:
-        reader.close()
 
 
-def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int, image_fit: str):
+def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics, image_size: int, image_fit: str,
+          store: _Observations):
     present = _check_topics(reader, path, obs, reward, names)
-    decoded = _collect(reader, path, names, names.episode_step in present, image_size, image_fit)
-    ctx = _Context(path, obs, reward, decoded.images, decoded.odoms, _track_of(decoded.description, path))
+    decoded = _collect(reader, path, names, names.episode_step in present, obs, reward, image_size, image_fit, store)
+    ctx = _Context(path, obs, reward, decoded.images, decoded.odoms, _track_of(decoded.description, path), store)
     if decoded.records:
         episodes = _lossless(ctx, decoded.records)
     else:
-        episodes = _by_arrival(ctx, sorted(decoded.arrivals, key=lambda a: a[0]))
+        episodes = _by_arrival(ctx, sorted(decoded.arrivals or [], key=lambda a: a[0]))  # [] if no record came
     if not episodes:
         why = f" ({_dropped_text(ctx.dropped)})" if ctx.dropped else ""
         raise BagError(f"{path}: no complete transition in the bag{why}")
@@ -254,14 +262,63 @@ def _check_topics(reader: AnyReader, path: Path, obs: str, reward: str, names: B
     return present
 
 
+class _Observations:
+    """Where one read's observations go as they are decoded, each once: camera frames into one
+    preallocated (rows, size, size) uint8 array, state vectors into a list; an episode holds their row
+    numbers until :meth:`in_slot_order` turns the rows into one array in replay slot order."""
+
+    def __init__(self, frame_rows: int, image_size: int) -> None:
+        # np.zeros is lazily backed: rows of re-sent frames (one stamp, several messages) cost nothing
+        self.frames = np.zeros((max(frame_rows, 1), image_size, image_size), dtype=np.uint8)
+        self.frames_used = 0
+        self.states: list[np.ndarray] = []
+
+    def add_frame(self, frame: np.ndarray) -> int:
+        if self.frames_used == len(self.frames):  # more frames than the metadata counted: grow (a copy)
+            self.frames = np.concatenate([self.frames, np.zeros_like(self.frames[: len(self.frames) // 2 + 1])])
+        self.frames[self.frames_used] = frame
+        self.frames_used += 1
+        return self.frames_used - 1
+
+    def add_state(self, state: np.ndarray) -> int:
+        self.states.append(state)
+        return len(self.states) - 1
+
+    def in_slot_order(self, obs: str, order: np.ndarray) -> np.ndarray:
+        """The observations of rows ``order`` (one per replay slot), as one array."""
+        if obs == "state":
+            return np.stack([self.states[r] for r in order])
+        return _gather_in_place(self.frames, order)
+
+
+_MOVE_ROWS = 1024  # frames moved per block by _gather_in_place (7 MB of 84x84 frames)
+
+
+def _gather_in_place(frames: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``frames[order]`` without a second copy of the frames. Frames are decoded in bag order and the
+    slots follow it episode by episode, so a slot's frame lies at or after the slot (order[i] >= i):
+    moving the rows front to back, a block at a time, never overwrites a row a later slot still needs.
+    Otherwise (episodes out of bag order, a frame reused by the by-arrival rule) a gathered copy."""
+    n = len(order)
+    if n > len(frames) or np.any(order < np.arange(n)):
+        return frames[order]
+    for lo in range(0, n, _MOVE_ROWS):
+        src = order[lo:lo + _MOVE_ROWS]
+        if not np.array_equal(src, np.arange(lo, lo + len(src))):  # rows already in place stay
+            frames[lo:lo + len(src)] = frames[src]  # fancy indexing reads the block before writing it
+    return frames[:n]
+
+
 @dataclass
 class _Decoded:
     """What one pass over a bag's messages gives: observations by header stamp (a repeated stamp keeps
-    its first message), arrivals in message order for the by-arrival rule, step records, description."""
+    its first message; images as rows of the read's frame array), arrivals in message order for the
+    by-arrival rule (None for a bag with step records: unused), step records, description."""
 
-    images: dict[int, np.ndarray] = field(default_factory=dict)
+    store: _Observations
+    images: dict[int, int] = field(default_factory=dict)
     odoms: dict[int, _Odom] = field(default_factory=dict)
-    arrivals: list[tuple[int, str, object]] = field(default_factory=list)  # (bag time, kind, value)
+    arrivals: list[tuple[int, str, object]] | None = field(default_factory=list)  # (bag time, kind, value)
     records: list[dict] = field(default_factory=list)
     description: dict | None = None
     image_format: tuple[int, int, str] | None = None  # (width, height, encoding) of the first image
@@ -280,25 +337,32 @@ class _Decoded:
         stamp = stamp_ns(msg.header)
         if stamp not in self.images:  # decode each frame once, however often it was sent
             try:
-                self.images[stamp] = convert_message(msg, size=image_size, target="mono8", fit=image_fit)
+                self.images[stamp] = self.store.add_frame(
+                    convert_message(msg, size=image_size, target="mono8", fit=image_fit))
             except ImageFormatError as exc:
                 raise BagError(f"{path}: image at {t} ns: {exc}") from exc
-        self.arrivals.append((t, "obs_image", stamp))
+        if self.arrivals is not None:
+            self.arrivals.append((t, "obs_image", stamp))
 
     def add_odom(self, msg, t: int) -> None:
         stamp = stamp_ns(msg.header)
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         self.odoms.setdefault(stamp, _Odom(p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x))
-        self.arrivals.append((t, "obs_odom", stamp))
+        if self.arrivals is not None:
+            self.arrivals.append((t, "obs_odom", stamp))
 
 
-def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, image_size: int,
-             image_fit: str) -> _Decoded:
+def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, obs: str, reward: str,
+             image_size: int, image_fit: str, store: _Observations) -> _Decoded:
     """Decode the topics this read uses, in one pass in bag order."""
     wanted = {getattr(names, k) for k in EXPECTED_TYPES}
     if lossless:  # lossless rule: commands and rewards are in the records
         wanted -= {names.cmd_vel, names.cmd_action, names.reward}
-    got = _Decoded()
+    if obs == "state":  # states come from odometry alone
+        wanted.discard(names.image)
+    elif lossless and reward == "bag":  # odometry only serves state, recomputed rewards and reset detection
+        wanted.discard(names.odom)
+    got = _Decoded(store, arrivals=None if lossless else [])
     connections = [c for c in reader.connections if c.topic in wanted]
     for conn, t, raw in reader.messages(connections=connections):
         msg = reader.deserialize(raw, conn.msgtype)
@@ -327,14 +391,21 @@ def _json(path: Path, what: str, text: str, max_bytes: int):
         raise BagError(f"{path}: {exc}") from exc
 
 
+# The step record fields the rules below read; a record keeps only these (one key object for all of
+# them): a whole record with its reward terms is ~2.4 kB in memory, a third of the frame it refers to.
+_RECORD_FIELDS = ("episode", "step", "obs_stamp_ns", "next_obs_stamp_ns", "action", "linear_x", "reward", "damage",
+                  "behaviour_prob", "terminated", "mistake")
+
+
 def _step_record(path: Path, what: str, text: str) -> dict:
     """A parsed and checked step record: a non-finite reward, an action of 3.7 or a missing field is
     refused naming the message, never trained on."""
     record = _json(path, what, text, MAX_RECORD_BYTES)
     try:
-        return check_step_record(record)
+        check_step_record(record)
     except RecordError as exc:
         raise BagError(f"{path}: {what}: {exc}") from exc
+    return {k: record[k] for k in _RECORD_FIELDS if k in record}
 
 
 def _track_of(description: dict | None, path: Path) -> Track | None:
@@ -351,9 +422,10 @@ class _Context:
     path: Path
     obs: str
     reward: str
-    images: dict[int, np.ndarray]
+    images: dict[int, int]  # stamp -> row in store.frames
     odoms: dict[int, _Odom]
     track: Track | None
+    store: _Observations
     dropped: Counter = field(default_factory=Counter)  # step records dropped, by reason
 
     def has_observation(self, stamp: int, after_step: bool) -> bool:
@@ -363,13 +435,14 @@ class _Context:
             return False
         return not (after_step and self.reward != "bag" and stamp not in self.odoms)
 
-    def observation(self, stamp: int, setpoint: float) -> np.ndarray:
+    def observation(self, stamp: int, setpoint: float) -> int:
+        """The row in ``store`` of the observation at ``stamp`` (a state vector is computed here)."""
         if self.obs == "pixels":
             if stamp not in self.images:
                 raise BagError(f"{self.path}: no camera image with stamp {stamp} ns (a step refers to it)")
             return self.images[stamp]
         o = self.odom(stamp)
-        return state_observation(self.track, o.x, o.y, o.yaw, o.speed, setpoint)
+        return self.store.add_state(state_observation(self.track, o.x, o.y, o.yaw, o.speed, setpoint))
 
     def odom(self, stamp: int) -> _Odom:
         if stamp not in self.odoms:
@@ -389,8 +462,9 @@ def _episode(ctx: _Context, obs: list, acts: list, rews: list, mus: list, termin
         record_ids = np.array([(int(r["episode"]), int(r["step"])) for r in steps], dtype=np.int64)
         if any("mistake" in r for r in steps):
             mistakes = np.array([bool(r.get("mistake", False)) for r in steps], dtype=bool)
-    return BagEpisode(np.stack(obs), np.asarray(acts, dtype=np.int64), np.asarray(rews, dtype=np.float32),
-                      terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path),
+    # observations: rows in ctx.store until read_bags puts them in slot order (module docstring)
+    return BagEpisode(np.asarray(obs, dtype=np.int64), np.asarray(acts, dtype=np.int64),
+                      np.asarray(rews, dtype=np.float32), terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path),
                       np.asarray(stamps, dtype=np.int64), mistakes, record_ids)
 
 
@@ -486,7 +560,7 @@ def _lossless_episode(ctx: _Context, steps: list[dict]) -> Episode:
         raise BagError(f"{ctx.path}: an episode/step record lacks field {exc}") from exc
     except (TypeError, ValueError) as exc:
         raise BagError(f"{ctx.path}: a malformed episode/step record: {exc}") from exc
-    if ctx.obs == "pixels":  # each frame belongs to one episode: free the decoded copy now
+    if ctx.obs == "pixels":  # each frame belongs to one episode: another may not take it again
         for r in steps:
             ctx.images.pop(int(r["obs_stamp_ns"]), None)
         ctx.images.pop(int(steps[-1]["next_obs_stamp_ns"]), None)
@@ -631,12 +705,12 @@ class _EpisodeBuilder:
     chain: int | None = None
     prev_linear: float = 0.0  # the previous command's speed, for decoding Twists and set-points
 
-    def open(self, first_obs: np.ndarray, stamp: int) -> None:
+    def open(self, first_obs: int, stamp: int) -> None:
         self.prev_linear = 0.0
         self.obs.append(first_obs)
         self.stamps.append(int(stamp))
 
-    def add(self, next_position: int, next_obs: np.ndarray, action: int, reward: float, stamp: int) -> None:
+    def add(self, next_position: int, next_obs: int, action: int, reward: float, stamp: int) -> None:
         self.obs.append(next_obs)
         self.stamps.append(int(stamp))
         self.acts.append(int(action))
@@ -652,17 +726,37 @@ class _EpisodeBuilder:
 
 def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTopics = BagTopics(),
               image_size: int = 84, image_fit: str = DEFAULT_IMAGE_FIT) -> DemoDataset:
-    """All episodes of one or more bags (each a rosbag2 folder or a single .mcap / .db3 file)."""
+    """All episodes of one or more bags (each a rosbag2 folder or a single .mcap / .db3 file), their
+    observations one array in replay slot order (module docstring, "Memory")."""
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise BagError("no bag given")
+    if obs not in OBS_MODES:
+        raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
+    if reward not in REWARD_SOURCES:
+        raise ValueError(f"reward must be one of {REWARD_SOURCES}, got {reward!r}")
+    check_fit(image_fit)  # images.IMAGE_FITS: the crop/resize rule policy_node applies too
     episodes, description, dropped = [], None, Counter()
-    for path in paths:
-        eps, desc, drops = read_bag(path, obs=obs, reward=reward, topics=topics, image_size=image_size,
-                                    image_fit=image_fit)
-        episodes += eps
-        description = description if description is not None else desc
-        dropped.update(drops)
-    obs_shape = tuple(episodes[0].observations.shape[1:])
-    return DemoDataset(episodes, obs, obs_shape, episodes[0].observations.dtype, reward, description,
+    readers: list[AnyReader] = []
+    try:  # all bags open first: their camera message counts size the one frame array
+        for path in paths:
+            readers.append(_open(path))
+        frame_rows = 0 if obs == "state" else sum(c.msgcount for r in readers for c in r.connections
+                                                  if c.topic == topics.image)
+        store = _Observations(frame_rows, image_size)
+        for path, reader in zip(paths, readers):
+            eps, desc, drops = _read_guarded(reader, path, obs, reward, topics, image_size, image_fit, store)
+            episodes += eps
+            description = description if description is not None else desc
+            dropped.update(drops)
+    finally:
+        for reader in readers:
+            reader.close()
+    slots = store.in_slot_order(obs, np.concatenate([ep.observations for ep in episodes]))
+    del store  # its state list, or the frame array if the slots were gathered into a new one
+    start = 0
+    for ep in episodes:  # consecutive views: from_episodes(release=True) adopts the array, no copy
+        ep.observations = slots[start:start + len(ep.observations)]
+        start += len(ep.observations)
+    return DemoDataset(episodes, obs, tuple(slots.shape[1:]), slots.dtype, reward, description,
                        [str(p) for p in paths], dict(dropped))

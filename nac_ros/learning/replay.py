@@ -47,6 +47,25 @@ _REJECTION_ROUNDS = 4
 _MIN_PROB = float(np.finfo(np.float32).tiny)
 
 
+def _rows_of_one_array(episodes, capacity: int, obs_shape: tuple, obs_dtype: np.dtype) -> np.ndarray | None:
+    """The episodes' observations as one (capacity, *obs_shape) array when they are consecutive rows of
+    one C-contiguous, writable array with the buffer's shape and dtype (a view of it, no copy); else None."""
+    first = episodes[0].observations
+    base = first.base if isinstance(first, np.ndarray) else None
+    if (not isinstance(base, np.ndarray) or not base.flags.c_contiguous or not base.flags.writeable
+            or base.dtype != obs_dtype or base.shape[1:] != obs_shape):
+        return None
+    row_bytes, address = base.strides[0], first.ctypes.data
+    for ep in episodes:
+        o = ep.observations
+        if not isinstance(o, np.ndarray) or o.base is not base or not o.flags.c_contiguous or o.ctypes.data != address:
+            return None
+        address += len(o) * row_bytes
+    first_row = (first.ctypes.data - base.ctypes.data) // row_bytes
+    rows = base[first_row:first_row + capacity]
+    return rows if len(rows) == capacity else None
+
+
 class ReplayBuffer:
     """Ring replay buffer with index-based frame stacking (module docstring has the layout)."""
 
@@ -105,7 +124,9 @@ class ReplayBuffer:
         Each episode needs ``observations, actions, rewards, terminated, truncated`` and optionally
         ``behaviour_probs`` attributes (e.g. ``sim.episode.Episode``). Default: a demo buffer.
         ``release=True`` empties the list ``episodes`` while it fills the buffer, so a large bag is not
-        held twice in memory.
+        held twice in memory; and if the episodes' observations are consecutive rows of one array (as
+        ``nac_ros.bags.reader.read_bags`` gives them) the buffer adopts that array as its observation
+        store instead of copying it (the caller gave the episodes up, so the buffer may own their rows).
         """
         if not release:
             episodes = list(episodes)
@@ -115,10 +136,13 @@ class ReplayBuffer:
             raise ValueError("episodes is empty: a buffer needs at least one episode")
         capacity = sum(len(ep.observations) for ep in episodes)
         buf = cls(max(capacity, 2), obs_shape, obs_dtype, frame_stack, is_demo=is_demo)
+        rows = _rows_of_one_array(episodes, buf.capacity, buf.obs_shape, buf.obs_dtype) if release else None
+        if rows is not None:
+            buf._obs = rows  # slot p = row p: each add_episode below finds its frames already in place
         for k in range(len(episodes)):
-            ep = episodes.pop(0) if release else episodes[k]
-            buf.add_episode(ep.observations, ep.actions, ep.rewards, bool(ep.terminated), bool(ep.truncated),
-                            getattr(ep, "behaviour_probs", None))
+            ep = episodes.pop(0) if release else episodes[k]  # a copied episode is freed once it is in
+            buf._add_episode(ep.observations, ep.actions, ep.rewards, bool(ep.terminated), bool(ep.truncated),
+                             getattr(ep, "behaviour_probs", None), obs_in_place=rows is not None)
         return buf
 
     # ------------------------------------------------------------------ writing
@@ -181,6 +205,11 @@ class ReplayBuffer:
         finished-but-open-ended episode (its last step bootstraps like a truncation, but is not
         flagged as one). Any open episode is closed first, as in ``start_episode``.
         """
+        self._add_episode(observations, actions, rewards, terminated, truncated, behaviour_probs, False)
+
+    def _add_episode(self, observations, actions, rewards, terminated: bool, truncated: bool, behaviour_probs,
+                     obs_in_place: bool) -> None:
+        """:meth:`add_episode`; ``obs_in_place``: the observations already are the slots' rows (adopted)."""
         obs = np.asarray(observations)
         if obs.shape[1:] != self.obs_shape:
             raise ValueError(f"observations must have shape (T+1, {', '.join(map(str, self.obs_shape))}) "
@@ -224,7 +253,8 @@ class ReplayBuffer:
         pos = start + np.arange(first_kept, num_slots)
         slots = pos % self.capacity
         self._num_steps -= int(self._has_step[slots].sum())
-        self._obs[slots] = obs[first_kept:]
+        if not obs_in_place:
+            self._obs[slots] = obs[first_kept:]
         self._episode_start[slots] = start
         step_idx = np.arange(first_kept, t)
         step_slots = slots[:-1]
