@@ -10,7 +10,13 @@ once, each on a ROS domain of its own, and image i goes to each in turn: the row
 side in time, so a busy machine slows them alike. Images are best effort (sensor-data QoS): one that
 is lost gets no Twist within 0.3 s and counts as unanswered.
 
-Targets (issue 14): p50 ≤ the relay's p50 + 1.5 ms and p99 ≤ 10 ms.
+A row "learning" runs policy_node with ``learn:=true`` (fine-tuning: nac_ros/learning/online.py) on the
+84×84 camera: before each image this process publishes the ``episode/step`` record of the step that led
+to it (the action the node sent last, a reward), as the lock-step sim does, so the node stores every
+transition and runs one Nature-CNN update per image in its learning thread while it answers; the
+updates it made are printed (from its checkpoint on Ctrl-C).
+
+Targets (issue 14): p50 ≤ the relay's p50 + 1.5 ms and p99 ≤ 10 ms, with and without learning running.
 Run: .venv/bin/python bench/bench_policy_latency.py [-n 300]
 """
 from __future__ import annotations
@@ -52,16 +58,18 @@ except KeyboardInterrupt:
 
 
 def make_policy(path: Path) -> None:
-    """A Nature-CNN policy with its initial weights: latency does not depend on training."""
+    """A Nature-CNN policy with its initial weights (latency does not depend on training), as a nac-train
+    run folder: ``policy.pt`` and the ``checkpoint.pt`` that learning starts from (updates after 32 steps)."""
     from nac_ros.learning.config import LearnerConfig
     from nac_ros.learning.learner import Learner
-    from nac_ros.learning.policy import save_policy
     from sim.env import TrackEnv
 
     env = TrackEnv(obs_mode="pixels")
-    cfg = LearnerConfig(method="nac", network="cnn", progress=False, tensorboard=False)
-    learner = Learner(cfg, env.observation_space, 9)
-    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
+    cfg = LearnerConfig(method="nac", network="cnn", progress=False, tensorboard=False, pretrain_updates=0,
+                        online_steps=1_000_000, learning_starts=32, replay_capacity=20_000, checkpoint_interval=0)
+    learner = Learner(cfg, env.observation_space, 9, out_dir=path.parent)
+    learner.save_checkpoint()  # policy.pt + checkpoint.pt
+    learner.close()
     env.close()
 
 
@@ -113,7 +121,8 @@ class Target:
     """One process under test (a node answering images with Twists) on a ROS domain of its own, and
     this process's publisher and subscriber for it, in an rclpy context bound to that domain."""
 
-    def __init__(self, name: str, camera: str, args: list[str], env: dict, domain_id: int, k: int):
+    def __init__(self, name: str, camera: str, args: list[str], env: dict, domain_id: int, k: int,
+                 records: bool = False):
         import rclpy
         from geometry_msgs.msg import Twist
         from rclpy.executors import SingleThreadedExecutor
@@ -138,8 +147,15 @@ class Target:
         self.received: list[int] = []
         self.node.create_subscription(Twist, topics.CMD_VEL.name, lambda m: self.received.append(time.perf_counter_ns()),
                                       profile(topics.CMD_VEL))
-        self.node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: None, profile(topics.CMD_ACTION))
+        self.last_action = 4
+        self.node.create_subscription(UInt8, topics.CMD_ACTION.name, lambda m: setattr(self, "last_action", m.data),
+                                      profile(topics.CMD_ACTION))
         self.cmd_vel = topics.CMD_VEL.name
+        self.records = None
+        if records:  # the lock-step sim's step records, so that a learning node learns from each image
+            from std_msgs.msg import String
+
+            self.records = self.node.create_publisher(String, topics.EPISODE_STEP.name, profile(topics.EPISODE_STEP))
 
     def ready(self) -> bool:
         if self.proc.poll() is not None:
@@ -150,6 +166,8 @@ class Target:
     def measure(self, i: int, keep: bool) -> None:
         """Publish image ``i`` (stamp i + 1 s) and time its Twist; a lost image (best effort) gets none."""
         self.msg.header.stamp.sec, self.msg.header.stamp.nanosec = i + 1, 0
+        if self.records is not None and i > 0:
+            self.records.publish(step_message(i, self.last_action))
         before = len(self.received)
         t0 = time.perf_counter_ns()
         self.pub.publish(self.msg)
@@ -169,6 +187,28 @@ class Target:
             self.proc.kill()
 
 
+def step_message(i: int, action: int):
+    """The ``episode/step`` record of the step from image i - 1 to image i (one endless episode)."""
+    import json
+
+    from std_msgs.msg import String
+
+    from nac_ros.bags import schema
+
+    info = {"reward_terms": {}, "damage": 0.0}
+    record = schema.step_record(episode=0, step=i - 1, obs_stamp_ns=i * 1_000_000_000,
+                                next_obs_stamp_ns=(i + 1) * 1_000_000_000, action=action, linear_x=0.0, angular_z=0.0,
+                                reward=float(np.sin(i)), reward_kind="lane", info=info, terminated=False,
+                                truncated=False)
+    return String(data=json.dumps(record))
+
+
+def learning_updates(log: Path) -> str:
+    """What the learning node's last checkpoint line says (it writes one on Ctrl-C)."""
+    lines = [line for line in log.read_text(errors="replace").splitlines() if "checkpoint:" in line]
+    return lines[-1].split("checkpoint:", 1)[1].strip() if lines else "no checkpoint written (see the log)"
+
+
 def round_robin(targets: list[Target], n: int, warmup: int = 20) -> None:
     """Image i goes to every target in turn (rotating who goes first), one at a time, so that all
     rows share the same background load: side by side in time, not one after another."""
@@ -176,6 +216,9 @@ def round_robin(targets: list[Target], n: int, warmup: int = 20) -> None:
         for k in range(len(targets)):
             targets[(i + k) % len(targets)].measure(i, keep=i >= warmup)
             time.sleep(0.01)
+
+
+LEARNING_ROW = "policy_node, learning"
 
 
 def policy_node_command(checkpoint: Path, *params: str) -> list[str]:
@@ -209,8 +252,10 @@ def main() -> None:
         bare = bare_forward({"torch": Policy.from_checkpoint(path),
                              "onnxruntime": load_onnx_policy(onnx, threads=1)[0]}, args.n)
         relay = [sys.executable, "-c", RELAY]
+        learn = policy_node_command(path, "learn:=true", f"learn_dir:={Path(tmp) / 'learning'}")
         runs = [("bare rclpy relay", "mono8 84x84", [*relay, "raw"]),
                 ("policy_node torch", "mono8 84x84", policy_node_command(path)),
+                (LEARNING_ROW, "mono8 84x84", learn),
                 ("policy_node onnxruntime", "mono8 84x84", policy_node_command(onnx)),
                 ("bare rclpy relay", "bgr8 640x480", [*relay, "raw"]),
                 ("policy_node torch", "bgr8 640x480", policy_node_command(path)),
@@ -223,7 +268,7 @@ def main() -> None:
         targets = []
         try:
             for k, ((name, camera, cmd), dom) in enumerate(zip(runs, leases)):
-                targets.append(Target(name, camera, cmd, env, dom.domain_id, k))
+                targets.append(Target(name, camera, cmd, env, dom.domain_id, k, records=name == LEARNING_ROW))
             deadline = time.monotonic() + 120
             while not all([t.ready() for t in targets]):
                 if time.monotonic() > deadline:
@@ -234,6 +279,7 @@ def main() -> None:
             for t in targets:
                 t.close()
         rows = [(t.name, t.camera, t.latencies) for t in targets]
+        learned = [learning_updates(t.log) for t in targets if t.name == LEARNING_ROW]
     print(f"policy latency, {args.n} images per row, one at a time (policy_node as a user starts it)")
     print(f"  {'bare forward in-process (frame stack + Nature CNN)':<52}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}")
     for name, ms in bare.items():
@@ -248,6 +294,8 @@ def main() -> None:
         over = p50 - relay_p50.get(camera, float("nan"))  # against the relay of the same camera
         verdict = "" if name.startswith("bare") else ("met" if over <= 1.5 and p99 <= 10 else "NOT met")
         print(f"  {name:<24} {camera:<15}{len(ms):>9}{p50:8.2f}{p99:8.2f}{mx:8.2f}{over:12.2f}  {verdict}")
+    for line in learned:
+        print(f"  {LEARNING_ROW}: {line}")
 
 
 if __name__ == "__main__":

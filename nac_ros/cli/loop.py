@@ -2,11 +2,14 @@
 
     nac-loop teleop                                  # real-time sim + browser cockpit (drive, record)
     nac-loop drive --checkpoint runs/x/policy.pt     # sim + policy_node, the cockpit to watch
+    nac-loop drive --checkpoint runs/x/policy.pt --learn --record bags/x   # ... and it keeps learning
 
 ``teleop`` starts sim_node in real time and cockpit_node, and prints the page's address: drive with
 the keyboard or a gamepad, start and stop recordings there (bags land in ``--bag-dir``). ``drive``
 starts sim_node (lock-step: one step per command) and policy_node with a trained policy, the cockpit
-watching (``--no-cockpit`` to leave it out) and, with ``--record BAG``, recorder_node. Ctrl-C (or SIGTERM) stops every node, the
+watching (``--no-cockpit`` to leave it out) and, with ``--record BAG``, recorder_node. With ``--learn``
+policy_node fine-tunes as it drives (``learn:=true``: checkpoints in ``--learn-dir``, resumed when
+started again; ``--record`` keeps its experience as a bag for nac-train). Ctrl-C (or SIGTERM) stops every node, the
 recorders first, so their bags are closed. The nodes' own output is shown prefixed with their name.
 """
 from __future__ import annotations
@@ -45,6 +48,14 @@ def build_parser() -> argparse.ArgumentParser:
                             "policy that stands still waits with the sim, which steps only while the car is driven)")
     drive.add_argument("--record", type=Path, default=None, help="also record the drive to this bag folder")
     drive.add_argument("--no-cockpit", action="store_true", help="no browser page")
+    drive.add_argument("--learn", action="store_true",
+                       help="keep fine-tuning while driving (policy_node learn:=true; needs the checkpoint.pt of the "
+                            "nac-train run beside --checkpoint)")
+    drive.add_argument("--learn-dir", type=Path, default=None,
+                       help="--learn: the fine-tuning run's folder, resumed if it holds a checkpoint "
+                            "(default: ros_finetune beside --checkpoint)")
+    drive.add_argument("--learn-steps", type=int, default=0,
+                       help="--learn: environment steps to fine-tune beyond the checkpoint's (0: the run's own budget)")
     return p
 
 
@@ -59,7 +70,13 @@ def plan(args: argparse.Namespace) -> list[NodeSpec]:
     nodes = [NodeSpec("sim_node", sim)]
     if args.record is not None:
         nodes.insert(0, NodeSpec("recorder_node", {"output": str(args.record)}))  # before the sim: misses nothing
-    nodes.append(NodeSpec("policy_node", {"checkpoint": str(args.checkpoint), "sample": args.sample}))
+    policy = {"checkpoint": str(args.checkpoint), "sample": args.sample}
+    if args.learn:
+        policy["learn"] = True
+        policy["learn_steps"] = args.learn_steps
+        if args.learn_dir is not None:
+            policy["learn_dir"] = str(args.learn_dir)
+    nodes.append(NodeSpec("policy_node", policy))
     if not args.no_cockpit:
         nodes.append(NodeSpec("cockpit_node", {**cockpit, "drive": False}))
     return nodes
@@ -73,6 +90,14 @@ def check(args: argparse.Namespace) -> str | None:
             return f"--checkpoint {args.checkpoint}: no such file (train one with nac-train)"
         if args.record is not None and args.record.exists():
             return f"--record {args.record} already exists; refusing to overwrite it"
+        if args.learn and not (args.checkpoint.parent / "checkpoint.pt").is_file() and not (
+                args.learn_dir is not None and (args.learn_dir / "checkpoint.pt").is_file()):
+            return (f"--learn: no checkpoint.pt beside {args.checkpoint} (learning starts from a nac-train run's "
+                    "checkpoint)")
+        if args.learn_steps < 0:
+            return f"--learn-steps must be >= 0, got {args.learn_steps}"
+        if not args.learn and (args.learn_dir is not None or args.learn_steps):
+            return "--learn-dir and --learn-steps go with --learn"
     return None
 
 

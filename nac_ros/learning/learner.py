@@ -183,20 +183,25 @@ class Learner:
 
     # ------------------------------------------------------------------ phase 2: environment
 
-    def act(self, state: np.ndarray, explore: bool = True) -> tuple[int, float]:
-        """(action, behaviour probability mu(a|s)) under the method's exploration policy."""
+    def act(self, state: np.ndarray, explore: bool = True, net: nn.Module | None = None,
+            rng: np.random.Generator | None = None) -> tuple[int, float]:
+        """(action, behaviour probability mu(a|s)) under the method's exploration policy; ``net`` and
+        ``rng`` default to the learner's own (nac_ros/learning/online.py acts with a copy of the network
+        and a generator of its own while the updates run in another thread)."""
+        net = self.q_net if net is None else net
+        rng = self.rng if rng is None else rng
         with torch.no_grad():
-            q = self.q_net(obs_tensor(state, self.device))[0].double().cpu()
+            q = net(obs_tensor(state, self.device))[0].double().cpu()
         greedy = int(q.argmax())
         if not explore:
             return greedy, 1.0
         if self.method.exploration == "softmax":
             probs = targets.soft_policy(q, self.cfg.alpha).numpy()
             probs = probs / probs.sum()
-            a = int(self.rng.choice(self.n_actions, p=probs))
+            a = int(rng.choice(self.n_actions, p=probs))
             return a, float(probs[a])
         eps = self.cfg.epsilon
-        a = int(self.rng.integers(self.n_actions)) if self.rng.random() < eps else greedy
+        a = int(rng.integers(self.n_actions)) if rng.random() < eps else greedy
         return a, float(eps / self.n_actions + (1.0 - eps) * (a == greedy))
 
     def act_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

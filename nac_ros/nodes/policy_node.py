@@ -31,11 +31,26 @@ non-square camera frame is made square, as nac-train's bag reader does (center_c
 both). image_transport (string, raw; or compressed). publish_input (bool, false): also publish each
 frame the network is given (the newest of its stack, mono8) on ``policy/input_image``, to see what
 the policy sees.
+
+Fine-tuning (``learn:=true``): the node keeps learning from what it does, with nac_ros/learning/online.py
+(the node only hands it the messages): ``checkpoint`` is the ``policy.pt`` of a nac-train run, whose
+``checkpoint.pt`` beside it (network, target network, optimiser, counters, replay) the run in
+``learn_dir`` starts from; a ``learn_dir`` that holds a checkpoint is resumed instead. It acts by the
+method's exploration policy (π_Q samples for NAC; ``sample`` is ignored), stores each step from
+``episode/step``, ``reward`` and the observations before and after it in the run's replay, and updates
+with nac-train's loss and schedule in a thread of its own while the environment steps. Checkpoints
+(nac-train's format: ``nac-train --resume`` continues them) are written every ``checkpoint_interval``
+steps of the run's config, when the budget is spent, and on Ctrl-C. Parameters: learn (bool, false),
+learn_dir (string, default ``<run>/ros_finetune``), learn_steps (int, 0: the run's own ``online_steps``
+budget; N: N environment steps more than the checkpoint's), max_update_lag (int, 2: acting waits when
+the updates are more than this many steps behind). Record the experience to a bag for nac-train with
+recorder_node beside it (``nac-loop drive --learn --record BAG``).
 """
 from __future__ import annotations
 
 import math
 from collections import deque
+from pathlib import Path
 
 import torch
 
@@ -168,6 +183,10 @@ class PolicyNode(Node):
         self.declare_parameter("image_fit", DEFAULT_IMAGE_FIT)
         self.declare_parameter("image_transport", "raw")
         self.declare_parameter("publish_input", False)
+        self.declare_parameter("learn", False)
+        self.declare_parameter("learn_dir", "")
+        self.declare_parameter("learn_steps", 0)
+        self.declare_parameter("max_update_lag", 2)
         threads = int(self.get_parameter("torch_threads").value)
         if threads < 0:
             raise NodeConfigError(f"policy_node: parameter 'torch_threads' must be >= 0, got {threads}")
@@ -187,6 +206,9 @@ class PolicyNode(Node):
             raise NodeConfigError(f"policy_node: parameter 'image_transport' must be raw or compressed, "
                                   f"got {self.image_transport!r}")
         self.policy, self.runtime = self._load(path, int(self.get_parameter("seed").value), threads)
+        self.online = self._open_learner(path) if self.get_parameter("learn").value else None
+        if self.online is not None and threads:
+            torch.set_num_threads(threads)  # the Learner set its training threads; acting and learning get one each
         self.sample = bool(self.get_parameter("sample").value)
         self.wait_for_subscribers = int(self.get_parameter("wait_for_subscribers").value)
         self.setpoint = 0.0
@@ -210,6 +232,8 @@ class PolicyNode(Node):
             self.create_subscription(String, topics.TRACK_DESCRIPTION.name, self._on_track, profile(topics.TRACK_DESCRIPTION))
             self.create_subscription(Odometry, topics.ODOM.name, self._on_odom, profile(topics.ODOM))
         mode = "sampling π_Q" if self.sample else "greedy"
+        if self.online is not None:
+            mode = f"learning into {self.online.learner.out_dir}, acting by its exploration policy"
         camera = (f", camera {self.image_transport} {spec.image_size}x{spec.image_size} mono8 by {self.image_fit}"
                   if spec.mode == "pixels" else "")
         self.get_logger().info(f"policy_node ready: {path} ({spec.mode} observations, {mode}, {self.runtime}{camera})")
@@ -229,6 +253,27 @@ class PolicyNode(Node):
         except (CheckpointError, ValueError, OSError) as exc:
             raise NodeConfigError(f"policy_node: cannot load checkpoint: {exc}") from exc
 
+    def _open_learner(self, path: str):
+        from nac_ros.learning.online import open_online_learner  # the learner's imports only when learning
+
+        if path.endswith(".onnx"):
+            raise NodeConfigError("policy_node: learn:=true needs the policy.pt of a nac-train run, not an ONNX file")
+        learn_dir = str(self.get_parameter("learn_dir").value) or str(Path(path).parent / "ros_finetune")
+        steps, lag = int(self.get_parameter("learn_steps").value), int(self.get_parameter("max_update_lag").value)
+        if steps < 0:
+            raise NodeConfigError(f"policy_node: parameter 'learn_steps' must be >= 0, got {steps}")
+        if lag < 1:
+            raise NodeConfigError(f"policy_node: parameter 'max_update_lag' must be >= 1, got {lag}")
+        try:
+            return open_online_learner(path, learn_dir, steps, log=self.get_logger().info, max_lag=lag)
+        except (CheckpointError, ValueError, OSError) as exc:
+            raise NodeConfigError(f"policy_node: cannot learn: {exc}") from exc
+
+    def close(self) -> None:
+        """Ctrl-C / SIGTERM: the learner learns what is queued and writes its checkpoint."""
+        if self.online is not None:
+            self.online.close()
+
     # --- inputs ----------------------------------------------------------------------------
     def _on_episode_step(self, msg: String) -> None:
         try:
@@ -236,12 +281,16 @@ class PolicyNode(Node):
         except RecordError as exc:
             self.get_logger().warn(f"ignoring an episode/step message: {exc}", throttle_duration_sec=5.0)
             return
+        if self.online is not None:
+            self.online.record(record)
         self.gate.record(int(record["next_obs_stamp_ns"]), record.get("terminated", False) or record.get("truncated", False))
         self._release()
 
     def _on_track(self, msg: String) -> None:
         try:
             self.track = Track.from_description(parse_json(msg.data, "track/description", MAX_DESCRIPTION_BYTES))
+            if self.online is not None:
+                self.online.set_track(self.track)
         except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
             self.get_logger().error(f"cannot use track/description: {exc}", throttle_duration_sec=5.0)
 
@@ -258,6 +307,8 @@ class PolicyNode(Node):
             return
         if self.pub_input is not None:
             self._publish_input(msg.header, frame)
+        if self.online is not None:
+            self.online.observe(stamp_ns(msg.header), frame)
         self._offer(stamp_ns(msg.header), frame)
 
     def _publish_input(self, header, frame) -> None:
@@ -277,6 +328,8 @@ class PolicyNode(Node):
             self.get_logger().warn("dropping odometry with a non-finite pose or speed", throttle_duration_sec=5.0)
             return
         pose = (pos.x, pos.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x)
+        if self.online is not None:
+            self.online.observe(stamp_ns(msg.header), pose)
         self._offer(stamp_ns(msg.header), pose)
 
     def _offer(self, stamp: int, observation) -> None:
@@ -288,6 +341,9 @@ class PolicyNode(Node):
             self.get_logger().info(f"observation stamps went back to {stamp} ns: a new stream, a new episode")
             self.policy.start_episode()
             self.setpoint = 0.0
+            if self.online is not None:
+                self.online.restart()
+                self.online.start_episode()
         self._release()
 
     def _release(self) -> None:
@@ -297,18 +353,23 @@ class PolicyNode(Node):
             self.get_logger().info(f"waiting for {self.wait_for_subscribers} cmd_vel subscriber(s), "
                                    f"{waiting} so far", throttle_duration_sec=5.0)
             return
-        for _, obs, starts_episode in self.gate.ready(self.steady.now().nanoseconds):
+        for stamp, obs, starts_episode in self.gate.ready(self.steady.now().nanoseconds):
             if starts_episode:
                 self.policy.start_episode()
                 self.setpoint = 0.0
+                if self.online is not None:
+                    self.online.start_episode()
             if self.policy.spec.mode == "state":
                 x, y, yaw, speed = obs  # the set-point is the one in force when acting
                 obs = state_observation(self.track, x, y, yaw, speed, self.setpoint)
-            self._act(obs)
+            self._act(obs, stamp)
 
     # --- output ------------------------------------------------------------------------------
-    def _act(self, obs) -> None:
-        action = self.policy.act(obs, sample=self.sample)
+    def _act(self, obs, stamp: int) -> None:
+        if self.online is not None:
+            action = self.online.act(obs, stamp)
+        else:
+            action = self.policy.act(obs, sample=self.sample)
         twist = actions.action_to_twist(action, self.setpoint)
         self.setpoint = twist.linear_x
         cmd = Twist()
@@ -324,7 +385,7 @@ class PolicyNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node(PolicyNode, args)
+    return run_node(PolicyNode, args, on_shutdown=lambda n: n.close())
 
 
 if __name__ == "__main__":
