@@ -31,6 +31,7 @@ import numpy as np
 DESCRIPTION_FORMAT = "nac_ros.track/1"
 TEXTURE_VERSION = 1  # bump when ground_texture() changes, so cached PNGs are not reused
 INNER_LANE, OUTER_LANE = 0, 1
+_RAY_CHUNK = 256  # poses per block of Track.ray_distances_batch: its temporaries stay in cache (fastest)
 
 
 @dataclass(frozen=True)
@@ -144,6 +145,10 @@ class Track:
         self.length = self.config.length
         self.obstacles: tuple[Obstacle, ...] = tuple(obstacles) if obstacles is not None else self._place_obstacles()
         self._obstacle_edges = self._edges_of_obstacles()
+        # what the range rays test against, built once (the track never changes after construction)
+        self._wall_segments, self._wall_arcs = self._wall_primitives()
+        self._ray_segments = (np.concatenate([self._wall_segments, self._obstacle_edges])
+                              if len(self._obstacle_edges) else self._wall_segments)
 
     # ----- construction -------------------------------------------------------------------------
     def _place_obstacles(self) -> tuple[Obstacle, ...]:
@@ -248,10 +253,16 @@ class Track:
         s = np.where(left, 2 * L2 + np.pi * R + L2 + R * (phi_l - np.pi / 2), s)
         d = np.where(left, R - np.hypot(x + L2, y), d)
         yaw = np.where(left, phi_l + np.pi / 2, yaw)
-        curv = np.where(right | left, 1.0 / R, 0.0)
+        curv = self.curvature_batch(x)
         s = np.mod(s, self.length)
         yaw = wrap_angle(yaw)
         return TrackFrame(s, d, yaw, curv)
+
+    def curvature_batch(self, x) -> np.ndarray:
+        """``frame(x, y).curvature`` for arrays: it depends on x alone (the turns lie beyond x = ±L/2)."""
+        L2 = self.config.straight_length / 2
+        x = np.asarray(x, dtype=float)
+        return np.where((x > L2) | (x < -L2), 1.0 / self.config.radius, 0.0)
 
     def _frame_scalar(self, x: float, y: float) -> TrackFrame:
         """:meth:`frame` for one point with ``math`` (the per-step path; 10× faster than 1-element arrays)."""
@@ -301,6 +312,36 @@ class Track:
         return TrackPose(f.s, f.offset, lane, lane_distance, lane_distance / w, f.road_yaw, theta,
                          abs(f.offset) <= w)
 
+    def pose_at_batch(self, s, offset=0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`pose_at` for arrays of arc lengths (and offsets): the same formulas in numpy."""
+        cfg = self.config
+        L2, R = cfg.straight_length / 2, cfg.radius
+        s = np.mod(np.atleast_1d(np.asarray(s, dtype=float)), self.length)
+        offset = np.broadcast_to(np.asarray(offset, dtype=float), s.shape)
+        a1, a2, a3, a4 = L2, L2 + math.pi * R, L2 + math.pi * R + 2 * L2, L2 + 2 * math.pi * R + 2 * L2
+        phi1, phi2 = (s - a1) / R - math.pi / 2, (s - a3) / R + math.pi / 2
+        r = R - offset
+        arc1, arc2 = (s >= a1) & (s < a2), (s >= a3) & (s < a4)
+        first, top = s < a1, (s >= a2) & (s < a3)
+        x = np.where(first, s, np.where(arc1, L2 + r * np.cos(phi1), np.where(
+            top, L2 - (s - a2), np.where(arc2, -L2 + r * np.cos(phi2), -L2 + (s - a4)))))
+        y = np.where(arc1, r * np.sin(phi1), np.where(arc2, r * np.sin(phi2), np.where(top, R - offset, -R + offset)))
+        yaw = np.where(arc1, wrap_angle(phi1 + math.pi / 2), np.where(
+            arc2, wrap_angle(phi2 + math.pi / 2), np.where(top, math.pi, 0.0)))
+        return x, y, yaw
+
+    def query_batch(self, x, y, yaw) -> TrackPose:
+        """:meth:`query` for arrays of poses (fields are arrays), through the array path of :meth:`frame`."""
+        x, y, yaw = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float)) for v in (x, y, yaw)))
+        f = self.frame(x, y)
+        w = self.config.lane_width
+        d_inner = np.abs(f.offset - w / 2)
+        d_outer = np.abs(f.offset + w / 2)
+        lane = np.where(d_inner <= d_outer, INNER_LANE, OUTER_LANE)
+        lane_distance = np.minimum(d_inner, d_outer)
+        return TrackPose(f.s, f.offset, lane, lane_distance, lane_distance / w, f.road_yaw,
+                         wrap_angle(yaw - f.road_yaw), np.abs(f.offset) <= w)
+
     def lane_distance(self, x: float, y: float) -> float:
         return self.query(x, y, 0.0).lane_distance
 
@@ -346,40 +387,48 @@ class Track:
         """Distance along each ray (car yaw + angle) to the first wall face or obstacle edge.
 
         Analytic (ray vs. segments and circles), so it is a pure function of the description and
-        the pose. Rays that hit nothing within ``max_range`` return ``max_range``.
+        the pose. Rays that hit nothing within ``max_range`` return ``max_range``. The one-pose case
+        of :meth:`ray_distances_batch` (one formula for the sim and the bag reader).
         """
-        angles = np.asarray(angles, dtype=float)
-        dirs = np.stack([np.cos(yaw + angles), np.sin(yaw + angles)], axis=1)  # (K, 2)
-        o = np.array([x, y], dtype=float)
-        best = np.full(len(angles), float(max_range))
-        segs, arcs = self._wall_primitives()
-        if include_obstacles and len(self._obstacle_edges):
-            segs = np.concatenate([segs, self._obstacle_edges])
+        return self.ray_distances_batch([x], [y], [yaw], angles, max_range, include_obstacles)[0]
+
+    def ray_distances_batch(self, x, y, yaw, angles, max_range: float, include_obstacles: bool = True) -> np.ndarray:
+        """(N, K) :meth:`ray_distances` of N poses (arrays ``x``, ``y``, ``yaw``) along K ray ``angles``."""
+        x, y, yaw = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float)) for v in (x, y, yaw)))
+        angles = np.atleast_1d(np.asarray(angles, dtype=float))
+        segs = self._ray_segments if include_obstacles else self._wall_segments
+        out = np.empty((len(x), len(angles)))
+        for lo in range(0, len(x), _RAY_CHUNK):  # in blocks: the (n, K, segments) temporaries stay small
+            hi = lo + _RAY_CHUNK
+            out[lo:hi] = self._rays(x[lo:hi], y[lo:hi], yaw[lo:hi], angles, float(max_range), segs)
+        return out
+
+    def _rays(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, angles: np.ndarray, max_range: float,
+              segs: np.ndarray) -> np.ndarray:
+        """Ray casting of n poses: axes (pose, ray, primitive). Plain elementwise numpy (no matmul, whose
+        BLAS kernel may fuse multiply-adds), so a pose's result does not depend on the batch it is in."""
+        heading = yaw[:, None] + angles[None, :]  # (n, K)
+        dx, dy = np.cos(heading)[:, :, None], np.sin(heading)[:, :, None]  # (n, K, 1)
         # ray o + t·dir vs segment a + u·(b − a): solve with 2-D cross products
-        a = segs[:, :2]
-        e = segs[:, 2:] - a  # (M, 2)
-        denom = dirs[:, None, 0] * e[None, :, 1] - dirs[:, None, 1] * e[None, :, 0]  # (K, M)
-        ao = a - o  # (M, 2)
+        ax, ay = segs[:, 0], segs[:, 1]
+        ex, ey = segs[:, 2] - ax, segs[:, 3] - ay  # (M,)
+        aox, aoy = (ax[None, :] - x[:, None])[:, None, :], (ay[None, :] - y[:, None])[:, None, :]  # (n, 1, M)
+        denom = dx * ey - dy * ex  # (n, K, M)
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (ao[None, :, 0] * e[None, :, 1] - ao[None, :, 1] * e[None, :, 0]) / denom
-            u = (ao[None, :, 0] * dirs[:, None, 1] - ao[None, :, 1] * dirs[:, None, 0]) / denom
+            t = (aox * ey - aoy * ex) / denom
+            u = (aox * dy - aoy * dx) / denom
         ok = (np.abs(denom) > 1e-12) & (t >= 0) & (u >= 0) & (u <= 1)
-        t_seg = np.where(ok, t, np.inf).min(axis=1)
-        best = np.minimum(best, t_seg)
+        best = np.minimum(max_range, np.where(ok, t, np.inf).min(axis=2))
         # ray vs half circles: |o + t·dir − c|² = r², keep hits on the arc's half plane
-        c = arcs[:, :2]
-        r = arcs[:, 2]
-        side = arcs[:, 3]
-        oc = o - c  # (m, 2)
-        b = dirs @ oc.T  # (K, m)
-        cc = (oc ** 2).sum(axis=1) - r ** 2  # (m,)
-        disc = b ** 2 - cc[None, :]
+        cx, cy, r, side = self._wall_arcs.T  # (m,) each
+        ocx, ocy = (x[:, None] - cx[None, :])[:, None, :], (y[:, None] - cy[None, :])[:, None, :]  # (n, 1, m)
+        b = dx * ocx + dy * ocy  # (n, K, m)
+        disc = b * b - (ocx * ocx + ocy * ocy - r * r)
         sq = np.sqrt(np.maximum(disc, 0.0))
         for t_c in (-b - sq, -b + sq):
-            hit_x = x + t_c * dirs[:, None, 0]
-            on_half = (hit_x - c[None, :, 0]) * side[None, :] >= 0
+            on_half = (x[:, None, None] + t_c * dx - cx) * side >= 0
             okc = (disc >= 0) & (t_c >= 0) & on_half
-            best = np.minimum(best, np.where(okc, t_c, np.inf).min(axis=1))
+            best = np.minimum(best, np.where(okc, t_c, np.inf).min(axis=2))
         return best
 
     # ----- ground texture -------------------------------------------------------------------------

@@ -22,7 +22,8 @@ Two alignment rules turn messages into transitions ``(s, a, r, s', terminated, t
 ``reward="bag"`` keeps the recorded reward; ``"lane"`` or ``"speed2"`` recomputes it from the
 odometry after the step, the recorded damage and the track description (``sim.reward``).
 ``obs="state"`` rebuilds the state vectors from odometry and the track description
-(``sim.env.state_observation``), with the speed set-point from the previous command.
+(``sim.observation.state_observations``, all of a bag's at once), with the speed set-point from the
+previous command.
 
 Camera images may be ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage`` (JPEG/PNG, e.g.
 ``--topic-image /camera/image_raw/compressed``); any size or encoding becomes the policy's square
@@ -42,6 +43,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from array import array
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,8 +57,7 @@ from nac_ros.bags.images import DEFAULT_IMAGE_FIT, ImageFormatError, check_fit, 
 from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError, check_step_record, parse_json,
                                  stamp_ns)
 from sim import actions
-from sim.observation import yaw_from_quaternion
-from sim.observation import state_observation
+from sim.observation import state_observations, yaw_from_quaternion
 from sim.episode import Episode
 from sim.reward import REWARD_KINDS, compute_reward
 from sim.track import Track
@@ -224,6 +225,8 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
         episodes = _lossless(ctx, decoded.records)
     else:
         episodes = _by_arrival(ctx, sorted(decoded.arrivals or [], key=lambda a: a[0]))  # [] if no record came
+    if obs == "state":
+        store.compute_states(ctx.track)  # this bag's states, before the next bag brings its own track
     if not episodes:
         why = f" ({_dropped_text(ctx.dropped)})" if ctx.dropped else ""
         raise BagError(f"{path}: no complete transition in the bag{why}")
@@ -264,14 +267,18 @@ def _check_topics(reader: AnyReader, path: Path, obs: str, reward: str, names: B
 
 class _Observations:
     """Where one read's observations go as they are decoded, each once: camera frames into one
-    preallocated (rows, size, size) uint8 array, state vectors into a list; an episode holds their row
-    numbers until :meth:`in_slot_order` turns the rows into one array in replay slot order."""
+    preallocated (rows, size, size) uint8 array; state vectors as the poses they are computed from,
+    turned into vectors a bag at a time (:meth:`compute_states`: one batched call costs 20-40x less a
+    pose than a call per pose); an episode holds their row numbers until :meth:`in_slot_order` turns
+    the rows into one array in replay slot order."""
 
     def __init__(self, frame_rows: int, image_size: int) -> None:
         # np.zeros is lazily backed: rows of re-sent frames (one stamp, several messages) cost nothing
         self.frames = np.zeros((max(frame_rows, 1), image_size, image_size), dtype=np.uint8)
         self.frames_used = 0
-        self.states: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []  # (n, D) blocks of computed state rows, one per bag
+        self.state_rows = 0  # rows handed out: computed + pending
+        self.pending = array("d")  # (x, y, yaw, speed, set-point) of each pending row, flat: 40 bytes a row
 
     def add_frame(self, frame: np.ndarray) -> int:
         if self.frames_used == len(self.frames):  # more frames than the metadata counted: grow (a copy)
@@ -280,14 +287,22 @@ class _Observations:
         self.frames_used += 1
         return self.frames_used - 1
 
-    def add_state(self, state: np.ndarray) -> int:
-        self.states.append(state)
-        return len(self.states) - 1
+    def add_state(self, odom: _Odom, setpoint: float) -> int:
+        """The row of the state at this pose; it is computed by the next :meth:`compute_states`."""
+        self.pending.extend((odom.x, odom.y, odom.yaw, odom.speed, setpoint))
+        self.state_rows += 1
+        return self.state_rows - 1
+
+    def compute_states(self, track: Track) -> None:
+        """The pending rows' state vectors, all at once, on ``track`` (that of the bag they came from)."""
+        if self.pending:
+            self.states.append(state_observations(track, *np.frombuffer(self.pending, dtype=float).reshape(-1, 5).T))
+            self.pending = array("d")
 
     def in_slot_order(self, obs: str, order: np.ndarray) -> np.ndarray:
         """The observations of rows ``order`` (one per replay slot), as one array."""
         if obs == "state":
-            return np.stack([self.states[r] for r in order])
+            return np.concatenate(self.states)[order]
         return _gather_in_place(self.frames, order)
 
 
@@ -441,8 +456,7 @@ class _Context:
             if stamp not in self.images:
                 raise BagError(f"{self.path}: no camera image with stamp {stamp} ns (a step refers to it)")
             return self.images[stamp]
-        o = self.odom(stamp)
-        return self.store.add_state(state_observation(self.track, o.x, o.y, o.yaw, o.speed, setpoint))
+        return self.store.add_state(self.odom(stamp), setpoint)
 
     def odom(self, stamp: int) -> _Odom:
         if stamp not in self.odoms:

@@ -106,11 +106,40 @@ def _finite_float(text: str) -> float:
     return value
 
 
+# The fast parse lets json's C scanner make every float (no Python call per number) and then checks
+# them; text it refuses, or bytes, goes through the checked parse, whose messages every refusal gives.
+_FAST_DECODER = json.JSONDecoder(parse_constant=_no_constant)
+
+
+def _all_finite(value) -> bool:
+    """Whether every float in a parsed JSON value is finite: with NaN and Infinity refused, the one way
+    the fast parser makes a non-finite float is a literal that overflows (1e400). No recursion."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if type(v) is float:
+            if not math.isfinite(v):
+                return False
+        elif type(v) is dict:
+            stack.extend(v.values())
+        elif type(v) is list:
+            stack.extend(v)
+    return True
+
+
 def parse_json(text: str | bytes, what: str, max_bytes: int = MAX_RECORD_BYTES):
     """``text`` as JSON with limits: at most ``max_bytes``, finite numbers only (no NaN, Infinity or
     1e400), nesting within the interpreter's recursion limit. Raises :class:`RecordError`."""
     if len(text) > max_bytes:
         raise RecordError(f"{what}: {len(text)} bytes, more than the {max_bytes} allowed")
+    if isinstance(text, str):
+        try:
+            value = _FAST_DECODER.decode(text)
+        except (ValueError, RecursionError):  # refused below, with the checked parser's message
+            pass
+        else:
+            if _all_finite(value):
+                return value  # what the checked parser returns: its float hook differs only on non-finite
     try:
         return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
     except RecursionError:
@@ -123,6 +152,8 @@ def parse_json(text: str | bytes, what: str, max_bytes: int = MAX_RECORD_BYTES):
 
 def _integer(record: dict, name: str, low: int, high: int) -> int:
     value = record[name]
+    if type(value) is int and low <= value <= high:  # the usual case first (bool is not int here)
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
         raise RecordError(f"field {name!r} must be an integer, got {value!r}")
     if not low <= int(value) <= high:
@@ -132,6 +163,8 @@ def _integer(record: dict, name: str, low: int, high: int) -> int:
 
 def _number(record: dict, name: str, bound: float) -> float:
     value = record[name]
+    if type(value) is float and abs(value) <= bound:  # the usual case first (NaN fails the test)
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) <= bound:
         raise RecordError(f"field {name!r} must be a number within ±{bound:g}, got {value!r}")
     return float(value)
