@@ -68,17 +68,31 @@ def in_process(source: Path, out: Path, steps: int, obs: str) -> tuple[float, in
     return time.perf_counter() - t0, learner.cfg.learning_starts
 
 
+def start_node(name: str, params: list[str], env: dict, log: Path) -> subprocess.Popen:
+    """``python -m nac_ros.nodes.<name> --ros-args -p k:=v ...`` with its output in ``log``."""
+    args = [sys.executable, "-m", f"nac_ros.nodes.{name}", "--ros-args"] + [x for p in params for x in ("-p", p)]
+    return subprocess.Popen(args, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT)
+
+
+def stop_nodes(procs: list[subprocess.Popen]) -> None:
+    """Ctrl-C each node, newest first; kill one that has not exited within 60 s."""
+    for p in reversed(procs):
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def over_ros(source: Path, out: Path, steps: int, env: dict, logs: Path, timeout_s: float) -> float:
     """sim_node (lock-step) + policy_node learn:=true until the budget is spent; wall seconds."""
-    def start(name: str, *params: str) -> subprocess.Popen:
-        args = [sys.executable, "-m", f"nac_ros.nodes.{name}", "--ros-args"] + [x for p in params for x in ("-p", p)]
-        return subprocess.Popen(args, env=env, stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT, cwd=ROOT)
-
-    procs = [start("sim_node", "mode:=lockstep", "seed:=0", "time_limit:=200", "reward:=lane")]
+    procs = [start_node("sim_node", ["mode:=lockstep", "seed:=0", "time_limit:=200", "reward:=lane"], env,
+                        logs / "sim_node.log")]
     t0 = time.perf_counter()
     try:
-        procs.append(start("policy_node", f"checkpoint:={source / 'policy.pt'}", "learn:=true", f"learn_dir:={out}",
-                           f"learn_steps:={steps}"))
+        procs.append(start_node("policy_node", [f"checkpoint:={source / 'policy.pt'}", "learn:=true",
+                                                f"learn_dir:={out}", f"learn_steps:={steps}"], env,
+                                logs / "policy_node.log"))
         log = logs / "policy_node.log"
         deadline = time.monotonic() + timeout_s
         while b"environment steps reached" not in (log.read_bytes() if log.exists() else b""):
@@ -87,12 +101,7 @@ def over_ros(source: Path, out: Path, steps: int, env: dict, logs: Path, timeout
             time.sleep(0.2)
         return time.perf_counter() - t0
     finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(60)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_nodes(procs)
 
 
 COUNT_STEPS = r"""
@@ -113,21 +122,15 @@ print((len(got) - 1) / (got[-1] - got[0]) if len(got) > 2 else float("nan"))
 
 def bare_loop(source: Path, steps: int, env: dict, logs: Path) -> float:
     """Steps/s of the same lock-step loop without learning (policy_node sampling π_Q, no updates)."""
-    procs = [subprocess.Popen([sys.executable, "-m", f"nac_ros.nodes.{name}", "--ros-args", *args], env=env,
-                              stdout=open(logs / f"bare_{name}.log", "wb"), stderr=subprocess.STDOUT, cwd=ROOT)
-             for name, args in (("sim_node", ["-p", "mode:=lockstep", "-p", "seed:=0", "-p", "time_limit:=200"]),
-                                ("policy_node", ["-p", f"checkpoint:={source / 'policy.pt'}", "-p", "sample:=true"]))]
+    procs = [start_node(name, params, env, logs / f"bare_{name}.log")
+             for name, params in (("sim_node", ["mode:=lockstep", "seed:=0", "time_limit:=200"]),
+                                  ("policy_node", [f"checkpoint:={source / 'policy.pt'}", "sample:=true"]))]
     try:
         out = subprocess.run([sys.executable, "-c", COUNT_STEPS, str(steps), "600"], env=env, capture_output=True,
                              text=True, cwd=ROOT)
         return float(out.stdout.strip() or "nan")
     finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(60)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_nodes(procs)
 
 
 def rolling(values: list[float], k: int = 5) -> np.ndarray:
