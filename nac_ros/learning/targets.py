@@ -75,11 +75,11 @@ def v_hat(batch: Batch, q_hat_sa: torch.Tensor, target_net: nn.Module, alpha: fl
     """V̂(s), by ``estimator`` (see the module docstring): ``one_sample`` Q̂(s, a) + alpha H(pi_Q'(.|s)),
     ``target_soft`` V_Q'(s), ``mix`` (1 - mix) one_sample + mix target_soft."""
     q_target = target_net(batch.obs)
+    if estimator == "target_soft":
+        return soft_value(q_target, alpha)
     one_sample = q_hat_sa + alpha * soft_entropy(q_target, alpha)
     if estimator == "one_sample":
         return one_sample
-    if estimator == "target_soft":
-        return soft_value(q_target, alpha)
     if estimator == "mix":
         return (1.0 - mix) * one_sample + mix * soft_value(q_target, alpha)
     raise ValueError(f"V̂ estimator must be 'one_sample', 'target_soft' or 'mix', got {estimator!r}")
