@@ -28,6 +28,12 @@ from sim import actions
 from sim.camera import Camera, CameraConfig
 from sim.car import CarWorld, DriveConfig
 from sim.observation import STATE_HIGH, STATE_LOW, state_observation
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The reset seed of episode ``episode`` of a run seeded ``seed``: nac-train's fine-tuning, its
+    resumed runs and sim_node all reset episode k the same way (so ROS and in-process runs match)."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 from sim.reward import DAMAGE_PENALTY, REWARD_KINDS, compute_reward
 from sim.track import INNER_LANE, OUTER_LANE, Track, TrackConfig
 
@@ -167,8 +173,9 @@ class TrackEnv(gym.Env):
         twist = actions.action_to_twist(int(action), self.speed_setpoint)
         return self.step_twist(twist.linear_x, twist.angular_z, _action=int(action))
 
-    def step_twist(self, linear_x: float, angular_z: float, _action: int | None = None):
-        """One 0.2 s control step towards an arbitrary Twist set-point (REP-103 units).
+    def step_twist(self, linear_x: float, angular_z: float, _action: int | None = None, observe: bool = True):
+        """One 0.2 s control step towards an arbitrary Twist set-point (REP-103 units). ``observe=False``
+        returns None for the observation (sim_node publishes odometry and renders its camera itself).
 
         ``linear_x`` is clamped to [0, MAX_SPEED] (the car does not reverse); the drive controller caps
         the yaw rate at what the tyres can hold (sim/car.py)."""
@@ -198,7 +205,7 @@ class TrackEnv(gym.Env):
         if truncated:
             reason = "time_limit"
         info = self._info(_action, terms, damage, reason)
-        return self._observation(), float(reward), terminated, truncated, info
+        return self._observation() if observe else None, float(reward), terminated, truncated, info
 
     def render(self):
         """``rgb_array``: a 240×320 chase view from behind and above the car."""

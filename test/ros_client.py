@@ -31,6 +31,19 @@ def spin_for(node, seconds):
         rclpy.spin_once(node, timeout_sec=0.01)
 
 
+def await_replies(node, got: list, before: int, expected: bool) -> None:
+    """Spin until a reply the caller expects has come (a deadline for a loaded machine), then a little
+    longer for a duplicate; for an input that must get no reply, an absence window. A reply to a refused
+    input that came after its window would be counted with the next probe's, so it still fails a test."""
+    if expected:
+        deadline = time.monotonic() + 20.0
+        while len(got) <= before and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        spin_for(node, 0.3)
+    else:
+        spin_for(node, 0.6)
+
+
 def images(args):
     node = rclpy.create_node("test_images")
     pub = node.create_publisher(Image, topics.IMAGE.name, profile(topics.IMAGE))
@@ -42,6 +55,7 @@ def images(args):
         spin_for(node, 0.1)
     spin_for(node, 1.0)
     for i, spec in enumerate(args.specs):
+        spec, _, expect = spec.partition("=")
         width, height, encoding = spec.split(":")
         width, height = int(width), int(height)
         channels = {"mono8": 1, "rgb8": 3, "bgr8": 3, "yuv422": 2}[encoding]
@@ -52,7 +66,7 @@ def images(args):
         msg.data = np.random.default_rng(i).integers(0, 256, height * width * channels, dtype=np.uint8).tobytes()
         before = len(got)
         pub.publish(msg)
-        spin_for(node, 1.0)
+        await_replies(node, got, before, expected=expect != "drop")
         print(json.dumps({"spec": spec, "actions": got[before:]}), flush=True)
 
 
@@ -105,6 +119,9 @@ def _odom(stamp_ns: int, x: float, y: float) -> Odometry:
     return msg
 
 
+ANSWERED = ("probe", "stamp back to 1 s (a restarted sim)")  # hostile's cases that must get one command
+
+
 def hostile(args):
     from std_msgs.msg import String
 
@@ -127,7 +144,7 @@ def hostile(args):
     def probe(name: str, publish) -> None:
         before = len(got)
         publish()
-        spin_for(node, 0.6)
+        await_replies(node, got, before, expected=name in ANSWERED)
         print(json.dumps({"case": name, "actions": got[before:]}), flush=True)
 
     def observe(stamp=None, **kw):
@@ -170,7 +187,7 @@ def hostile(args):
 parser = argparse.ArgumentParser()
 sub = parser.add_subparsers(dest="cmd", required=True)
 p = sub.add_parser("images")
-p.add_argument("specs", nargs="+", help="WIDTHxHEIGHT:ENCODING as W:H:ENC")
+p.add_argument("specs", nargs="+", help="W:H:ENC, or W:H:ENC=drop for an image that must get no command")
 p = sub.add_parser("drive")
 p.add_argument("--speed", type=float, default=2.0)
 p.add_argument("--drive-s", type=float, default=3.0)

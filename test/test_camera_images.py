@@ -209,6 +209,44 @@ def test_bad_image_parameters_are_one_clear_line(jpeg_policy, tmp_path):
         assert text in out and "Traceback" not in out, out
 
 
+def test_the_crop_rule_training_used_travels_with_the_policy(jpeg_policy, tmp_path):
+    """nac-train --image-fit is recorded in the run's config (policy.pt): policy_node applies it by
+    default and warns when told another, and nac-export's spec declares it."""
+    import shutil
+
+    from rosgraph import log_has, ros_env, start_node, stop, wait_for
+
+    from nac_ros.cli.train import build_parser, new_config
+    from nac_ros.learning.checkpoint import load_checkpoint, save_checkpoint
+    from nac_ros.learning.export import load_spec
+    from nac_ros.learning.policy import Policy
+
+    assert load_checkpoint(jpeg_policy)["config"]["image_fit"] == "center_crop"  # nac-train's default, written
+    args = build_parser().parse_args(["--bag", "b", "--obs", "pixels", "--image-fit", "pad", "--out", "o"])
+    assert new_config(args, "nac").image_fit == "pad"
+    padded = tmp_path / "run" / "policy.pt"  # what nac-train --image-fit pad writes: the same, with its rule
+    padded.parent.mkdir()
+    state = load_checkpoint(jpeg_policy)
+    save_checkpoint(padded, dict(state, config=dict(state["config"], image_fit="pad")))
+    assert Policy.from_checkpoint(padded).spec.image_fit == "pad"
+    done = subprocess.run([sys.executable, "-m", "nac_ros.cli.export", "--checkpoint", str(padded), "--format",
+                           "torchscript"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert load_spec(padded.with_name("policy.torchscript.pt"))["_spec"].image_fit == "pad"
+
+    for params, fit, warned in (([], "pad", False), (["image_fit:=center_crop"], "center_crop", True)):
+        log = tmp_path / f"policy-{fit}.log"
+        proc = start_node("policy_node", f"checkpoint:={padded}", *params, env=ros_env(), log=log)
+        try:
+            wait_for(lambda: log_has(log, "policy_node ready") or proc.poll() is not None, 90, "policy_node start")
+        finally:
+            assert stop(proc) == 0, log.read_text()
+        text = log.read_text()
+        assert f"84x84 mono8 by {fit})" in text, text
+        assert ("trained on frames made square by pad" in text) == warned, text
+    shutil.rmtree(padded.parent)
+
+
 # --- the client process ---------------------------------------------------------------------------
 def client(args) -> int:
     import rclpy

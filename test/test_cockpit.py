@@ -182,14 +182,22 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
     page.keyboard.up("ArrowUp")
     speeds = [e["speed"] for e in watcher.events("odom", since=t_down, until=t_up + 0.5)]
     assert speeds and max(speeds) > 1.5, speeds
-    assert {e["data"] for e in watcher.events("action", since=t_down + 0.1, until=t_up)} == {ACCELERATE}
+    # from the first accelerate command to the release, nothing else (ordered on one publisher, so a
+    # neutral command still in flight at the key press cannot come after it)
+    held = watcher.events("action", since=t_down, until=t_up)
+    first = next(i for i, e in enumerate(held) if e["data"] == ACCELERATE)
+    assert {e["data"] for e in held[first:]} == {ACCELERATE}
     page.wait_for_function(f"cockpit.images > {images_before + 3}", timeout=10_000)
     assert camera_pixels(page) != before, "the camera image did not change while driving"
 
     # Released: the throttle goes neutral (straight+hold) at once and stays there.
-    wait_for(lambda: len(watcher.events("action", since=t_up + 0.3)) >= 6, 30, "6 commands after the release")
-    after = watcher.events("action", since=t_up + 0.3)
-    assert after and {e["data"] for e in after} == {NEUTRAL}, after
+    def after_release():
+        released = watcher.events("action", since=t_up)
+        first = next((i for i, e in enumerate(released) if e["data"] == NEUTRAL), None)
+        return None if first is None else released[first:]
+    wait_for(lambda: len(after_release() or []) >= 6, 30, "6 commands after the release")
+    after = after_release()
+    assert {e["data"] for e in after} == {NEUTRAL}, after
     assert page.evaluate("cockpit.state.command.action") == NEUTRAL
     # the key → neutral command went out within a fraction of a second, not at a timeout
     first_neutral = min(e["t"] for e in watcher.events("action", since=t_up) if e["data"] == NEUTRAL)
@@ -251,10 +259,15 @@ def test_reset_pause_and_sigterm_while_recording(browser, graph):
 
     # pause: the sim stops stepping although the car is moving and commands keep coming
     page.click("#pause")
-    assert wait_reply(page, "pause")["ok"]
+    paused = wait_reply(page, "pause")
+    assert paused["ok"], paused
+    match = re.fullmatch(r"paused in episode (\d+) after (\d+) steps", paused["message"])
+    assert match, paused
     t_paused = time.time()
-    time.sleep(1.5)
-    assert watcher.events("step", since=t_paused + 0.3) == []
+    time.sleep(1.5)  # the window in which no new step may come (an absence has no event to wait for)
+    # a record still in flight may arrive in the window; none may be later than the step the reply names
+    late = [e for e in watcher.events("step") if (e["episode"], e["step"] + 1) > (int(match[1]), int(match[2]))]
+    assert late == [], late
     assert page.evaluate("cockpit.state.paused") is True
     page.click("#pause")
     assert wait_reply(page, "pause")["ok"]

@@ -208,4 +208,7 @@ def test_the_spec_knows_every_crop_rule_the_camera_pipeline_has():
     import inspect
 
     assert set(FIT_RULES) == set(IMAGE_FITS)
-    assert inspect.signature(export_policy).parameters["image_fit"].default == DEFAULT_IMAGE_FIT
+    from nac_ros.learning.config import LearnerConfig
+
+    assert LearnerConfig().image_fit == DEFAULT_IMAGE_FIT  # a run records its rule; export declares it by default
+    assert inspect.signature(export_policy).parameters["image_fit"].default is None

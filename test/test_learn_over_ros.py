@@ -1,11 +1,13 @@
 """Fine-tuning over ROS (policy_node learn:=true, nac_ros/learning/online.py): transitions assembled from
 messages are the in-process loop's, and against the real lock-step sim_node (separate processes) the node
 learns, checkpoints on Ctrl-C and resumes where it stopped."""
+import json
 import re
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 from rosgraph import ros_env, start_node, stop, wait_for
 
 from nac_ros.bags import schema
@@ -95,6 +97,27 @@ def test_messages_make_the_in_process_transitions(tmp_path):
     state = load_checkpoint(tmp_path / "ros" / "checkpoint.pt")
     assert state["env_steps"] == 120 and state["updates"] == learner.updates
     assert any("budget of 120 environment steps reached" in line for line in logs)
+
+
+def test_learn_steps_extends_a_resumed_run(tmp_path):
+    """learn_steps counts from where the run stands, a resumed one included: a spent budget is refused
+    with a hint, and learn_steps then gives that many steps more (in the checkpoint and config.json)."""
+    from nac_ros.learning.checkpoint import save_checkpoint
+    from nac_ros.learning.online import start_run
+
+    src = make_run(tmp_path / "run")
+    learner, started = start_run(src, tmp_path / "ros", 100)
+    assert started.startswith("started from") and learner.cfg.online_steps == 100
+    learner.close()
+    state = load_checkpoint(tmp_path / "ros" / "checkpoint.pt")
+    save_checkpoint(tmp_path / "ros" / "checkpoint.pt", dict(state, env_steps=100))  # as if it had learned 100 steps
+    with pytest.raises(ValueError, match="budget is spent .*set learn_steps"):
+        start_run(src, tmp_path / "ros", 0)
+    learner, started = start_run(src, tmp_path / "ros", 50)
+    assert started == "resumed" and learner.env_steps == 100 and learner.cfg.online_steps == 150
+    learner.close()
+    assert load_checkpoint(tmp_path / "ros" / "checkpoint.pt")["config"]["online_steps"] == 150
+    assert json.loads((tmp_path / "ros" / "config.json").read_text())["online_steps"] == 150
 
 
 def test_bad_learning_parameters_are_one_clear_line(tmp_path):

@@ -138,7 +138,7 @@ def test_wrong_images_are_converted_or_dropped_and_the_node_survives(tmp_path, p
         wait_for(lambda: log_has(log, "policy_node ready"), 60, "policy_node start")
         out = subprocess.run(
             [sys.executable, str(ROOT / "test" / "ros_client.py"), "images",
-             "84:84:mono8", "168:168:rgb8", "100:50:mono8", "84:84:yuv422", "64:64:bgr8", "84:84:mono8"],
+             "84:84:mono8", "168:168:rgb8", "100:50:mono8", "84:84:yuv422=drop", "64:64:bgr8", "84:84:mono8"],
             env=env, capture_output=True, text=True, timeout=90,
         )
         assert out.returncode == 0, out.stderr
@@ -181,7 +181,7 @@ def test_hostile_input_is_dropped_and_the_node_keeps_driving(tmp_path, mode, pix
     cases = [json.loads(line) for line in out.stdout.splitlines()]
     assert len(cases) >= 14, out.stdout
     for case in cases:
-        want = 1 if case["case"] in ("probe", "stamp back to 1 s (a restarted sim)") else 0
+        want = 1 if case["case"] in ("probe", "stamp back to 1 s (a restarted sim)") else 0  # ros_client.ANSWERED
         if case["case"] == "stamp 2^31-1 s":
             want = 0  # more than an hour ahead of the newest stamp: refused
         assert len(case["actions"]) == want, (case, log.read_text()[-3000:])

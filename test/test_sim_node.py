@@ -1,6 +1,7 @@
 """sim_node with teleop_node and recorder_node as real processes on a private DDS domain."""
 import json
 import math
+import re
 import shlex
 import shutil
 import signal
@@ -84,6 +85,14 @@ def test_lockstep_sim_teleop_recorder_bag_holds_every_step(tmp_path):
     odom = [m for topic, _, m in msgs if topic == "/odom"]
     assert odom[0].header.frame_id == "odom" and odom[0].child_frame_id == "base_link"
     assert max(m.twist.twist.linear.x for m in odom) > 0.5  # it really drove
+    # episode k starts where nac-train's in-process fine-tuning starts its episode k (sim.env.episode_seed)
+    from sim.env import TrackEnv, episode_seed
+
+    reference = TrackEnv.from_description(description[0], "state", "lane")
+    reference.reset(seed=episode_seed(3, 0))
+    x, y, _ = reference.car_pose()
+    reference.close()
+    assert (odom[0].pose.pose.position.x, odom[0].pose.pose.position.y) == pytest.approx((x, y), abs=1e-6)
 
 
 def test_sigint_mid_recording_leaves_readable_bag(tmp_path):
@@ -181,11 +190,12 @@ phase("no_commands", 4.0)               # the driver went away
 phase("brake_to_zero", 6.0, 0.0)        # a driver who keeps the car still
 r = call(reset, Trigger.Request())
 phase("after_reset", 1.0)
-call(pause, SetBool.Request(data=True))
+paused = call(pause, SetBool.Request(data=True))
 phase("paused", 1.5, 1.0)
 call(pause, SetBool.Request(data=False))
 phase("resumed", 1.5, 1.0)
-print(json.dumps({"phases": phases, "steps": steps, "odom": odom, "reset": [r.success, r.message]}), flush=True)
+print(json.dumps({"phases": phases, "steps": steps, "odom": odom, "reset": [r.success, r.message],
+                  "paused": paused.message}), flush=True)
 """
 
 
@@ -228,7 +238,11 @@ def test_realtime_waits_while_no_driver_is_active_pauses_and_resets(tmp_path):
     assert result["reset"][0] and result["reset"][1].startswith("episode ")
     first = odom_in("after_reset")[0]
     assert math.hypot(first[2] - odom[0][2], first[3] - odom[0][3]) < 1.0  # back at the start line
-    assert steps_in("paused", skip=0.3) == []
+    # no step after the one the pause reply names (a record still in flight may arrive during the window)
+    match = re.fullmatch(r"paused in episode (\d+) after (\d+) steps", result["paused"])
+    assert match, result["paused"]
+    paused_at = (int(match[1]), int(match[2]))
+    assert [s for s in steps_in("paused") if (s["episode"], s["step"] + 1) > paused_at] == []
     resumed = steps_in("resumed")
     assert len(resumed) >= 4 and resumed[0]["step"] == 0  # the new episode started with the first command
     log = sim_log.read_text()

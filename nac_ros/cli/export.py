@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
+from nac_ros.bags.images import IMAGE_FITS
 from nac_ros.cli.common import fail
 from nac_ros.learning.export import FORMATS, ExportError, export_policy
 
@@ -27,8 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None,
                    help="model file (default: beside the checkpoint, policy.onnx / policy.torchscript.pt); "
                         "the spec is written to <out>.json")
-    p.add_argument("--image-fit", choices=IMAGE_FITS, default=DEFAULT_IMAGE_FIT,
-                   help="the crop/resize rule the spec declares for pixel policies (as policy_node's image_fit)")
+    p.add_argument("--image-fit", choices=IMAGE_FITS, default=None,
+                   help="the crop/resize rule the spec declares for pixel policies (as policy_node's image_fit); "
+                        "default: the one the run trained with (nac-train --image-fit)")
     return p
 
 

@@ -136,7 +136,8 @@ def vector_envs(data: DemoDataset, obs: str, reward_kind: str, num_envs: int):
 def new_config(args: argparse.Namespace, method: str) -> LearnerConfig:
     """The --preset's config with the command line's overrides; ValueError names a bad one."""
     cfg = train_preset(args.preset, args.obs, method)
-    overrides = {"seed": args.seed, "progress": not args.no_progress, "device": resolve_device(args.device)}
+    overrides = {"seed": args.seed, "progress": not args.no_progress, "device": resolve_device(args.device),
+                 "image_fit": args.image_fit}
     if args.pretrain_steps is not None:
         overrides["pretrain_updates"] = args.pretrain_steps
     if args.online_steps is not None:

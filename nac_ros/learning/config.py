@@ -45,6 +45,8 @@ class LearnerConfig:
     target_tau: float = 0.0  # > 0: Polyak averaging theta' <- (1 - tau) theta' + tau theta after every update instead
     # --- data
     replay_capacity: int = 1_000_000
+    image_fit: str = "center_crop"  # pixels: how camera frames were made square (nac_ros/bags/images.py);
+    # policy_node and nac-export apply the run's own rule, so acting sees the pixels training saw
     # --- phases (paper Alg. 1): k updates on demonstrations, then one update per environment step
     pretrain_updates: int = 100_000  # k
     online_steps: int = 1_000_000

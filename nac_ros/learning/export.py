@@ -108,9 +108,10 @@ def _example_input(spec: ObservationSpec) -> torch.Tensor:
 
 
 def export_policy(checkpoint: str | Path, fmt: str, out: str | Path | None = None, *,
-                  image_fit: str = "center_crop") -> tuple[Path, Path]:
+                  image_fit: str | None = None) -> tuple[Path, Path]:
     """Write ``checkpoint``'s network as ``fmt`` to ``out`` (default: beside the checkpoint,
-    ``policy.onnx`` / ``policy.torchscript.pt``) and its spec beside it; returns (model, spec) paths."""
+    ``policy.onnx`` / ``policy.torchscript.pt``) and its spec beside it; returns (model, spec) paths.
+    ``image_fit`` (pixels) declares another crop/resize rule than the one the run trained with."""
     if fmt not in FORMATS:
         raise ExportError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     checkpoint = Path(checkpoint)
@@ -131,7 +132,7 @@ def export_policy(checkpoint: str | Path, fmt: str, out: str | Path | None = Non
         with torch.no_grad():
             traced = torch.jit.trace(net, (example,), check_trace=False)
         traced.save(str(out))
-    doc = build_spec(policy.spec, cfg.alpha, cfg.method, out.name, fmt, str(checkpoint), image_fit)
+    doc = build_spec(policy.spec, cfg.alpha, cfg.method, out.name, fmt, str(checkpoint), image_fit or cfg.image_fit)
     spec_file = spec_path(out)
     spec_file.write_text(json.dumps(doc, indent=2) + "\n")
     return out, spec_file
@@ -169,7 +170,9 @@ def load_spec(model_path: str | Path) -> dict:
             raise ExportError(f"{path}: format {doc.get('format')!r}, expected {SPEC_FORMAT!r}")
         obs, alpha = doc["observation"], float(doc["policy"]["alpha"])
         if obs["mode"] == "pixels":
-            spec = ObservationSpec("pixels", int(obs["frame_stack"]), int(obs["image_size"]), None)
+            spec = ObservationSpec("pixels", int(obs["frame_stack"]), int(obs["image_size"]), None, obs["image_fit"])
+            if spec.image_fit not in FIT_RULES:
+                raise ExportError(f"{path}: image_fit {spec.image_fit!r} is not one of {', '.join(FIT_RULES)}")
             if not (1 <= spec.frame_stack <= 64 and 8 <= spec.image_size <= 1024):
                 raise ExportError(f"{path}: frame_stack {spec.frame_stack} / image_size {spec.image_size} out of range")
         elif obs["mode"] == "state":

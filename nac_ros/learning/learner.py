@@ -36,6 +36,7 @@ from nac_ros.learning.nets import q_network_from_kwargs
 from nac_ros.learning.policy import CHECKPOINT_FORMAT, FrameStacker, obs_tensor, save_policy
 from nac_ros.learning.replay import ReplayBuffer
 from nac_ros.learning.runlog import RunLogger, truncate_csv
+from sim.env import episode_seed
 
 def obs_spec(space: gym.Space) -> tuple[tuple, np.dtype, int | None]:
     """(obs_shape, obs_dtype, n_states) of one observation as the env returns it."""
@@ -50,11 +51,6 @@ def replay_file_name(env_steps: int) -> str:
     """The online replay's file for a checkpoint at ``env_steps``: a new name per checkpoint, so a crash
     while writing leaves the previous checkpoint with its own replay."""
     return f"replay-{env_steps:010d}.npz"
-
-
-def episode_seed(seed: int, episode: int) -> int:
-    """The env reset seed of online episode ``episode`` (so a resumed run resets the same way)."""
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
 class Learner:

@@ -99,9 +99,10 @@ def start_run(source: str | Path, learn_dir: str | Path, learn_steps: int = 0) -
     """(the learner of the run in ``learn_dir``, "resumed" or "started from ..."): resumed from its
     checkpoint if it has one, else started there from the nac-train run ``source`` names (its
     ``checkpoint.pt``, + replay file, + metrics, are copied, so the nac-train run stays as it was).
-    ``learn_steps`` > 0 sets the budget of a new run to that many environment steps beyond the source's;
-    0 keeps the source's own ``online_steps`` (its fine-tuning schedule). A resumed run keeps its own
-    budget. The same start serves the in-process comparison (bench/bench_learn_ros.py: ``fit_online`` on
+    ``learn_steps`` > 0 sets the budget to that many environment steps beyond where the run stands: a
+    new run's source, or a resumed run's own last checkpoint (so a node restarted with learn_steps
+    learns that much more each time); 0 keeps the run's ``online_steps`` (a new run: the source's
+    fine-tuning schedule; a resumed one: its own budget). The same start serves the in-process comparison (bench/bench_learn_ros.py: ``fit_online`` on
     it). Raises :class:`~nac_ros.learning.checkpoint.CheckpointError` or ValueError, one line."""
     out = Path(learn_dir)
     if learn_steps < 0:
@@ -121,13 +122,16 @@ def start_run(source: str | Path, learn_dir: str | Path, learn_steps: int = 0) -
         for name in ("metrics.csv", "config.json"):
             if (run / name).is_file():
                 shutil.copy2(run / name, out / name)
-        if learn_steps:
-            state["config"] = dict(state["config"], online_steps=int(state["env_steps"]) + int(learn_steps))
         ckpt.save_checkpoint(out / "checkpoint.pt", state)  # the commit point: from here on it is a run
         started = f"started from {src}"
     else:
         started = "resumed"
     state = ckpt.load_checkpoint(out / "checkpoint.pt")
+    if learn_steps:  # the budget is part of the run's config: written atomically with the rest
+        budget = int(state["env_steps"]) + int(learn_steps)
+        if budget != state["config"].get("online_steps"):
+            state["config"] = dict(state["config"], online_steps=budget)
+            ckpt.save_checkpoint(out / "checkpoint.pt", state)
     try:
         space = observation_space(state["net_kwargs"])
         n_actions = int(state["net_kwargs"]["n_actions"])

@@ -82,6 +82,7 @@ class ObservationSpec:
     frame_stack: int
     image_size: int | None  # pixels only
     state_dim: int | None  # state only
+    image_fit: str | None = None  # pixels: the crop/resize rule training's frames were made by
 
 
 class Policy:
@@ -98,7 +99,7 @@ class Policy:
         """Load ``policy.pt`` (save_policy); errors name the file."""
         q_net, cfg = load_policy(path)
         if cfg.network == "cnn":
-            spec = ObservationSpec("pixels", int(q_net.n_frames), int(q_net.size), None)
+            spec = ObservationSpec("pixels", int(q_net.n_frames), int(q_net.size), None, cfg.image_fit)
         elif cfg.network == "mlp":
             spec = ObservationSpec("state", 1, None, int(q_net.obs_dim))
         else:

@@ -26,9 +26,9 @@ false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_
 torch_threads (int, 1; 0 = torch's default): the network answers one image at a time, for which one
 thread is fastest (also onnxruntime's intra-op threads). The checkpoint may be an ONNX file from
 nac-export (``policy.onnx``, its ``policy.onnx.json`` spec beside it): then onnxruntime runs it (the
-optional extra requirements-onnx.txt). image_fit (string, center_crop; or stretch, pad): how a
-non-square camera frame is made square, as nac-train's bag reader does (center_crop by default in
-both). image_transport (string, raw; or compressed). publish_input (bool, false): also publish each
+optional extra requirements-onnx.txt). image_fit (string; center_crop, stretch or pad; default: the
+rule the policy was trained with, nac-train --image-fit, which the policy file records): how a
+non-square camera frame is made square, as nac-train's bag reader did; another one is warned about. image_transport (string, raw; or compressed). publish_input (bool, false): also publish each
 frame the network is given (the newest of its stack, mono8) on ``policy/input_image``, to see what
 the policy sees.
 
@@ -42,7 +42,7 @@ with nac-train's loss and schedule in a thread of its own while the environment 
 (nac-train's format: ``nac-train --resume`` continues them) are written every ``checkpoint_interval``
 steps of the run's config, when the budget is spent, and on Ctrl-C. Parameters: learn (bool, false),
 learn_dir (string, default ``<run>/ros_finetune``), learn_steps (int, 0: the run's own ``online_steps``
-budget; N: N environment steps more than the checkpoint's), max_update_lag (int, 2: acting waits when
+budget; N: N environment steps more than the checkpoint's, a resumed run's included), max_update_lag (int, 2: acting waits when
 the updates are more than this many steps behind). Record the experience to a bag for nac-train with
 recorder_node beside it (``nac-loop drive --learn --record BAG``).
 """
@@ -180,7 +180,7 @@ class PolicyNode(Node):
         self.declare_parameter("seed", 0)
         self.declare_parameter("wait_for_subscribers", 1)
         self.declare_parameter("torch_threads", 1)
-        self.declare_parameter("image_fit", DEFAULT_IMAGE_FIT)
+        self.declare_parameter("image_fit", "")  # "": the policy's own rule
         self.declare_parameter("image_transport", "raw")
         self.declare_parameter("publish_input", False)
         self.declare_parameter("learn", False)
@@ -196,16 +196,22 @@ class PolicyNode(Node):
         if not path:
             raise NodeConfigError("policy_node: parameter 'checkpoint' is required (a policy.pt from nac-train "
                                   "or a policy.onnx from nac-export)")
-        self.image_fit = str(self.get_parameter("image_fit").value)
+        image_fit = str(self.get_parameter("image_fit").value)
         self.image_transport = str(self.get_parameter("image_transport").value)
         try:
-            check_fit(self.image_fit)
+            if image_fit:
+                check_fit(image_fit)
         except ImageFormatError as exc:
             raise NodeConfigError(f"policy_node: parameter {exc}") from exc
         if self.image_transport not in IMAGE_TRANSPORTS:
             raise NodeConfigError(f"policy_node: parameter 'image_transport' must be raw or compressed, "
                                   f"got {self.image_transport!r}")
         self.policy, self.runtime = self._load(path, int(self.get_parameter("seed").value), threads)
+        trained_fit = self.policy.spec.image_fit or DEFAULT_IMAGE_FIT
+        self.image_fit = image_fit or trained_fit
+        if self.policy.spec.mode == "pixels" and self.image_fit != trained_fit:
+            self.get_logger().warning(f"image_fit:={self.image_fit}, but {path} was trained on frames made square "
+                                      f"by {trained_fit}: the policy sees other pixels than in training")
         self.online = self._open_learner(path) if self.get_parameter("learn").value else None
         if self.online is not None and threads:
             torch.set_num_threads(threads)  # the Learner set its training threads; acting and learning get one each

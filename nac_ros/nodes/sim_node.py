@@ -39,12 +39,15 @@ consumers must treat a repeated stamp as the same observation.
 
 After each step it publishes, in this order: ``/clock``, ``reward``, ``episode/step``, then the new
 ``camera/image_raw`` and ``odom`` stamped with the new sim time (also after the last step of an
-episode). When an episode ends the env is reset at once and the first observation of the next episode
+episode). The camera frame is rendered only while ``camera/image_raw`` has a subscriber (rendering is
+half of a step's cost; a state policy's loop needs none); one who subscribes while the sim waits gets
+the current frame with the next re-send. When an episode ends the env is reset at once and the first observation of the next episode
 follows, one control period (0.2 s) of sim time later: sim time keeps increasing across episodes and
 every observation has a stamp of its own. Each episode end (and each reset) logs one line: episode,
 steps, return, reason.
 
-Parameters: seed (int 0), mode ("realtime"), rate_hz (5.0), image_size (84), image_encoding
+Parameters: seed (int 0: the track's, and episode k resets with sim.env.episode_seed(seed, k) as
+nac-train's fine-tuning does), mode ("realtime"), rate_hz (5.0), image_size (84), image_encoding
 ("mono8" | "rgb8"), reward ("lane" | "speed2"), n_obstacles (int, -1 = the track's default),
 time_limit (int steps, 0 = the env's default), command_timeout (1.0 s), camera_frame ("camera"),
 republish_period (0.5 s). Only command_timeout and camera_frame can change on a running node
@@ -69,7 +72,7 @@ from nac_ros.bags import schema, topics
 from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions
-from sim.env import TrackEnv
+from sim.env import TrackEnv, episode_seed
 from sim.track import TrackConfig
 
 MODES = ("realtime", "lockstep")
@@ -106,13 +109,14 @@ def realtime_command(last_twist: tuple[float, float] | None, idle_s: float, comm
 
 
 def make_env(p: dict) -> TrackEnv:
-    """The pixels env the parameters describe; a bad value is a NodeConfigError naming it."""
+    """The env the parameters describe; a bad value is a NodeConfigError naming it. Its observations are
+    state vectors (cheap); the node renders the camera itself, only while someone subscribes to it."""
     track_kwargs = {"seed": int(p["seed"])}
     if int(p["n_obstacles"]) >= 0:
         track_kwargs["n_obstacles"] = int(p["n_obstacles"])
     env_kwargs = {"time_limit": int(p["time_limit"])} if int(p["time_limit"]) > 0 else {}
     try:
-        return TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=p["reward"],
+        return TrackEnv(obs_mode="state", track_config=TrackConfig(**track_kwargs), reward=p["reward"],
                         image_size=int(p["image_size"]), image_encoding=p["image_encoding"], **env_kwargs)
     except ValueError as exc:
         raise NodeConfigError(f"sim_node: {exc}") from exc
@@ -205,8 +209,13 @@ class SimNode(Node):
     def _on_idle_check(self) -> None:
         total = (self.episode, self.step_index)
         if total == self.steps_at_last_check and self.last_observation is not None:
-            for publisher, msg in zip((self.pub_clock, self.pub_image, self.pub_odom), self.last_observation):
-                publisher.publish(msg)
+            clock, img, odom = self.last_observation
+            if img is None and self.pub_image.get_subscription_count() > 0:
+                img = self._camera_message(self.obs_stamp_ns)  # idle: the world is where it was observed
+                self.last_observation = (clock, img, odom)
+            for publisher, msg in zip((self.pub_clock, self.pub_image, self.pub_odom), (clock, img, odom)):
+                if msg is not None:
+                    publisher.publish(msg)
         self.steps_at_last_check = total
 
     def _publish_clock(self, t_ns: int) -> ClockMsg:
@@ -218,10 +227,7 @@ class SimNode(Node):
             self.last_clock_ns = t_ns
         return clock
 
-    def _publish_observation(self) -> int:
-        t_ns = self.now_ns()
-        clock = self._publish_clock(t_ns)
-
+    def _camera_message(self, t_ns: int) -> Image:
         fields = schema.image_fields(self.env.camera_image())
         img = Image()
         _stamp(img.header.stamp, t_ns)
@@ -229,7 +235,18 @@ class SimNode(Node):
         img.height, img.width, img.encoding, img.step = fields.height, fields.width, fields.encoding, fields.step
         img.is_bigendian = 0
         img.data = fields.data
-        self.pub_image.publish(img)
+        return img
+
+    def _publish_observation(self) -> int:
+        t_ns = self.now_ns()
+        clock = self._publish_clock(t_ns)
+
+        # Rendering is half of a step's cost: a frame nobody subscribes to (a state policy's loop) is not
+        # made. One who subscribes later gets it with the idle re-send (the world has not moved since).
+        img = None
+        if self.pub_image.get_subscription_count() > 0:
+            img = self._camera_message(t_ns)
+            self.pub_image.publish(img)
 
         o = schema.odometry_fields(self.env)
         odom = Odometry()
@@ -254,7 +271,7 @@ class SimNode(Node):
             # never shares a stamp with the last one of the episode before.
             self.time_offset_ns = self.now_ns() + schema.CONTROL_PERIOD_NS
         self.episode += 1
-        self.env.reset(seed=self.seed + self.episode)
+        self.env.reset(seed=episode_seed(self.seed, self.episode))  # as nac-train's fine-tuning resets episode k
         self.step_index = 0
         self.episode_return = 0.0
         self.setpoint = 0.0
@@ -321,7 +338,7 @@ class SimNode(Node):
             if math.isclose(expected.linear_x, linear_x, abs_tol=1e-6) and math.isclose(expected.angular_z, angular_z, abs_tol=1e-6):
                 action = self.pending_action  # lossless: the sender told us its index
         self.pending_action = None
-        _, reward, terminated, truncated, info = self.env.step_twist(linear_x, angular_z)
+        _, reward, terminated, truncated, info = self.env.step_twist(linear_x, angular_z, observe=False)
         self.setpoint = float(info["speed_setpoint"])
         next_stamp = self.now_ns()
         self._publish_clock(next_stamp)
@@ -358,7 +375,9 @@ class SimNode(Node):
             twist, self.held_twist = self.held_twist, None
             self._step(twist)
         response.success = True
-        response.message = "paused" if self.paused else "running"
+        # where it stopped, so a client can tell a step still in flight from one taken while paused
+        response.message = (f"paused in episode {self.episode} after {self.step_index} steps" if self.paused
+                            else "running")
         return response
 
     def close(self) -> None:
