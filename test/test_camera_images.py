@@ -151,7 +151,7 @@ def drive_with_client(policy_args: list[str], frames_npz: Path, as_: str, tmp_pa
         wait_for(lambda: log_has(log, "policy_node ready") or policy.poll() is not None, 90, "policy_node start")
         assert policy.poll() is None, log.read_text()
         out = subprocess.run([sys.executable, __file__, "client", "--frames", str(frames_npz), "--as", as_,
-                              "--out", str(result)], env=env, capture_output=True, text=True, timeout=240, cwd=ROOT)
+                              "--out", str(result)], env=env, capture_output=True, text=True, timeout=900, cwd=ROOT)
         assert out.returncode == 0, out.stdout + out.stderr + log.read_text()
         assert policy.poll() is None, "policy_node died:\n" + log.read_text()
     finally:
@@ -300,8 +300,10 @@ def client(args) -> int:
         msg.header.stamp.sec, msg.header.frame_id = i + 1, "camera"
         before = len(actions_got)
         # Best-effort images: send again if one was lost (a repeat is never acted on twice). Raw 640x480
-        # frames (0.9 MB) are lost often on a busy machine: bench_policy_latency.py measured 36-45 %.
-        for _ in range(10):
+        # frames (0.9 MB) are lost often on a busy machine: bench_policy_latency.py measured 36-45 %, and
+        # a starved one lost 10 tries in a row (20 s). A deadline, not a count.
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline:
             pub.publish(msg)
             if spin_until(lambda: len(actions_got) > before and (i + 1) in inputs_got, 2.0):
                 break

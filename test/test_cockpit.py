@@ -410,6 +410,12 @@ def test_driver_commands_follow_the_sims_set_point():
     assert d.command()[1].linear_x == actions.MAX_SPEED
     d.new_episode()
     assert d.command()[1].linear_x == 0.5
+    # a reset to episode 4 (its reply): a record of episode 3 still in flight does not carry its set-point over
+    d.new_episode(4)
+    d.on_step({"episode": 3, "step": 17, "linear_x": 2.0, "terminated": False, "truncated": False})
+    assert d.command()[1].linear_x == 0.5
+    d.on_step({"episode": 4, "step": 0, "linear_x": 0.5, "terminated": False, "truncated": False})
+    assert d.command()[1].linear_x == 1.0
 
 
 def test_episode_stats_and_bag_summary_of_records():

@@ -49,6 +49,7 @@ import ipaddress
 import json
 import math
 import queue
+import re
 import struct
 import threading
 import time
@@ -101,11 +102,14 @@ class Driver:
     """Held input → the command to send (an action index and its Twist).
 
     The base set-point is the one the sim applied last (from its ``episode/step`` records), 0 at the
-    start of every episode; every command until the next step is ``action_to_twist(action, base)``."""
+    start of every episode; every command until the next step is ``action_to_twist(action, base)``.
+    After a reset to episode N, records of earlier episodes still in flight are ignored: the reset's
+    reply and the records travel separately, and a late one would carry the old set-point over."""
 
     def __init__(self) -> None:
         self.steer, self.throttle = NEUTRAL
         self.base = 0.0
+        self.first_episode: int | None = None  # records of episodes before it are stale
 
     def set_input(self, steer: int, throttle: int) -> bool:
         """Store the held input; whether it changed."""
@@ -118,11 +122,16 @@ class Driver:
         return action, actions.action_to_twist(action, self.base)
 
     def on_step(self, record: dict) -> None:
+        if self.first_episode is not None and int(record.get("episode", self.first_episode)) < self.first_episode:
+            return
         ended = record.get("terminated") or record.get("truncated")
         self.base = 0.0 if ended else min(max(float(record["linear_x"]), 0.0), actions.MAX_SPEED)
 
-    def new_episode(self) -> None:
+    def new_episode(self, episode: int | None = None) -> None:
+        """Start from rest; ``episode``: the sim said which one starts (its reset reply)."""
         self.base = 0.0
+        if episode is not None:
+            self.first_episode = episode
 
 
 def parse_input(msg: dict) -> tuple[int, int]:
@@ -573,7 +582,8 @@ class CockpitWeb:
             response = await asyncio.wait_for(
                 self.node.call_service(self.loop, self.node.reset_client, Trigger.Request()), SERVICE_TIMEOUT_S)
             if response.success:
-                self.driver.new_episode()
+                started = re.match(r"episode (\d+) started", response.message)
+                self.driver.new_episode(int(started[1]) if started else None)
                 self.stats.on_reset()
             return {"ok": bool(response.success), "message": response.message}
         if kind == "pause":
