@@ -53,22 +53,29 @@ def test_a_held_domain_is_never_handed_out_again_until_released(tmp_path, monkey
 def test_a_domain_with_a_live_process_on_it_is_skipped_and_reaped(tmp_path, monkeypatch):
     """A node a finished test failed to stop still talks on its domain: lease_domain passes over it, and
     reap_domain (the fixture's teardown) kills it."""
+    # Two domains nobody else uses (leased for real: a suite running beside this one may be on any other,
+    # and reap_domain would kill its processes), then the scenario on a lock dir of its own.
+    real = [lease_domain(), lease_domain()]
+    request_cleanup = [lease.release for lease in real]
+    domain, other = real[0].domain_id, real[1].domain_id
     monkeypatch.setattr(rosgraph, "LOCK_DIR", tmp_path)
-    domain = DOMAIN_IDS[-1]
+    monkeypatch.setattr(rosgraph, "DOMAIN_IDS", [other, domain])
     straggler = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"],
                                  env={"ROS_DOMAIN_ID": str(domain), "PATH": "/usr/bin:/bin"})
     try:
         rosgraph.wait_for(lambda: rosgraph.processes_on_domain(domain), 30, "the straggler's environment")
-        monkeypatch.setattr(rosgraph, "_next_start", len(DOMAIN_IDS) - 1)
+        monkeypatch.setattr(rosgraph, "_next_start", 1)
         lease = lease_domain()
-        assert lease.domain_id != domain
+        assert lease.domain_id == other  # passed over the straggler's domain
         lease.release()
         assert rosgraph.reap_domain(domain, grace_s=0.5) == [f"{sys.executable} -c import time; time.sleep(120)"]
         assert straggler.wait(10) == -9
     finally:
         straggler.kill()
         straggler.wait()
-    monkeypatch.setattr(rosgraph, "_next_start", len(DOMAIN_IDS) - 1)
+    monkeypatch.setattr(rosgraph, "_next_start", 1)
     lease = lease_domain()
     assert lease.domain_id == domain  # free again once its process is gone
     lease.release()
+    for release in request_cleanup:
+        release()
