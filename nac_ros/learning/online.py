@@ -102,8 +102,8 @@ def start_run(source: str | Path, learn_dir: str | Path, learn_steps: int = 0) -
     ``learn_steps`` > 0 sets the budget to that many environment steps beyond where the run stands: a
     new run's source, or a resumed run's own last checkpoint (so a node restarted with learn_steps
     learns that much more each time); 0 keeps the run's ``online_steps`` (a new run: the source's
-    fine-tuning schedule; a resumed one: its own budget). The same start serves the in-process comparison (bench/bench_learn_ros.py: ``fit_online`` on
-    it). Raises :class:`~nac_ros.learning.checkpoint.CheckpointError` or ValueError, one line."""
+    fine-tuning schedule; a resumed one: its own budget). The same start serves the in-process
+    comparison (bench/bench_learn_ros.py: ``fit_online`` on it). Raises :class:`~nac_ros.learning.checkpoint.CheckpointError` or ValueError, one line."""
     out = Path(learn_dir)
     if learn_steps < 0:
         raise ValueError(f"learn_steps must be >= 0, got {learn_steps}")
@@ -122,16 +122,16 @@ def start_run(source: str | Path, learn_dir: str | Path, learn_steps: int = 0) -
         for name in ("metrics.csv", "config.json"):
             if (run / name).is_file():
                 shutil.copy2(run / name, out / name)
-        ckpt.save_checkpoint(out / "checkpoint.pt", state)  # the commit point: from here on it is a run
         started = f"started from {src}"
     else:
+        state = ckpt.load_checkpoint(out / "checkpoint.pt")
         started = "resumed"
-    state = ckpt.load_checkpoint(out / "checkpoint.pt")
-    if learn_steps:  # the budget is part of the run's config: written atomically with the rest
-        budget = int(state["env_steps"]) + int(learn_steps)
-        if budget != state["config"].get("online_steps"):
-            state["config"] = dict(state["config"], online_steps=budget)
-            ckpt.save_checkpoint(out / "checkpoint.pt", state)
+    budget = int(state["env_steps"]) + int(learn_steps) if learn_steps else state["config"].get("online_steps")
+    if started != "resumed" or budget != state["config"].get("online_steps"):
+        # the budget is part of the run's config, written atomically with the rest; a new run's first
+        # write is the commit point: from here on it is a run
+        state["config"] = dict(state["config"], online_steps=budget)
+        ckpt.save_checkpoint(out / "checkpoint.pt", state)
     try:
         space = observation_space(state["net_kwargs"])
         n_actions = int(state["net_kwargs"]["n_actions"])

@@ -28,8 +28,9 @@ thread is fastest (also onnxruntime's intra-op threads). The checkpoint may be a
 nac-export (``policy.onnx``, its ``policy.onnx.json`` spec beside it): then onnxruntime runs it (the
 optional extra requirements-onnx.txt). image_fit (string; center_crop, stretch or pad; default: the
 rule the policy was trained with, nac-train --image-fit, which the policy file records): how a
-non-square camera frame is made square, as nac-train's bag reader did; another one is warned about. image_transport (string, raw; or compressed). publish_input (bool, false): also publish each
-frame the network is given (the newest of its stack, mono8) on ``policy/input_image``, to see what
+non-square camera frame is made square, as nac-train's bag reader did; another one is warned about.
+image_transport (string, raw; or compressed). publish_input (bool, false): also publish each frame
+the network is given (the newest of its stack, mono8) on ``policy/input_image``, to see what
 the policy sees.
 
 Fine-tuning (``learn:=true``): the node keeps learning from what it does, with nac_ros/learning/online.py
@@ -42,8 +43,8 @@ with nac-train's loss and schedule in a thread of its own while the environment 
 (nac-train's format: ``nac-train --resume`` continues them) are written every ``checkpoint_interval``
 steps of the run's config, when the budget is spent, and on Ctrl-C. Parameters: learn (bool, false),
 learn_dir (string, default ``<run>/ros_finetune``), learn_steps (int, 0: the run's own ``online_steps``
-budget; N: N environment steps more than the checkpoint's, a resumed run's included), max_update_lag (int, 2: acting waits when
-the updates are more than this many steps behind). Record the experience to a bag for nac-train with
+budget; N: N environment steps more than the checkpoint's, a resumed run's included),
+max_update_lag (int, 2: acting waits when the updates are more than this many steps behind). Record the experience to a bag for nac-train with
 recorder_node beside it (``nac-loop drive --learn --record BAG``).
 """
 from __future__ import annotations

@@ -41,8 +41,8 @@ After each step it publishes, in this order: ``/clock``, ``reward``, ``episode/s
 ``camera/image_raw`` and ``odom`` stamped with the new sim time (also after the last step of an
 episode). The camera frame is rendered only while ``camera/image_raw`` has a subscriber (rendering is
 half of a step's cost; a state policy's loop needs none); one who subscribes while the sim waits gets
-the current frame with the next re-send. When an episode ends the env is reset at once and the first observation of the next episode
-follows, one control period (0.2 s) of sim time later: sim time keeps increasing across episodes and
+the current frame with the next re-send. When an episode ends the env is reset at once and the first
+observation of the next episode follows, one control period (0.2 s) of sim time later: sim time keeps increasing across episodes and
 every observation has a stamp of its own. Each episode end (and each reset) logs one line: episode,
 steps, return, reason.
 
