@@ -87,19 +87,36 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
     assert len(steps) >= 40, f"only {len(steps)} lock-step steps recorded"
     episodes = sorted({s["episode"] for s in steps})
     assert len(episodes) >= 2, "no episode ended: time_limit 25 should end several"
-    # one command per step, never two for one observation (no double stepping across resets)
-    assert sent[: len(steps)] == [s["action"] for s in steps] and len(sent) - len(steps) <= 1
+    # One command per step, never two for one observation (no double stepping across resets). The
+    # recorder subscribes to a topic when its graph scan finds it: the policy waits for the recorder's
+    # cmd_vel subscription, and its first few cmd_action messages can go out before the recorder's
+    # cmd_action subscription is matched (seen: 3 lost). Such a lost prefix is allowed, nothing else.
+    acted = [s["action"] for s in steps]
+    aligned = [d for d in range(6) if sent[: len(acted) - d] == acted[d:] and 0 <= len(sent) - (len(acted) - d) <= 1]
+    assert aligned, f"{len(sent)} commands recorded for {len(acted)} steps, not one per step: {sent} vs {acted}"
     for e in episodes:
         idx = [s["step"] for s in steps if s["episode"] == e]
         assert idx == list(range(idx[0], idx[0] + len(idx))) and idx[-1] < 25
-    # The node's actions are exactly the policy's greedy actions on the recorded frames.
+    # The node's actions are exactly the policy's greedy actions on the recorded frames. The camera is
+    # best effort, so on loaded cores the recorder can miss a frame the policy got (the lock-step sim
+    # re-sends it to the policy, not necessarily to the recorder): a step is replayed when its whole
+    # frame stack was recorded, and nearly all must be.
     policy = Policy.from_checkpoint(pixel_policy)
-    replayed = []
-    for i, s in enumerate(steps):
-        if i == 0 or s["episode"] != steps[i - 1]["episode"]:
-            policy.start_episode()
-        replayed.append(policy.act(images[s["obs_stamp_ns"]]))
-    assert replayed == [s["action"] for s in steps]
+    k = policy.spec.frame_stack
+    replayed, greedy = [], []
+    for e in episodes:
+        ep = [s for s in steps if s["episode"] == e]
+        frames = [images.get(s["obs_stamp_ns"]) for s in ep]
+        for j, s in enumerate(ep):
+            window = [frames[max(0, i)] for i in range(j - k + 1, j + 1)]  # the first frame repeated at the start
+            if any(f is None for f in window):
+                continue
+            net_input = np.stack(window)[None] if k > 1 else window[0][None]
+            replayed.append(int(policy.q_values(net_input).argmax()))
+            greedy.append(s["action"])
+    lost = sum(s["obs_stamp_ns"] not in images for s in steps)
+    assert lost <= 2 and len(replayed) >= len(steps) - k * lost, f"{lost} of {len(steps)} frames not recorded"
+    assert replayed == greedy
 
 
 WATCH_STEPS = """

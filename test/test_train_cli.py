@@ -248,6 +248,26 @@ def test_every_resume_failure_is_one_clear_line(tmp_path, small_bag, finetuned_r
     assert "Traceback" not in out.stderr
 
 
+def test_a_resumed_run_keeps_its_crop_rule(tmp_path, small_bag, finetuned_run):
+    """--resume reads the bags with the --image-fit the run was trained with (config.json): another one
+    is refused in one line before any bag is read, and leaving it out takes the run's."""
+    from nac_ros.cli.train import build_parser, check_args
+
+    run = tmp_path / "run"
+    shutil.copytree(finetuned_run, run)
+    before = (run / "checkpoint.pt").read_bytes()
+    out = nac_train("--bag", small_bag, "--obs", "state", "--out", run, "--resume", "--image-fit", "pad", "--no-progress")
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert "--image-fit pad: the run in" in out.stderr and "made square by center_crop" in out.stderr, out.stderr
+    assert (run / "checkpoint.pt").read_bytes() == before
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(dict(config, image_fit="pad")))
+    args = build_parser().parse_args(["--bag", str(small_bag), "--out", str(run), "--resume"])
+    assert check_args(args, "nac") is None and args.image_fit == "pad"
+    args = build_parser().parse_args(["--bag", str(small_bag), "--out", str(tmp_path / "new")])
+    assert check_args(args, "nac") is None and args.image_fit is None  # a new run: main() takes the default
+
+
 def test_a_crash_between_the_replay_and_its_checkpoint_resumes_the_old_pair(tmp_path, small_bag, finetuned_run):
     """The replay of the next checkpoint is written under its own name before the checkpoint: a kill
     in between leaves the last checkpoint with the replay it was written with."""

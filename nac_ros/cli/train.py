@@ -25,7 +25,8 @@ from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.figures import plot_learning_curve
 from nac_ros.learning.checkpoint import CheckpointError
-from nac_ros.learning.config import METHODS, TRAIN_PRESETS, LearnerConfig, parse_overrides, train_preset
+from nac_ros.learning.config import (METHODS, TRAIN_PRESETS, LearnerConfig, load_config_json, parse_overrides,
+                                     train_preset)
 from nac_ros.learning.evaluate import EvalResult, evaluate
 from nac_ros.learning.runlog import read_csv
 from sim.env import TrackEnv
@@ -44,8 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bag", action="append", required=True, type=Path, help="demonstration bag (repeatable)")
     p.add_argument("--algo", default="nac", help=f"one of {', '.join(METHODS)} (softq = soft_q)")
     p.add_argument("--obs", choices=("pixels", "state"), default="pixels")
-    p.add_argument("--image-fit", choices=IMAGE_FITS, default=DEFAULT_IMAGE_FIT,
-                   help="how non-square camera frames become square (policy_node's image_fit must match)")
+    p.add_argument("--image-fit", choices=IMAGE_FITS, default=None,
+                   help=f"how non-square camera frames become square (policy_node's image_fit must match); "
+                        f"default {DEFAULT_IMAGE_FIT}, on --resume the run's own")
     p.add_argument("--reward", choices=("bag", "lane", "speed2"), default="bag",
                    help="take the reward from the bag, or recompute it from odometry + track description")
     p.add_argument("--preset", choices=TRAIN_PRESETS, default="quick")
@@ -104,9 +106,25 @@ def check_args(args: argparse.Namespace, method: str) -> str | None:
         return f"--drop-flagged must be a fraction in [0, 1), got {args.drop_flagged}"
     if args.drop_flagged is not None and args.from_scratch:
         return "--from-scratch has no demonstrations to clean; drop --drop-flagged"
+    if args.resume and (problem := resolve_image_fit(args)) is not None:
+        return problem
     if args.flagged_by is not None and (args.drop_flagged is None or not args.flagged_by.is_file()):
         return (f"--flagged-by {args.flagged_by}: no such file" if args.drop_flagged is not None
                 else "--flagged-by scores the steps --drop-flagged drops; pass --drop-flagged FRACTION")
+    return None
+
+
+def resolve_image_fit(args: argparse.Namespace) -> str | None:
+    """--resume: the bags are read with the crop rule the run was trained with (its config.json), so an
+    --image-fit that differs is refused rather than feeding the network other pixels; the problem or None."""
+    try:
+        run_fit = load_config_json(args.out / "config.json").image_fit
+    except ValueError as exc:
+        return f"--resume: {exc}"
+    if args.image_fit is not None and args.image_fit != run_fit:
+        return (f"--image-fit {args.image_fit}: the run in {args.out} was trained on frames made square by "
+                f"{run_fit}, and a resumed run keeps its rule; drop --image-fit or choose another --out")
+    args.image_fit = run_fit
     return None
 
 
@@ -265,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     method = ALGO_ALIASES.get(args.algo, args.algo)
     if (problem := check_args(args, method)) is not None:
         return fail(PROG, problem)
+    args.image_fit = args.image_fit or DEFAULT_IMAGE_FIT  # --resume: the run's own (check_args)
     topics = bag_topics(args)
     try:
         data = read_bags(args.bag, obs=args.obs, reward=args.reward, topics=topics, image_fit=args.image_fit)
