@@ -88,9 +88,10 @@ def test_policy_drives_lockstep_sim_and_its_actions_replay_exactly(tmp_path, pix
     episodes = sorted({s["episode"] for s in steps})
     assert len(episodes) >= 2, "no episode ended: time_limit 25 should end several"
     # One command per step, never two for one observation (no double stepping across resets). The
-    # recorder subscribes to a topic when its graph scan finds it: the policy waits for the recorder's
-    # cmd_vel subscription, and its first few cmd_action messages can go out before the recorder's
-    # cmd_action subscription is matched (seen: 3 lost). Such a lost prefix is allowed, nothing else.
+    # policy waits for the recorder's cmd_vel subscription, but discovery matches each topic on its own:
+    # its first few cmd_action messages can go out before its cmd_action publisher is matched with the
+    # recorder (seen under load: 3 lost; the steps' actions are in episode/step). Such a lost prefix
+    # is allowed, nothing else.
     acted = [s["action"] for s in steps]
     aligned = [d for d in range(6) if sent[: len(acted) - d] == acted[d:] and 0 <= len(sent) - (len(acted) - d) <= 1]
     assert aligned, f"{len(sent)} commands recorded for {len(acted)} steps, not one per step: {sent} vs {acted}"
