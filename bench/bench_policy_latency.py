@@ -1,6 +1,7 @@
 """policy_node latency: camera image published → Twist received, across processes on one machine,
 torch vs ONNX (onnxruntime) side by side, against a bare rclpy relay in the same run, plus the bare
-network forward time of each runtime in this process.
+network forward time of each runtime in this process, back to back and each after 25 ms asleep (a
+forward that follows an idle wait, as a node's does between camera frames, is slower on these VMs).
 
 policy_node is started exactly as a user starts it (the installed ``policy_node`` executable, only
 ``-p checkpoint:=...``, no thread settings or environment variables of ours); the ONNX file comes
@@ -86,8 +87,9 @@ def percentiles(ms: list[float]) -> tuple[float, float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())
 
 
-def bare_forward(policies: dict, n: int) -> dict[str, list[float]]:
-    """Policy.act on one frame, the runtimes alternating call by call (the same background load)."""
+def bare_forward(policies: dict, n: int, gap_s: float = 0.0) -> dict[str, list[float]]:
+    """Policy.act on one frame, the runtimes alternating call by call (the same background load);
+    ``gap_s``: this process sleeps that long before each call, as a node does between camera frames."""
     frame = np.random.default_rng(0).integers(0, 256, (84, 84), dtype=np.uint8)
     for policy in policies.values():
         for _ in range(20):
@@ -95,6 +97,8 @@ def bare_forward(policies: dict, n: int) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {name: [] for name in policies}
     for _ in range(n):
         for name, policy in policies.items():
+            if gap_s:
+                time.sleep(gap_s)
             t = time.perf_counter()
             policy.act(frame)
             out[name].append((time.perf_counter() - t) * 1e3)
@@ -219,6 +223,7 @@ def round_robin(targets: list[Target], n: int, warmup: int = 20) -> None:
 
 
 LEARNING_ROW = "policy_node, learning"
+IDLE_GAP_S = 0.025
 
 
 def policy_node_command(checkpoint: Path, *params: str) -> list[str]:
@@ -249,8 +254,11 @@ def main() -> None:
         # this process's bare forward passes on one thread, as policy_node's default (the Learner that
         # made the policy set its own training threads)
         torch.set_num_threads(1)
-        bare = bare_forward({"torch": Policy.from_checkpoint(path),
-                             "onnxruntime": load_onnx_policy(onnx, threads=1)[0]}, args.n)
+        runtimes = {"torch": Policy.from_checkpoint(path), "onnxruntime": load_onnx_policy(onnx, threads=1)[0]}
+        bare = bare_forward(runtimes, args.n)
+        # The same after 25 ms asleep (a 40 Hz camera): on these VMs a forward after an idle wait is
+        # slower than back to back, and that is the forward a node answering a camera pays.
+        after_idle = bare_forward(runtimes, args.n, gap_s=IDLE_GAP_S)
         relay = [sys.executable, "-c", RELAY]
         learn = policy_node_command(path, "learn:=true", f"learn_dir:={Path(tmp) / 'learning'}")
         runs = [("bare rclpy relay", "mono8 84x84", [*relay, "raw"]),
@@ -283,9 +291,12 @@ def main() -> None:
     print(f"policy latency, {args.n} images per row, one at a time (policy_node as a user starts it)")
     print(f"  {'bare forward in-process (frame stack + Nature CNN)':<52}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}")
     for name, ms in bare.items():
-        print(f"  {name:<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))
-    t50, o50 = percentiles(bare["torch"])[0], percentiles(bare["onnxruntime"])[0]
-    print(f"  onnxruntime / torch, p50: {o50 / t50:.2f}x")
+        print(f"  {name + ', back to back':<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))
+    for name, ms in after_idle.items():
+        print(f"  {name + f', each after {IDLE_GAP_S * 1e3:.0f} ms asleep':<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))
+    for label, runs_ in (("back to back", bare), ("after sleeping", after_idle)):
+        t50, o50 = percentiles(runs_["torch"])[0], percentiles(runs_["onnxruntime"])[0]
+        print(f"  onnxruntime / torch, p50, {label}: {o50 / t50:.2f}x")
     print(f"\n  {'image published -> Twist received (2 processes)':<40}{'answered':>9}{'p50 ms':>8}{'p99 ms':>8}"
           f"{'max ms':>8}{'p50 - relay':>12}  target p50 <= relay + 1.5, p99 <= 10")
     relay_p50 = {camera: percentiles(ms)[0] for name, camera, ms in rows if name.startswith("bare") and ms}
