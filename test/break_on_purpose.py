@@ -1,0 +1,125 @@
+"""Break the code on purpose, one way at a time, and check that the test guarding that promise fails.
+
+Each entry is (what breaks, file, exact text, its broken replacement, the test that must fail). The
+file is restored after its test (also on Ctrl-C), and the script refuses to start on a checkout with
+uncommitted changes so that restoring can never lose work. Not collected by pytest (slow: minutes per
+entry); run it by hand when a test is rewritten:
+
+    .venv/bin/python test/break_on_purpose.py              # every entry
+    .venv/bin/python test/break_on_purpose.py speed2 QoS   # entries whose description has one of these
+    .venv/bin/python test/break_on_purpose.py --list
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BREAKS = [
+    ("a live-loop bag keeps step records whose next observation is missing", "nac_ros/bags/reader.py",
+     '        elif not ctx.has_observation(int(r["next_obs_stamp_ns"]), after_step=True):', "        elif False:",
+     "test/test_live_recording.py"),
+    ("the quick preset fine-tunes 2000 steps, not the README's 20 000", "nac_ros/learning/config.py",
+     "QUICK_ONLINE_STEPS = 20_000", "QUICK_ONLINE_STEPS = 2_000",
+     "test/test_readme_options.py::test_make_demo_command_trains_on_the_bundled_bag"),
+    ("the recorder makes no graph scans for topics that appear later", "nac_ros/nodes/recorder_node.py",
+     "        if self._closed:\n            return\n        graph = None", "        return\n        graph = None",
+     "test/test_recorder_node.py::test_a_foreign_topic_that_appears_later_is_recorded_with_its_publishers_qos"),
+    ("the camera QoS is reliable instead of best effort", "nac_ros/bags/topics.py",
+     'IMAGE = TopicSpec("camera/image_raw", "sensor_msgs/msg/Image", "sensor_data", 5)',
+     'IMAGE = TopicSpec("camera/image_raw", "sensor_msgs/msg/Image", "reliable", 5)',
+     "test/test_readme_sim.py::test_each_topic_offers_the_qos_of_the_readme_table"),
+    ("sim_node publishes reward before /clock", "nac_ros/nodes/sim_node.py",
+     "        self._publish_clock(next_stamp)\n        self.pub_reward.publish(Float32(data=float(reward)))",
+     "        self.pub_reward.publish(Float32(data=float(reward)))\n        self._publish_clock(next_stamp)",
+     "test/test_readme_sim.py::test_every_step_publishes_clock_reward_record_then_image_and_odom"),
+    ("sim_node reward:=speed2 gives the lane reward", "nac_ros/nodes/sim_node.py",
+     'reward=p["reward"],', 'reward="lane",', "test/test_readme_sim.py::test_reward_speed2_is_the_speed_squared_reward"),
+    ("policy_node sample:=true acts greedily", "nac_ros/nodes/policy_node.py",
+     "action = self.policy.act(obs, sample=self.sample)", "action = self.policy.act(obs, sample=False)",
+     "test/test_readme_options.py::test_policy_node_sample_true_samples_pi_q"),
+    ("policy_node sends every 7th action index twice", "nac_ros/nodes/policy_node.py",
+     "            self.pub_action.publish(UInt8(data=action))  # the index first",
+     "            self.pub_action.publish(UInt8(data=action)) if stamp % 7 else None\n"
+     "            self.pub_action.publish(UInt8(data=action))  # the index first",
+     "test/test_policy_node.py::test_policy_drives_lockstep_sim_and_its_actions_replay_exactly"),
+    ("teleop's space keeps the speed instead of braking", "nac_ros/nodes/teleop_node.py",
+     "                self.throttle, self.throttle_until, self.throttle_ticks = 2, now + self.key_timeout, 1",
+     "                self.throttle, self.throttle_until, self.throttle_ticks = 1, now + self.key_timeout, 1",
+     "test/test_readme_options.py::test_teleop_space_brakes"),
+    ("nac-train ignores --topic-*", "nac_ros/cli/train.py",
+     '    return BagTopics(**{f: getattr(args, f"topic_{f}") for f in BagTopics.__dataclass_fields__})',
+     "    return BagTopics()",
+     "test/test_readme_options.py::test_train_topic_options_read_a_bag_recorded_under_other_names"),
+    ("--preset paper keeps the quick preset's target period", "nac_ros/learning/config.py",
+     '        return paper_config(method) if obs == "pixels" else',
+     '        return paper_config(method, target_update_interval=500) if obs == "pixels" else',
+     "test/test_readme_options.py::test_preset_paper_and_device_auto_are_parsed_and_configured"),
+    ("nac-train --resume of a finished run writes its checkpoint again", "nac_ros/cli/train.py",
+     '        print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")',
+     '        print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}"); learner.save_checkpoint()',
+     "test/test_train_cli.py::test_train_then_policy_node_drives_the_sim"),
+    ("nac-train --resume takes another --image-fit", "nac_ros/cli/train.py",
+     "    if args.image_fit is not None and args.image_fit != run_fit:", "    if False:",
+     "test/test_train_cli.py::test_a_resumed_run_keeps_its_crop_rule"),
+    ("nac-gridworld returns 1 after writing everything", "nac_ros/cli/gridworld.py",
+     '          f"({time.perf_counter() - t0:.0f} s)")\n    return 0', '          f"({time.perf_counter() - t0:.0f} s)")\n    return 1',
+     "test/test_gridworld_experiment.py::test_cli_writes_table_png_and_configs"),
+    ("nac-repro --report-only writes the time into summary.json", "nac_ros/experiments/report.py",
+     "json.dumps(summary, indent=2, default=float)",
+     "json.dumps(dict(summary, written=__import__('time').time()), indent=2, default=float)",
+     "test/test_repro.py::test_report_only_redraws_the_same_report_byte_for_byte"),
+    ("nac-repro runs finished cells again", "nac_ros/cli/repro.py",
+     'json.loads((out / "cell.json").read_text()).get("status") == "done":',
+     'json.loads((out / "cell.json").read_text()).get("status") == "never":',
+     "test/test_repro.py::test_more_seeds_after_fewer_run_only_the_new_seeds"),
+]
+
+
+def run_one(why: str, path: str, old: str, new: str, test: str) -> bool:
+    """Break ``path``, run ``test``, restore; True if the test failed as it must."""
+    f = ROOT / path
+    text = f.read_text()
+    if text.count(old) != 1:
+        print(f"## {why}\n  cannot apply: {path} holds the text {text.count(old)} times (the code moved on; update "
+              "this entry)", flush=True)
+        return False
+    try:
+        f.write_text(text.replace(old, new))
+        r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", test], cwd=ROOT,
+                           capture_output=True, text=True, timeout=1800)
+    finally:
+        f.write_text(text)
+    errors = [line[:300] for line in r.stdout.splitlines() if line.startswith("E ")][:2]
+    last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-300:]
+    verdict = "fails, as it must" if r.returncode == 1 else f"DID NOT FAIL (pytest exit {r.returncode})"
+    print(f"## {why}\n  {test}: {verdict}: {last}" + "".join(f"\n  {e}" for e in errors), flush=True)
+    return r.returncode == 1
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("words", nargs="*", help="run only entries whose description contains one of these")
+    parser.add_argument("--list", action="store_true", help="list the entries and exit")
+    args = parser.parse_args()
+    chosen = [b for b in BREAKS if not args.words or any(w.lower() in b[0].lower() for w in args.words)]
+    if args.list:
+        for why, path, _, _, test in chosen:
+            print(f"{why}\n  breaks {path}; must fail: {test}")
+        return 0
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+                           text=True).stdout.strip()
+    if dirty:
+        print(f"break_on_purpose: the checkout has uncommitted changes; commit or stash them first:\n{dirty}",
+              file=sys.stderr)
+        return 2
+    failed_as_they_must = sum(run_one(*b) for b in chosen)
+    print(f"\n{failed_as_they_must} of {len(chosen)} broken promises were caught by their tests")
+    return 0 if failed_as_they_must == len(chosen) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
