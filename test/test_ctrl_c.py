@@ -51,3 +51,27 @@ def test_ctrl_c_during_a_message_flood_exits_0_without_a_traceback(flood, node, 
         rc = proc.wait(60)
         text = log.read_text()
         assert rc == 0 and "Traceback" not in text, f"stop {i}: {node} exit {rc}\n{text[-3000:]}"
+
+
+IDLE_SPIN = r"""
+import threading, time, rclpy
+from nac_ros.nodes.common import SPIN_WAKE_S, spin_until_stopped
+rclpy.init()
+node = rclpy.create_node("idle")  # no timer, no subscription: nothing but a signal's wake-up ends its wait
+noted = []
+threading.Timer(0.3, lambda: noted.append(2)).start()  # a signal noted without waking the executor
+t = time.monotonic()
+spin_until_stopped(node, noted)
+print(time.monotonic() - t, SPIN_WAKE_S)
+"""
+
+
+def test_a_noted_signal_ends_the_spin_even_when_the_executor_missed_its_wake_up():
+    """A cockpit_node on a silent graph once ignored Ctrl-C for good (1 in ~50 stops): py-spy showed its
+    main thread still in rcl_wait inside rclpy.spin 20 s after the SIGINT. The spin's waits are bounded,
+    so a signal that run_node noted ends it within SPIN_WAKE_S even if no wake-up ever comes."""
+    out = subprocess.run([sys.executable, "-c", IDLE_SPIN], env=ros_env(), capture_output=True, text=True, timeout=30,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    took, wake = map(float, out.stdout.split())
+    assert took < 0.3 + wake + 1.0, f"the spin took {took:.2f} s to notice the noted signal"

@@ -77,6 +77,23 @@ def _print_usage(text: str) -> None:
         sys.stdout = open(os.devnull, "w")
 
 
+# The executor's wait is bounded: a stop signal whose wake-up the wait set missed still ends the spin
+# within this (seen: 1 in ~50 Ctrl-Cs of a cockpit_node on a silent graph, which has no timer or
+# message to wake it, waited until the test's SIGKILL). An idle node wakes twice a second for it.
+SPIN_WAKE_S = 0.5
+
+
+def spin_until_stopped(node: Node, stop_signals: list[int]) -> None:
+    """rclpy.spin, but each wait ends after SPIN_WAKE_S to look at the context and the noted signals."""
+    executor = rclpy.get_global_executor()
+    executor.add_node(node)
+    try:
+        while executor.context.ok() and not stop_signals:
+            executor.spin_once(timeout_sec=SPIN_WAKE_S)
+    finally:
+        executor.remove_node(node)
+
+
 def run_node(
     make_node: Callable[[], Node],
     args: Sequence[str] | None = None,
@@ -120,7 +137,7 @@ def run_node(
         except NodeConfigError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        rclpy.spin(node)
+        spin_until_stopped(node, stop_signals)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # KeyboardInterrupt: a node's own quit (teleop_node's q key)
     except Exception:
