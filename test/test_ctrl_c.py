@@ -68,8 +68,8 @@ print(time.monotonic() - t, SPIN_WAKE_S)
 
 def test_a_noted_signal_ends_the_spin_even_when_the_executor_missed_its_wake_up():
     """A cockpit_node on a silent graph once ignored Ctrl-C for good (1 in ~50 stops): py-spy showed its
-    main thread still in rcl_wait inside rclpy.spin 20 s after the SIGINT. The spin's waits are bounded,
-    so a signal that run_node noted ends it within SPIN_WAKE_S even if no wake-up ever comes."""
+    main thread still in rcl_wait inside rclpy.spin 20 s after the SIGINT. A steady timer wakes the spin,
+    so a signal that run_node noted ends it within SPIN_WAKE_S even if the signal's wake-up never comes."""
     out = subprocess.run([sys.executable, "-c", IDLE_SPIN], env=ros_env(), capture_output=True, text=True, timeout=30,
                          cwd=ROOT)
     assert out.returncode == 0, out.stderr

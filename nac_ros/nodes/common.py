@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterable, Sequence
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy._rclpy_pybind11 import RCLError, UnknownROSArgsError
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
@@ -77,19 +78,21 @@ def _print_usage(text: str) -> None:
         sys.stdout = open(os.devnull, "w")
 
 
-# The executor's wait is bounded: a stop signal whose wake-up the wait set missed still ends the spin
-# within this (seen: 1 in ~50 Ctrl-Cs of a cockpit_node on a silent graph, which has no timer or
-# message to wake it, waited until the test's SIGKILL). An idle node wakes twice a second for it.
+# A steady timer wakes the executor this often: a stop signal whose wake-up the wait set missed still
+# ends the spin within it (seen: 1 in ~50 Ctrl-Cs of a cockpit_node on a silent graph, which has no
+# other timer or message to wake it, waited until the test's SIGKILL). One persistent timer costs
+# ~3 us a spin; spin_once(timeout_sec=...) would create a timer per spin (~10-40 us).
 SPIN_WAKE_S = 0.5
 
 
 def spin_until_stopped(node: Node, stop_signals: list[int]) -> None:
-    """rclpy.spin, but each wait ends after SPIN_WAKE_S to look at the context and the noted signals."""
+    """rclpy.spin, but woken every SPIN_WAKE_S to look at the context and the signals run_node noted."""
+    node.create_timer(SPIN_WAKE_S, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
     executor = rclpy.get_global_executor()
     executor.add_node(node)
     try:
         while executor.context.ok() and not stop_signals:
-            executor.spin_once(timeout_sec=SPIN_WAKE_S)
+            executor.spin_once()
     finally:
         executor.remove_node(node)
 
