@@ -416,6 +416,19 @@ def test_driver_commands_follow_the_sims_set_point():
     assert d.command()[1].linear_x == 0.5
     d.on_step({"episode": 4, "step": 0, "linear_x": 0.5, "terminated": False, "truncated": False})
     assert d.command()[1].linear_x == 1.0
+    # a reset under way (its reply not in yet): a record of episode 4 that arrives meanwhile is stale too
+    # (seen on loaded cores: the new episode's first step took the old set-point 1.0 instead of 0.5)
+    d.reset_requested()
+    d.on_step({"episode": 4, "step": 1, "linear_x": 1.0, "terminated": False, "truncated": False})
+    assert d.command()[1].linear_x == 0.5
+    d.new_episode(5)  # the reply
+    d.on_step({"episode": 5, "step": 0, "linear_x": 0.5, "terminated": False, "truncated": False})
+    assert d.command()[1].linear_x == 1.0
+    # a reset that failed: the episode goes on, and its records give the base back
+    d.reset_requested()
+    d.reset_failed()
+    d.on_step({"episode": 5, "step": 1, "linear_x": 1.5, "terminated": False, "truncated": False})
+    assert d.command()[1].linear_x == 2.0
 
 
 def test_episode_stats_and_bag_summary_of_records():

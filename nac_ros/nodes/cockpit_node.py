@@ -103,13 +103,16 @@ class Driver:
 
     The base set-point is the one the sim applied last (from its ``episode/step`` records), 0 at the
     start of every episode; every command until the next step is ``action_to_twist(action, base)``.
-    After a reset to episode N, records of earlier episodes still in flight are ignored: the reset's
-    reply and the records travel separately, and a late one would carry the old set-point over."""
+    From a reset's request on, records of the episodes seen so far are ignored: the reset's reply and
+    the records travel separately, and one still in flight, before or after the reply, would carry the
+    old set-point into the new episode's first command."""
 
     def __init__(self) -> None:
         self.steer, self.throttle = NEUTRAL
         self.base = 0.0
         self.first_episode: int | None = None  # records of episodes before it are stale
+        self.episode_seen: int | None = None  # the latest episode a record came from
+        self._first_episode_before_reset: int | None = None
 
     def set_input(self, steer: int, throttle: int) -> bool:
         """Store the held input; whether it changed."""
@@ -124,6 +127,8 @@ class Driver:
     def on_step(self, record: dict) -> None:
         if self.first_episode is not None and int(record.get("episode", self.first_episode)) < self.first_episode:
             return
+        if "episode" in record:
+            self.episode_seen = int(record["episode"])
         ended = record.get("terminated") or record.get("truncated")
         self.base = 0.0 if ended else min(max(float(record["linear_x"]), 0.0), actions.MAX_SPEED)
 
@@ -132,6 +137,15 @@ class Driver:
         self.base = 0.0
         if episode is not None:
             self.first_episode = episode
+
+    def reset_requested(self) -> None:
+        """A reset is under way: start from rest and take no more records of the episodes seen so far."""
+        self._first_episode_before_reset = self.first_episode
+        self.new_episode(None if self.episode_seen is None else self.episode_seen + 1)
+
+    def reset_failed(self) -> None:
+        """The reset did not happen (or its reply is lost): the old episode's records count again."""
+        self.first_episode = self._first_episode_before_reset
 
 
 def parse_input(msg: dict) -> tuple[int, int]:
@@ -576,15 +590,21 @@ class CockpitWeb:
             return await (self._start_recording() if msg.get("on") else self._stop_recording())
         if kind == "reset":
             # From now on commands start from rest: one sent while the call is under way must not carry
-            # the old episode's set-point into the new one (if the reset fails, the next step record
-            # gives the base back).
-            self.driver.new_episode()
-            response = await asyncio.wait_for(
-                self.node.call_service(self.loop, self.node.reset_client, Trigger.Request()), SERVICE_TIMEOUT_S)
+            # the old episode's set-point into the new one, nor may a record of it that arrives meanwhile
+            # (if the reset fails, the next step record gives the base back).
+            self.driver.reset_requested()
+            try:
+                response = await asyncio.wait_for(
+                    self.node.call_service(self.loop, self.node.reset_client, Trigger.Request()), SERVICE_TIMEOUT_S)
+            except BaseException:
+                self.driver.reset_failed()
+                raise
             if response.success:
                 started = re.match(r"episode (\d+) started", response.message)
                 self.driver.new_episode(int(started[1]) if started else None)
                 self.stats.on_reset()
+            else:
+                self.driver.reset_failed()
             return {"ok": bool(response.success), "message": response.message}
         if kind == "pause":
             response = await asyncio.wait_for(
