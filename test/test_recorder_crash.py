@@ -279,16 +279,47 @@ def test_flipped_bytes_in_chunks_are_refused_in_one_line(tmp_path, compress):
         pos += 9 + length
     assert spans
     rng = random.Random(1)
+    refused = 0
     for trial in range(12):
         start, end = spans[trial % len(spans)]
         at = rng.randrange(start, end)
         bag = tmp_path / f"flip{trial}"
         bag.mkdir()
         shutil.copy(good / "metadata.yaml", bag / "metadata.yaml")
-        (bag / "good.mcap").write_bytes(data[:at] + bytes([data[at] ^ 0x10]) + data[at + 1:])
+        flipped = data[:at] + bytes([data[at] ^ 0x10]) + data[at + 1:]
+        (bag / "good.mcap").write_bytes(flipped)
+        if compress and _chunk_contents(flipped) == _chunk_contents(data):
+            # zstd ignores some bits (a bitstream's padding): this flip altered no data, so the bag reads
+            # as the good one does (seen once in a loaded pass; the bag's bytes, and so the flips, vary)
+            assert read_bags(bag).transitions == read_bags(good).transitions
+            continue
         with pytest.raises(BagError) as err:
             read_bags(bag)
+        refused += 1
         message = str(err.value)
         assert "\n" not in message and message.startswith(str(bag)), message
         if not compress:  # zstd itself may notice first; an uncompressed chunk has only its CRC
             assert "CRC" in message, message
+    assert refused >= 10, refused  # flips that alter nothing are rare: the check above is not vacuous
+
+
+def _chunk_contents(data: bytes) -> list[bytes | None]:
+    """Each MCAP Chunk's records as decompressed by rosbags (None where decompression fails)."""
+    from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
+
+    contents, pos = [], 8
+    while pos < len(data) - 8:
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        if op == 0x06:  # body: start, end, uncompressed size, CRC, compression (string), records (u64 + bytes)
+            body = pos + 9
+            size = int.from_bytes(data[body + 16:body + 24], "little")
+            n = int.from_bytes(data[body + 28:body + 32], "little")
+            compression = data[body + 32:body + 32 + n].decode(errors="replace")
+            records_at = body + 32 + n
+            records_len = int.from_bytes(data[records_at:records_at + 8], "little")
+            try:
+                contents.append(DECOMPRESSORS[compression](data[records_at + 8:records_at + 8 + records_len], size))
+            except Exception:  # noqa: BLE001 - any failure: the content is not the good one
+                contents.append(None)
+        pos += 9 + length
+    return contents
