@@ -269,15 +269,12 @@ def test_flipped_bytes_in_chunks_are_refused_in_one_line(tmp_path, compress):
     _demo_bag(good, compress)
     mcap = good / "good.mcap"
     data = mcap.read_bytes()
-    assert read_bags(good).transitions > 0
+    good_transitions = read_bags(good).transitions
+    assert good_transitions > 0
     # chunk payloads: between each Chunk record's header and its end (where the pixels are)
-    spans, pos = [], 8
-    while pos < len(data) - 8:  # walk the MCAP records: opcode (1 byte), length (8), body
-        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
-        if op == 0x06:
-            spans.append((pos + 60, pos + 9 + length))
-        pos += 9 + length
+    spans = [(pos + 60, end) for pos, end in _chunk_records(data)]
     assert spans
+    good_contents = _chunk_contents(data)
     rng = random.Random(1)
     refused = 0
     for trial in range(12):
@@ -288,10 +285,10 @@ def test_flipped_bytes_in_chunks_are_refused_in_one_line(tmp_path, compress):
         shutil.copy(good / "metadata.yaml", bag / "metadata.yaml")
         flipped = data[:at] + bytes([data[at] ^ 0x10]) + data[at + 1:]
         (bag / "good.mcap").write_bytes(flipped)
-        if compress and _chunk_contents(flipped) == _chunk_contents(data):
+        if compress and _chunk_contents(flipped) == good_contents:
             # zstd ignores some bits (a bitstream's padding): this flip altered no data, so the bag reads
             # as the good one does (seen once in a loaded pass; the bag's bytes, and so the flips, vary)
-            assert read_bags(bag).transitions == read_bags(good).transitions
+            assert read_bags(bag).transitions == good_transitions
             continue
         with pytest.raises(BagError) as err:
             read_bags(bag)
@@ -303,23 +300,32 @@ def test_flipped_bytes_in_chunks_are_refused_in_one_line(tmp_path, compress):
     assert refused >= 10, refused  # flips that alter nothing are rare: the check above is not vacuous
 
 
+def _chunk_records(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of each MCAP Chunk record: the records are opcode (1 byte), length (8), body."""
+    chunks, pos = [], 8
+    while pos < len(data) - 8:
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        if op == 0x06:
+            chunks.append((pos, pos + 9 + length))
+        pos += 9 + length
+    return chunks
+
+
 def _chunk_contents(data: bytes) -> list[bytes | None]:
     """Each MCAP Chunk's records as decompressed by rosbags (None where decompression fails)."""
     from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
 
-    contents, pos = [], 8
-    while pos < len(data) - 8:
-        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
-        if op == 0x06:  # body: start, end, uncompressed size, CRC, compression (string), records (u64 + bytes)
-            body = pos + 9
-            size = int.from_bytes(data[body + 16:body + 24], "little")
-            n = int.from_bytes(data[body + 28:body + 32], "little")
-            compression = data[body + 32:body + 32 + n].decode(errors="replace")
-            records_at = body + 32 + n
-            records_len = int.from_bytes(data[records_at:records_at + 8], "little")
-            try:
-                contents.append(DECOMPRESSORS[compression](data[records_at + 8:records_at + 8 + records_len], size))
-            except Exception:  # noqa: BLE001 - any failure: the content is not the good one
-                contents.append(None)
-        pos += 9 + length
+    contents = []
+    for pos, _ in _chunk_records(data):
+        # body: start, end, uncompressed size, CRC, compression (string), records (u64 + bytes)
+        body = pos + 9
+        size = int.from_bytes(data[body + 16:body + 24], "little")
+        n = int.from_bytes(data[body + 28:body + 32], "little")
+        compression = data[body + 32:body + 32 + n].decode(errors="replace")
+        records_at = body + 32 + n
+        records_len = int.from_bytes(data[records_at:records_at + 8], "little")
+        try:
+            contents.append(DECOMPRESSORS[compression](data[records_at + 8:records_at + 8 + records_len], size))
+        except Exception:  # noqa: BLE001 - any failure: the content is not the good one
+            contents.append(None)
     return contents
