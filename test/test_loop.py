@@ -36,6 +36,27 @@ def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_po
     assert "[recorder_node]" in text and "Traceback" not in text
     data = read_bags([bag], obs="state")
     assert data.transitions > 10 and all(len(ep) >= 1 for ep in data.episodes)
+    # The drive waits for the recorder to be connected to each of the sim's topics, so the bag holds it from
+    # the first step (before: a loaded machine's slow discovery cost a bag its first 41 steps).
+    for topic in ("/camera/image_raw", "/odom", "/reward", "/episode/step", "/track/description"):
+        assert text.index(f"publisher matched on {topic} ") < text.index("the drive starts") < text.index(
+            "[policy_node]"), text
+    assert first_step_record(bag)[:2] == (0, 0)
+
+
+def first_step_record(bag):
+    """(episode, step) of the bag's first episode/step message."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from nac_ros.bags.schema import parse_step_record
+
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        connections = [c for c in reader.connections if c.topic == "/episode/step"]
+        for connection, _, raw in reader.messages(connections=connections):
+            record = parse_step_record(reader.deserialize(raw, connection.msgtype).data)
+            return record["episode"], record["step"]
+    raise AssertionError(f"{bag}: no episode/step message")
 
 
 def test_refuses_what_it_cannot_start(tmp_path):

@@ -54,6 +54,8 @@ CMD_VEL = TopicSpec("cmd_vel", "geometry_msgs/msg/Twist", "reliable", 10)
 CMD_ACTION = TopicSpec("cmd_action", "std_msgs/msg/UInt8", "reliable", 10)
 
 ALL_TOPICS = (IMAGE, ODOM, CLOCK, REWARD, EPISODE_STEP, TRACK_DESCRIPTION, CMD_VEL, CMD_ACTION)
+# What sim_node publishes (cmd_vel and cmd_action come from the driver).
+SIM_TOPICS = (IMAGE, ODOM, CLOCK, REWARD, EPISODE_STEP, TRACK_DESCRIPTION)
 # What training needs, i.e. what recorder_node records by default.
 TRAINING_TOPICS = (IMAGE, ODOM, REWARD, EPISODE_STEP, TRACK_DESCRIPTION, CMD_VEL, CMD_ACTION)
 

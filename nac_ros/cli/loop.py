@@ -7,7 +7,8 @@
 ``teleop`` starts sim_node in real time and cockpit_node, and prints the page's address: drive with
 the keyboard or a gamepad, start and stop recordings there (bags land in ``--bag-dir``). ``drive``
 starts sim_node (lock-step: one step per command) and policy_node with a trained policy, the cockpit
-watching (``--no-cockpit`` to leave it out) and, with ``--record BAG``, recorder_node. With ``--learn``
+watching (``--no-cockpit`` to leave it out) and, with ``--record BAG``, recorder_node (the drive starts once the
+recorder is connected to each of the sim's topics, so the bag holds it from the first step). With ``--learn``
 policy_node fine-tunes as it drives (``learn:=true``: checkpoints in ``--learn-dir``, resumed when
 started again; ``--record`` keeps its experience as a bag for nac-train). Ctrl-C (or SIGTERM) stops every node, the
 recorders first, so their bags are closed. The nodes' own output is shown prefixed with their name.
@@ -15,8 +16,10 @@ recorders first, so their bags are closed. The nodes' own output is shown prefix
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
+from nac_ros.bags import topics
 from nac_ros.cli.common import fail
 from nac_ros.nodes.launch import Launcher, NodeSpec, run_until_interrupted
 
@@ -101,6 +104,23 @@ def check(args: argparse.Namespace) -> str | None:
     return None
 
 
+def recorder_matched_the_sim(launcher: Launcher, timeout: float) -> str | None:
+    """Wait until recorder_node has a publisher matched on each sim_node topic it records; the first topic
+    still unmatched at ``timeout``, or None. (A lock-step drive that started before would be missing from
+    the bag: DDS delivers a volatile topic's messages only from the match on, and discovery under load
+    can take a few seconds.)"""
+    from nac_ros.nodes.recorder_node import MATCHED_LINE  # rclpy and rosbags: only when recording
+
+    deadline = time.monotonic() + timeout
+    for spec in topics.SIM_TOPICS:
+        if spec in topics.TRAINING_TOPICS:  # what recorder_node records by default
+            resolved = spec.name if spec.name.startswith("/") else "/" + spec.name
+            if not launcher.wait_for_line("recorder_node", f"{MATCHED_LINE} {resolved} ",
+                                          max(0.0, deadline - time.monotonic())):
+                return resolved
+    return None
+
+
 def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
     """Start the nodes one by one (each must say it is ready), then run until Ctrl-C or a node dies."""
     try:
@@ -109,6 +129,13 @@ def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
             if not launcher.wait_for_line(spec.name, READY[spec.name], START_TIMEOUT_S):
                 launcher.say(f"{PROG}: {spec.name} did not start; stopping the others")
                 return 1
+            if spec.name == "sim_node" and args.mode == "drive" and args.record is not None:
+                unmatched = recorder_matched_the_sim(launcher, START_TIMEOUT_S)
+                if unmatched is not None:
+                    launcher.say(f"{PROG}: recorder_node found no publisher on {unmatched} within "
+                                 f"{START_TIMEOUT_S:.0f} s of sim_node starting; stopping the others")
+                    return 1
+                launcher.say(f"{PROG}: recorder_node is connected to sim_node; the drive starts")
     except KeyboardInterrupt:
         launcher.say(f"{PROG}: interrupted while starting")
         return 130

@@ -34,6 +34,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rosbags.rosbag2 import StoragePlugin, WriterError
 from rosbags.typesys import Stores, get_typestore
@@ -46,6 +47,7 @@ from nac_ros.nodes.qos import profile, subscription_profile, to_rosbag_qos
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 DEFAULT_TOPICS = tuple(spec.name for spec in topics.TRAINING_TOPICS)
+MATCHED_LINE = "publisher matched on"  # logged with the topic each time a publisher connects
 
 
 class RecorderError(ValueError):
@@ -149,8 +151,15 @@ class BagRecorder:
             self.counts[topic] = 0
             qos = subscription_profile(offered, depth=max(100, max(q.depth for q in offered)))
             self._subscriptions.append(self.node.create_subscription(
-                msg_class, topic, lambda data, c=connection, t=topic: self._write(c, t, data), qos, raw=True))
+                msg_class, topic, lambda data, c=connection, t=topic: self._write(c, t, data), qos, raw=True,
+                event_callbacks=SubscriptionEventCallbacks(matched=lambda info, t=topic: self._matched(t, info))))
             self.node.get_logger().info(f"subscribed {topic} [{msgtype}]")
+
+    def _matched(self, topic: str, info) -> None:
+        # A publisher that matches is one whose messages reach the bag from now on (volatile topics send
+        # nothing earlier): nac-loop waits for this line before the drive starts.
+        if info.current_count_change > 0:
+            self.node.get_logger().info(f"{MATCHED_LINE} {topic} ({info.current_count} now)")
 
     def _write(self, connection, topic: str, data: bytes) -> None:
         with self._lock:
