@@ -271,10 +271,13 @@ def test_flipped_bytes_in_chunks_are_refused_in_one_line(tmp_path, compress):
     data = mcap.read_bytes()
     good_transitions = read_bags(good).transitions
     assert good_transitions > 0
-    # chunk payloads: between each Chunk record's header and its end (where the pixels are)
-    spans = [(pos + 60, end) for pos, end in _chunk_records(data)]
-    assert spans
     good_contents = _chunk_contents(data)
+    # chunk payloads (between each Chunk record's header and its end) of the chunks that hold camera images,
+    # which the reader must read: a chunk of only topics it does not read is never opened, so a flip there
+    # (seen in a loaded pass: a chunk holding just the last /odom) harms nothing and goes unseen
+    spans = [(pos + 60, end) for (pos, end), topics in zip(_chunk_records(data), _chunk_topics(good_contents))
+             if "/camera/image_raw" in topics]
+    assert spans
     rng = random.Random(1)
     refused = 0
     for trial in range(12):
@@ -309,6 +312,25 @@ def _chunk_records(data: bytes) -> list[tuple[int, int]]:
             chunks.append((pos, pos + 9 + length))
         pos += 9 + length
     return chunks
+
+
+def _chunk_topics(contents: list[bytes]) -> list[set[str]]:
+    """The topics of each decompressed chunk's messages (a Channel record, opcode 0x04, comes before
+    its channel's first Message, 0x05)."""
+    channels, topics = {}, []
+    for records in contents:
+        seen, pos = set(), 0
+        while pos < len(records):
+            op, length = records[pos], int.from_bytes(records[pos + 1:pos + 9], "little")
+            body = records[pos + 9:pos + 9 + length]
+            channel = int.from_bytes(body[:2], "little")
+            if op == 0x04:  # id (u16), schema id (u16), topic (u32 length + bytes), ...
+                channels[channel] = body[8:8 + int.from_bytes(body[4:8], "little")].decode()
+            elif op == 0x05:  # channel id (u16), sequence, times, data
+                seen.add(channels[channel])
+            pos += 9 + length
+        topics.append(seen)
+    return topics
 
 
 def _chunk_contents(data: bytes) -> list[bytes | None]:

@@ -18,18 +18,33 @@ from sim.env import TrackEnv
 RESET_CLIENT = r"""
 import json, sys, time
 import rclpy
+from nav_msgs.msg import Odometry
 from std_srvs.srv import Trigger
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
 n = int(sys.argv[1])
 rclpy.init(); node = rclpy.create_node("reset_storm")
 clients = [node.create_client(Trigger, "reset") for _ in range(n)]  # n callers, default QoS each
 for c in clients:
     assert c.wait_for_service(timeout_sec=60)
+# wait_for_service means the sim's request reader is matched, not that the sim has matched each client's
+# response reader: rmw_fastrtps drops a response whose reader is still unmatched 100 ms after the request
+# ("failed to send response (timeout)"; seen once in a loaded pass). The sim learns this node's readers in
+# creation order (SEDP is reliable and ordered), so once a reader created after every client receives the
+# sim's odom (re-sent every 0.5 s while it waits), the sim has matched all the response readers too.
+odom = []
+node.create_subscription(Odometry, topics.ODOM.name, odom.append, profile(topics.ODOM))
+deadline = time.monotonic() + 60
+while not odom and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+assert odom, "no odom from the sim within 60 s"
+start = time.monotonic()
 futures = [c.call_async(Trigger.Request()) for c in clients]  # all at once
-deadline = time.monotonic() + 90
+deadline = start + 150
 while not all(f.done() for f in futures) and time.monotonic() < deadline:
     rclpy.spin_once(node, timeout_sec=0.1)
 answers = [f.result().message for f in futures if f.done() and f.result() is not None and f.result().success]
-print(json.dumps({"answered": len(answers), "messages": answers}), flush=True)
+print(json.dumps({"answered": len(answers), "messages": answers, "seconds": time.monotonic() - start}), flush=True)
 """
 
 BURST = r"""
@@ -85,7 +100,9 @@ def _against_lockstep_sim(tmp_path, script: str, arg: int) -> dict:
 
 def test_100_concurrent_resets_are_all_answered(tmp_path):
     result = _against_lockstep_sim(tmp_path, RESET_CLIENT, 100)
-    assert result["answered"] == 100, result
+    missing = sorted(set(range(1, 101)) - {int(m.split()[1]) for m in result["messages"]})
+    warnings = [line for line in (tmp_path / "sim.log").read_text().splitlines() if "failed to send" in line]
+    assert result["answered"] == 100, f"episodes {missing} unanswered after {result['seconds']:.1f} s; {warnings}"
     episodes = sorted(int(m.split()[1]) for m in result["messages"])
     assert episodes == list(range(1, 101))  # served one at a time, each a new episode
 
