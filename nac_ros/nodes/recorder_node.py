@@ -5,7 +5,9 @@ it appears in the graph, with a QoS compatible with all its publishers (like ``r
 and their offered QoS profiles are written to the bag. The project's own topics (nac_ros/bags/topics.py)
 have fixed types and QoS, so they are subscribed at start-up, before any publisher appears. Messages are
 stamped with the node clock at receipt — sim time, since this node defaults to ``use_sim_time:=true``
-(messages that arrive before the first ``/clock`` are stamped 0).
+(messages that arrive before the first ``/clock`` are stamped 0). Each publisher that connects logs
+``publisher matched on TOPIC (N now)``: from then on its messages reach the bag (nac-loop drive --record
+starts the drive once each of the sim's topics has one).
 
 Usage: recorder_node --ros-args -p output:=bags/NAME [-p storage:=sqlite3] [-p topics:="[a, b]"]
 
