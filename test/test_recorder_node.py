@@ -117,8 +117,10 @@ def test_a_foreign_topic_that_appears_later_is_recorded_with_its_publishers_qos(
         rc = stop(rec, signal.SIGINT)
     log = rec_log.read_text()
     assert rc == 0, log
-    # not there at start-up (so not subscribed then), subscribed once it appeared
-    assert log.index("subscribed /extra/chatter [std_msgs/msg/String]") > log.index("first message on /episode/step")
+    # not there at start-up (so not subscribed by the start-up scan, which ends before the "recording" line),
+    # subscribed once it appeared. (Not "after the first /episode/step message": a stalled recorder's executor
+    # runs its pending scan timer before the messages that were waiting, as loaded pass 24 did.)
+    assert log.index("subscribed /extra/chatter [std_msgs/msg/String]") > log.index("recording ['/episode/step'")
     conns, msgs = read_bag(bag)
     extra = [json.loads(m.data)["extra"] for topic, _, m in msgs if topic == "/extra/chatter"]
     # best effort on one machine: the first messages may go before the match completes both ways
