@@ -76,8 +76,8 @@ class Launcher:
     def _relay(self, name: str, proc: subprocess.Popen) -> None:
         for line in proc.stdout:
             line = line.rstrip("\n")
-            self.lines[name].append(line)
             self.say(f"[{name}] {line}")
+            self.lines[name].append(line)  # after it is shown: what nac-loop says on seeing it comes after it
 
     def wait_for_line(self, name: str, text: str, timeout: float) -> bool:
         """Whether node ``name`` printed a line containing ``text`` within ``timeout`` (False if it exited)."""
