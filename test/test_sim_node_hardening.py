@@ -19,12 +19,17 @@ RESET_CLIENT = r"""
 import json, sys, time
 import rclpy
 from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 from nac_ros.bags import topics
 from nac_ros.nodes.qos import profile
 n = int(sys.argv[1])
 rclpy.init(); node = rclpy.create_node("reset_storm")
-clients = [node.create_client(Trigger, "reset") for _ in range(n)]  # n callers, default QoS each
+# n callers, each with a response queue of n: every client's response reader receives the answers to all
+# of them, so at the default depth of 10 one that is taken late keeps only the 10 newest answers (measured:
+# a client that takes them 5 s late gets 10 of 100 at depth 10, 100 of 100 at depth 100; loaded pass 22
+# lost 14). That is the client's side; the sim's queue (SERVICE_QUEUE) is what this test is about.
+clients = [node.create_client(Trigger, "reset", qos_profile=QoSProfile(depth=n)) for _ in range(n)]
 for c in clients:
     assert c.wait_for_service(timeout_sec=60)
 # wait_for_service means the sim's request reader is matched, not that the sim has matched each client's

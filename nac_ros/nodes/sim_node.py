@@ -11,7 +11,9 @@ lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives fi
 (std_srvs/SetBool, data=true pauses, false resumes) stops stepping until resumed. Service requests
 are served one at a time, in arrival order, each answered (``episode N started``); up to
 ``SERVICE_QUEUE`` (256) may wait at once (the services' QoS depth), beyond that DDS itself drops the
-oldest waiting request, whose client then waits in vain.
+oldest waiting request, whose client then waits in vain. (On the client's side, every client of a
+service receives every answer: many clients in one process that take their answers late need a
+response QoS depth of at least their number, or each keeps only the newest 10 answers.)
 
 Modes (parameter ``mode``):
   * ``realtime`` — one control step every 1/rate_hz wall seconds (5 Hz, for human teleop) with the
