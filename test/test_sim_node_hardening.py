@@ -34,9 +34,9 @@ for c in clients:
     assert c.wait_for_service(timeout_sec=60)
 # wait_for_service means the sim's request reader is matched, not that the sim has matched each client's
 # response reader: rmw_fastrtps drops a response whose reader is still unmatched 100 ms after the request
-# ("failed to send response (timeout)"; seen once in a loaded pass). The sim learns this node's readers in
-# creation order (SEDP is reliable and ordered), so once a reader created after every client receives the
-# sim's odom (re-sent every 0.5 s while it waits), the sim has matched all the response readers too.
+# ("failed to send response (timeout)"; a known rmw race, not what the loaded failures above hit). The sim
+# learns this node's readers in creation order (SEDP is reliable and ordered), so once a reader created after
+# every client receives the sim's odom (re-sent every 0.5 s while it waits), it has matched them all.
 odom = []
 node.create_subscription(Odometry, topics.ODOM.name, odom.append, profile(topics.ODOM))
 deadline = time.monotonic() + 60
@@ -105,10 +105,10 @@ def _against_lockstep_sim(tmp_path, script: str, arg: int) -> dict:
 
 def test_100_concurrent_resets_are_all_answered(tmp_path):
     result = _against_lockstep_sim(tmp_path, RESET_CLIENT, 100)
-    missing = sorted(set(range(1, 101)) - {int(m.split()[1]) for m in result["messages"]})
+    episodes = sorted(int(m.split()[1]) for m in result["messages"])
+    missing = sorted(set(range(1, 101)) - set(episodes))
     warnings = [line for line in (tmp_path / "sim.log").read_text().splitlines() if "failed to send" in line]
     assert result["answered"] == 100, f"episodes {missing} unanswered after {result['seconds']:.1f} s; {warnings}"
-    episodes = sorted(int(m.split()[1]) for m in result["messages"])
     assert episodes == list(range(1, 101))  # served one at a time, each a new episode
 
 

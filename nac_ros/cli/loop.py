@@ -114,10 +114,9 @@ def recorder_matched_the_sim(launcher: Launcher, timeout: float) -> str | None:
     deadline = time.monotonic() + timeout
     for spec in topics.SIM_TOPICS:
         if spec in topics.TRAINING_TOPICS:  # what recorder_node records by default
-            resolved = spec.name if spec.name.startswith("/") else "/" + spec.name
-            if not launcher.wait_for_line("recorder_node", f"{MATCHED_LINE} {resolved} ",
+            if not launcher.wait_for_line("recorder_node", f"{MATCHED_LINE} {spec.absolute} ",
                                           max(0.0, deadline - time.monotonic())):
-                return resolved
+                return spec.absolute
     return None
 
 
