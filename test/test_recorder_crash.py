@@ -303,15 +303,18 @@ def test_flipped_bytes_in_chunks_are_refused_in_one_line(tmp_path, compress):
     assert refused >= 10, refused  # flips that alter nothing are rare: the check above is not vacuous
 
 
-def _chunk_records(data: bytes) -> list[tuple[int, int]]:
-    """(start, end) of each MCAP Chunk record: the records are opcode (1 byte), length (8), body."""
-    chunks, pos = [], 8
-    while pos < len(data) - 8:
-        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
-        if op == 0x06:
-            chunks.append((pos, pos + 9 + length))
+def _mcap_records(buf: bytes, pos: int, end: int):
+    """(opcode, start, end) of each MCAP record in buf[pos:end]: opcode (1 byte), length (8), body."""
+    while pos < end:
+        op, length = buf[pos], int.from_bytes(buf[pos + 1:pos + 9], "little")
+        yield op, pos, pos + 9 + length
         pos += 9 + length
-    return chunks
+
+
+def _chunk_records(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of each MCAP Chunk record (opcode 0x06) of a file: after its 8-byte magic, before the
+    closing one."""
+    return [(start, end) for op, start, end in _mcap_records(data, 8, len(data) - 8) if op == 0x06]
 
 
 def _chunk_topics(contents: list[bytes]) -> list[set[str]]:
@@ -319,16 +322,14 @@ def _chunk_topics(contents: list[bytes]) -> list[set[str]]:
     its channel's first Message, 0x05)."""
     channels, topics = {}, []
     for records in contents:
-        seen, pos = set(), 0
-        while pos < len(records):
-            op, length = records[pos], int.from_bytes(records[pos + 1:pos + 9], "little")
-            body = records[pos + 9:pos + 9 + length]
+        seen = set()
+        for op, start, end in _mcap_records(records, 0, len(records)):
+            body = records[start + 9:end]
             channel = int.from_bytes(body[:2], "little")
             if op == 0x04:  # id (u16), schema id (u16), topic (u32 length + bytes), ...
                 channels[channel] = body[8:8 + int.from_bytes(body[4:8], "little")].decode()
             elif op == 0x05:  # channel id (u16), sequence, times, data
                 seen.add(channels[channel])
-            pos += 9 + length
         topics.append(seen)
     return topics
 
