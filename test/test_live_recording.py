@@ -13,16 +13,22 @@ import numpy as np
 from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_steps
 
 from nac_ros.bags import reader as R
+from nac_ros.bags import topics
 from nac_ros.bags.reader import read_bags
+from nac_ros.nodes.recorder_node import MATCHED_LINE
+
+# What the recorder must hear before its bag can hold a transition in both observation modes.
+HEARD = (topics.IMAGE.absolute, topics.EPISODE_STEP.absolute)
 
 
 def record_for(env, bag, log, seconds: float, sig: int) -> None:
     rec = start_node("recorder_node", f"output:={bag}", env=env, log=log)
     try:
-        # From the recorder's first step record on (discovery of a busy sim can take seconds) and three more
-        # steps (so that the bag holds at least one complete transition however loaded the machine is),
-        # then an arbitrary moment.
-        wait_for(lambda: log_has(log, "first message on /episode/step"), 60, f"{bag.name}: the sim's steps")
+        # From the recorder's first step record and first image on (discovery of a busy sim can take
+        # seconds, and each topic is matched on its own) and three more steps (so that the bag holds at
+        # least one complete transition however loaded the machine is), then an arbitrary moment.
+        for topic in HEARD:
+            wait_for(lambda: log_has(log, f"first message on {topic}"), 60, f"{bag.name}: the sim's {topic}")
         wait_steps(env, 3)
         time.sleep(seconds)  # the moment to stop at (the test's input), not a synchronisation
     finally:
@@ -64,9 +70,14 @@ def test_a_recorder_stopped_at_any_moment_leaves_a_bag_that_trains(tmp_path, sta
         wait_for(lambda: log_has(tmp_path / "rec-first.log", "recording"), 30, "recorder start")
         procs.append(start_node("sim_node", "mode:=lockstep", "seed:=3", "time_limit:=40", env=env,
                                 log=tmp_path / "sim.log"))
+        wait_for(lambda: log_has(tmp_path / "sim.log", "sim_node ready"), 60, "sim start")
+        # The drive starts once the recorder is connected to the sim, as nac-loop does (DDS delivers a
+        # volatile topic only from its match on: a loaded CI run once recorded 15 steps and no image).
+        for topic in HEARD:
+            wait_for(lambda: log_has(tmp_path / "rec-first.log", f"{MATCHED_LINE} {topic} "), 120,
+                     f"the recorder's match on {topic}")
         procs.append(start_node("policy_node", f"checkpoint:={state_policy}", "sample:=true", env=env,
                                 log=tmp_path / "policy.log"))
-        wait_for(lambda: log_has(tmp_path / "sim.log", "sim_node ready"), 60, "sim start")
         wait_for(lambda: log_has(tmp_path / "policy.log", "policy_node ready"), 60, "policy start")
         wait_steps(env, 15)  # the loop runs: 15 steps went by (the recorder saw them too)
         assert stop(rec, signal.SIGINT) == 0, (tmp_path / "rec-first.log").read_text()
