@@ -75,3 +75,46 @@ def test_a_noted_signal_ends_the_spin_even_when_the_executor_missed_its_wake_up(
     assert out.returncode == 0, out.stderr
     took, wake = map(float, out.stdout.split())
     assert took < 0.3 + wake + 1.0, f"the spin took {took:.2f} s to notice the noted signal"
+
+
+SIGNAL_THREAD = r"""
+import os, signal, rclpy
+from rclpy.signals import get_current_signal_handlers_options
+from nac_ros.nodes.common import run_node
+seen = {}
+def make_node():
+    node = rclpy.create_node("signalled")
+    node.create_timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT))  # an ordinary Ctrl-C, once spinning
+    return node
+def on_shutdown(node):
+    seen.update(handlers=get_current_signal_handlers_options().name, context_ok=node.context.ok())
+rc = run_node(make_node, ["signalled"], on_shutdown=on_shutdown)
+print(rc, seen["handlers"], seen["context_ok"])
+"""
+
+
+def test_the_teardown_after_a_signal_starts_once_rclpys_signal_thread_is_done():
+    """rclpy's signal thread shuts the context down and triggers guard conditions that a node's teardown
+    frees; run_node joins it (by uninstalling rclpy's handlers) before the teardown. A sim_node once
+    exited -11 on an ordinary SIGINT on a loaded machine, which this race explains."""
+    out = subprocess.run([sys.executable, "-c", SIGNAL_THREAD], env=ros_env(), capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    # At the teardown rclpy's handlers are gone: its thread was joined. (Whether that thread had shut the
+    # context down by then varies: 1 of 8 runs reached the teardown before it had even woken up.)
+    rc, handlers, _context_ok = out.stdout.split()
+    assert (rc, handlers) == ("0", "NO"), out.stdout + out.stderr
+
+
+def test_a_node_that_crashes_in_native_code_prints_its_python_stack(tmp_path):
+    log = tmp_path / "cockpit.log"
+    proc = start_node("cockpit_node", "port:=0", env=ros_env(), log=log)
+    try:
+        wait_for(lambda: log_has(log, "cockpit at http") or proc.poll() is not None, 120, "cockpit_node's ready line")
+        proc.send_signal(signal.SIGSEGV)  # what a crash in DDS, PyBullet or torch raises
+        rc = proc.wait(60)
+    finally:
+        proc.kill()
+    text = log.read_text()
+    assert rc == -signal.SIGSEGV, text[-2000:]
+    assert "Fatal Python error: Segmentation fault" in text and "most recent call first" in text, text[-2000:]

@@ -1,6 +1,7 @@
 """Small helpers every nac_ros node shares: start-up, ``--help``, clean shutdown, clear parameter errors."""
 from __future__ import annotations
 
+import faulthandler
 import inspect
 import os
 import signal
@@ -13,6 +14,7 @@ from rclpy._rclpy_pybind11 import RCLError, UnknownROSArgsError
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.signals import uninstall_signal_handlers
 from rclpy.utilities import remove_ros_args
 
 from nac_ros.nodes.dds import apply_dds_defaults, wants_network
@@ -117,6 +119,7 @@ def run_node(
     RuntimeError, and the node would exit 1 on an ordinary Ctrl-C (seen in CI, cockpit_node and policy_node).
     """
     argv = list(sys.argv if args is None else args)
+    faulthandler.enable()  # a crash in native code (DDS, PyBullet, torch) prints each thread's Python stack
     if wants_help(argv):
         _print_usage(usage if usage is not None else usage_of(make_node))
         return 0
@@ -149,6 +152,12 @@ def run_node(
         if not stop_signals and (node is None or node.context.ok()):
             raise
     finally:
+        # rclpy's signal thread shuts the contexts down and triggers the executors' guard conditions; the
+        # spin above can end (on the noted signal) before that thread is done, and the teardown below
+        # frees what it touches. Uninstalling rclpy's handlers joins the thread first (a likely cause of
+        # sim_node exiting -11 once on an ordinary SIGINT, on a loaded machine). Python's handler stays: a
+        # second Ctrl-C is still only noted.
+        uninstall_signal_handlers()
         if node is not None:
             if on_shutdown is not None:
                 on_shutdown(node)  # a second Ctrl-C is only noted: it cannot cut a bag's close short
