@@ -87,23 +87,22 @@ def make_node():
     node.create_timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT))  # an ordinary Ctrl-C, once spinning
     return node
 def on_shutdown(node):
-    seen.update(handlers=get_current_signal_handlers_options().name, context_ok=node.context.ok())
+    seen["handlers"] = get_current_signal_handlers_options().name
 rc = run_node(make_node, ["signalled"], on_shutdown=on_shutdown)
-print(rc, seen["handlers"], seen["context_ok"])
+print(rc, seen["handlers"])
 """
 
 
 def test_the_teardown_after_a_signal_starts_once_rclpys_signal_thread_is_done():
     """rclpy's signal thread shuts the context down and triggers guard conditions that a node's teardown
     frees; run_node joins it (by uninstalling rclpy's handlers) before the teardown. A sim_node once
-    exited -11 on an ordinary SIGINT on a loaded machine, which this race explains."""
+    exited -11 on an ordinary SIGINT on a loaded machine, which this race may explain."""
     out = subprocess.run([sys.executable, "-c", SIGNAL_THREAD], env=ros_env(), capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    # At the teardown rclpy's handlers are gone: its thread was joined. (Whether that thread had shut the
-    # context down by then varies: 1 of 8 runs reached the teardown before it had even woken up.)
-    rc, handlers, _context_ok = out.stdout.split()
-    assert (rc, handlers) == ("0", "NO"), out.stdout + out.stderr
+    # At the teardown rclpy's handlers are gone: its thread was joined. (Without the join, 3 of 12 runs
+    # reached the teardown with the context still up, i.e. before that thread had done its work.)
+    assert out.stdout.split() == ["0", "NO"], out.stdout + out.stderr
 
 
 def test_a_node_that_crashes_in_native_code_prints_its_python_stack(tmp_path):
