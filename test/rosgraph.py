@@ -141,6 +141,28 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
+def run_measured(cmd: list[str], *, timeout: float, env: dict[str, str] | None = None,
+                 cwd: Path | None = None) -> tuple[int, str, int]:
+    """Run ``cmd`` to its end: (exit status, its stdout and stderr together, its peak RSS in bytes, the
+    kernel's ru_maxrss of that process). Killed (status -9) after ``timeout`` seconds, so a command that
+    hangs on hostile input fails the test instead of hanging it."""
+    with tempfile.TemporaryFile() as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=cwd or ROOT)
+        deadline = time.monotonic() + timeout
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > deadline:
+                proc.kill()
+                pid, status, usage = os.wait4(proc.pid, 0)
+                break
+            time.sleep(0.05)
+        proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait again
+        out.seek(0)
+        return proc.returncode, out.read().decode(errors="replace"), usage.ru_maxrss * 1024
+
+
 def log_has(path: Path, text: str) -> bool:
     """Whether a node's log file exists and contains ``text`` yet."""
     return path.exists() and text.encode() in path.read_bytes()
