@@ -17,6 +17,11 @@ Inverse rule (for bags that carry only ``cmd_vel``, not the action index):
     > +SPEED_STEP/2 → accelerate, < −SPEED_STEP/2 → brake, else hold. A command at the
     set-point's clamp (0 or MAX_SPEED) cannot tell accelerate/brake from hold; it decodes as hold,
     which is what the car then does.
+
+The one clamp rule (:func:`clamp_speed_setpoint`, :func:`clamp_twist`): a set-point lies in
+[0, MAX_SPEED] (the car does not reverse) and a commanded yaw rate in [−YAW_RATE, +YAW_RATE] (the
+steering actions' rate). Every Twist the sim acts on and records has been clamped by it, so our bags
+never hold a command outside these semantics; callers refuse non-finite values before clamping.
 """
 from __future__ import annotations
 
@@ -64,11 +69,20 @@ def action_name(action: int) -> str:
 ACTION_NAMES = tuple(action_name(a) for a in range(NUM_ACTIONS))
 
 
+def clamp_speed_setpoint(linear_x: float) -> float:
+    """A speed set-point (Twist ``linear.x``) clamped to [0, MAX_SPEED]; finite input (NaN passes through)."""
+    return min(max(float(linear_x), 0.0), MAX_SPEED)
+
+
+def clamp_twist(linear_x: float, angular_z: float) -> Twist2D:
+    """A Twist clamped to the semantics above: set-point in [0, MAX_SPEED], yaw rate within ±YAW_RATE."""
+    return Twist2D(clamp_speed_setpoint(linear_x), min(max(float(angular_z), -YAW_RATE), YAW_RATE))
+
+
 def next_speed_setpoint(action: int, speed_setpoint: float) -> float:
     """The speed set-point after applying ``action`` to ``speed_setpoint``."""
     _, throttle = decompose(action)
-    v = speed_setpoint + _THROTTLE_DELTA[throttle] * SPEED_STEP
-    return min(max(v, 0.0), MAX_SPEED)
+    return clamp_speed_setpoint(speed_setpoint + _THROTTLE_DELTA[throttle] * SPEED_STEP)
 
 
 def action_to_twist(action: int, speed_setpoint: float) -> Twist2D:

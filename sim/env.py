@@ -183,7 +183,7 @@ class TrackEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if not (math.isfinite(linear_x) and math.isfinite(angular_z)):
             raise ValueError(f"Twist must be finite, got linear_x={linear_x!r}, angular_z={angular_z!r}")
-        self.speed_setpoint = min(max(float(linear_x), 0.0), actions.MAX_SPEED)
+        self.speed_setpoint = actions.clamp_speed_setpoint(linear_x)
         self.yaw_rate_setpoint = float(angular_z)
         damage = 0.0
         for _ in range(self.physics_substeps):
