@@ -1,5 +1,5 @@
-"""What a bag may declare before anything is allocated for it: MCAP chunk sizes, and decompression
-that never produces more than a chunk declares.
+"""What a bag may declare before anything is allocated for it: MCAP chunk sizes, message counts, and
+decompression that never produces more than a chunk declares.
 
 An MCAP chunk index (the summary) declares each chunk's compressed and uncompressed size; readers
 allocate and decompress by those numbers. A 64 KB zstd chunk can expand to 2 GiB (zstd's format
@@ -30,6 +30,10 @@ MAX_CHUNK_RATIO = 32768
 # Largest declared uncompressed bytes of chunks whose time ranges overlap: rosbags' reader holds
 # every chunk it has opened until its last message is read, so overlapping chunks are held together.
 MAX_OPEN_CHUNK_BYTES = 2 * MAX_CHUNK_BYTES
+# Fewest bytes of storage file a message takes, to bound the message counts a bag's metadata declares:
+# an indexed MCAP chunk holds a 16-byte index entry per message (rosbags, ros2 bag record and our writer
+# index every chunk), an unchunked MCAP message record is at least 31 bytes, a sqlite3 row more.
+MIN_MESSAGE_BYTES = 16
 # Each compression's own ceiling on the ratio ("" stores the bytes as they are).
 COMPRESSION_RATIO = {"": 1, "lz4": 256, "zstd": MAX_CHUNK_RATIO}
 
@@ -59,12 +63,7 @@ def decompress_chunk(data: bytes, compression: str, size: int) -> bytes:
     problem = chunk_problem(compression, size, len(data))
     if problem:
         raise ChunkError(f"chunk {problem}")
-    if compression == "":
-        raw = bytes(data)
-    elif compression == "zstd":
-        raw = _bounded(zstd.ZstdDecompressor, data, size)
-    else:
-        raw = _bounded(lz4.frame.LZ4FrameDecompressor, data, size)
+    raw = decompress_bounded(data, compression, size)
     if len(raw) > size:
         raise ChunkError(f"chunk decompresses to more than the {size} bytes it declares")
     if len(raw) < size:
@@ -72,20 +71,26 @@ def decompress_chunk(data: bytes, compression: str, size: int) -> bytes:
     return raw
 
 
-def _bounded(make_decompressor, data: bytes, size: int) -> bytes:
-    """Concatenated frames decompressed up to ``size + 1`` bytes in all (one byte more tells too much)."""
+def decompress_bounded(data: bytes, compression: str, limit: int) -> bytes:
+    """``data`` decompressed to at most ``limit + 1`` bytes (one more than ``limit`` tells the caller the
+    data holds more): concatenated frames, each decompressed only as far as the bound allows."""
+    if compression == "":
+        return bytes(data[:limit + 1])
+    if compression not in COMPRESSION_RATIO:
+        raise ChunkError(f"unsupported compression {compression!r}")
+    make = zstd.ZstdDecompressor if compression == "zstd" else lz4.frame.LZ4FrameDecompressor
     parts, total, rest = [], 0, memoryview(data)
-    while rest.nbytes and total <= size:
-        d = make_decompressor()
+    while rest.nbytes and total <= limit:
+        d = make()
         try:
-            out = d.decompress(rest, max_length=size + 1 - total)
+            out = d.decompress(rest, max_length=limit + 1 - total)
         except Exception as exc:  # zstd.ZstdError, RuntimeError (lz4): corrupt compressed data
-            raise ChunkError(f"chunk does not decompress: {exc}") from exc
+            raise ChunkError(f"data does not decompress: {exc}") from exc
         parts.append(out)
         total += len(out)
         if not d.eof:  # stopped at the bound, or the data ends inside a frame
-            if total <= size:
-                raise ChunkError(f"chunk data ends inside a compressed frame after {total} of {size} bytes")
+            if total <= limit:
+                raise ChunkError(f"data ends inside a compressed frame after {total} bytes")
             break
         rest = memoryview(d.unused_data or b"")
     return b"".join(parts)
