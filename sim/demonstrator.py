@@ -81,17 +81,7 @@ class ScriptedExpert:
     # ----- scoring ------------------------------------------------------------------------------
     def target_lane(self, track: Track, x: float, y: float, speed: float) -> int:
         """Stay in the nearest lane unless an obstacle blocks it within the lookahead and the other is freer."""
-        q = track.query(x, y, 0.0)
-        lookahead = 4.0 + self.episode_style["lookahead_time"] * max(speed, 0.0)  # ≥ the scoring horizon
-        nearest_block = {INNER_LANE: math.inf, OUTER_LANE: math.inf}
-        for ob in track.obstacles:
-            ds = track.arc_delta(q.progress_s, ob.s)
-            if -(ob.length / 2 + 0.6) <= ds <= lookahead:  # ahead, or still alongside the car
-                nearest_block[ob.lane] = min(nearest_block[ob.lane], ds)
-        other = OUTER_LANE if q.lane == INNER_LANE else INNER_LANE
-        if nearest_block[q.lane] < math.inf and nearest_block[other] > nearest_block[q.lane]:
-            return other
-        return q.lane
+        return target_lane(track, x, y, speed, self.episode_style["lookahead_time"])
 
     def _target_speed(self, track: Track, s: np.ndarray, offset_target: float) -> np.ndarray:
         """Fastest set-point the expert accepts at arc lengths ``s``: its top speed, capped by a
@@ -122,11 +112,8 @@ class ScriptedExpert:
         score = np.zeros(n)
         for k in range(self.HORIZON):
             if k > 0:  # continuation: the expert's own feedback law
-                f = track.frame(X, Y)
-                theta = np.arctan2(np.sin(YAW - f.road_yaw), np.cos(YAW - f.road_yaw))
-                psi_des = -np.clip(0.8 * (f.offset - d_target), -0.3, 0.3)
-                W = np.clip(2.5 * (psi_des - theta) + V * f.curvature, -actions.YAW_RATE, actions.YAW_RATE)
-                v_tgt = self._target_speed(track, f.s, d_target)
+                W = lane_keeping_yaw_rate(track, X, Y, YAW, V, d_target)
+                v_tgt = self._target_speed(track, track.frame(X, Y).s, d_target)
                 SP = np.clip(np.where(SP < v_tgt - 1e-9, SP + actions.SPEED_STEP,
                                       np.where(SP > v_tgt + actions.SPEED_STEP / 2, SP - actions.SPEED_STEP, SP)),
                              0.0, actions.MAX_SPEED)
@@ -195,6 +182,31 @@ class ScriptedExpert:
         if probs.shape != (actions.NUM_ACTIONS,) or not np.isclose(probs.sum(), 1.0) or (probs < 0).any():
             raise ValueError(f"probs must be a distribution over {actions.NUM_ACTIONS} actions, got {probs!r}")
         return int(self.rng.choice(actions.NUM_ACTIONS, p=probs / probs.sum()))
+
+
+def lane_keeping_yaw_rate(track: Track, x, y, yaw, speed, target_offset: float):
+    """The yaw rate (rad/s, clipped to ±YAW_RATE) that steers toward the lane at ``target_offset``:
+    heading error to a desired approach angle, plus the road's curvature feed-forward. Vectorised."""
+    f = track.frame(x, y)
+    theta = np.arctan2(np.sin(yaw - f.road_yaw), np.cos(yaw - f.road_yaw))
+    psi_des = -np.clip(0.8 * (f.offset - target_offset), -0.3, 0.3)
+    return np.clip(2.5 * (psi_des - theta) + speed * f.curvature, -actions.YAW_RATE, actions.YAW_RATE)
+
+
+def target_lane(track: Track, x: float, y: float, speed: float, lookahead_time: float) -> int:
+    """Stay in the nearest lane unless an obstacle blocks it within the look-ahead (``4 m + lookahead_time ·
+    speed``) and the other is freer."""
+    q = track.query(x, y, 0.0)
+    lookahead = 4.0 + lookahead_time * max(speed, 0.0)
+    nearest_block = {INNER_LANE: math.inf, OUTER_LANE: math.inf}
+    for ob in track.obstacles:
+        ds = track.arc_delta(q.progress_s, ob.s)
+        if -(ob.length / 2 + 0.6) <= ds <= lookahead:  # ahead, or still alongside the car
+            nearest_block[ob.lane] = min(nearest_block[ob.lane], ds)
+    other = OUTER_LANE if q.lane == INNER_LANE else INNER_LANE
+    if nearest_block[q.lane] < math.inf and nearest_block[other] > nearest_block[q.lane]:
+        return other
+    return q.lane
 
 
 def _distance_to_turn(track: Track, s: np.ndarray) -> np.ndarray:

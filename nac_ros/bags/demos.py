@@ -1,4 +1,9 @@
-"""Record the scripted demonstrator straight to a bag, in-process, exactly as the ROS graph would.
+"""Record a scripted driver straight to a bag, in-process, exactly as the ROS graph would.
+
+Two drivers: the scripted expert (``sim/demonstrator.py``, with the paper's imperfection knob
+``corrupt``) and the person-like keyboard driver (``sim/person.py``: taps, a held set-point, reaction
+delay, slips, stops; ``driver="person"``, ``person_style``). A person's behaviour policy is unknown,
+so its step records carry no ``behaviour_prob``, as a real person's recording does not.
 
 The episode loop mirrors sim_node in lock-step mode (reset seeds ``seed + episode``, sim time that
 runs on across episodes with one control period per reset, the observation after the last step
@@ -18,11 +23,13 @@ from nac_ros.bags import schema
 from nac_ros.bags.writer import DemoBagWriter
 from sim import actions
 from sim.demonstrator import ScriptedExpert
+from sim.person import STYLES as PERSON_STYLES, PersonDriver
 from sim.env import TrackEnv
 from sim.episode import Episode
 from sim.track import TrackConfig
 
 STYLES = ("expert", "human-like")
+DRIVERS = ("scripted", "person")
 
 
 @dataclass
@@ -31,7 +38,9 @@ class DemoConfig:
     corrupt: tuple[float, ...] = (0.0,)  # p: probability of the demonstrator's worst action (its own
     # scoring); several values make a mixed-quality bag, episode i driven with corrupt[i % len(corrupt)]
     epsilon: float = 0.01  # uniform random actions on top
-    style: str = "expert"  # or "human-like": style drawn per episode
+    style: str = "expert"  # or "human-like": style drawn per episode (scripted driver)
+    driver: str = "scripted"  # or "person": the keyboard driver of sim/person.py
+    person_style: tuple[str, ...] = ("normal",)  # person: careful / normal / fast; several alternate by episode
     seed: int = 0  # demonstrator and reset seeds
     track_seed: int = 0
     n_obstacles: int | None = None  # None = the track's default
@@ -48,6 +57,13 @@ class DemoConfig:
             raise ValueError(f"corrupt must be one or more probabilities in [0, 1], got {self.corrupt}")
         if self.style not in STYLES:
             raise ValueError(f"style must be one of {STYLES}, got {self.style!r}")
+        if self.driver not in DRIVERS:
+            raise ValueError(f"driver must be one of {DRIVERS}, got {self.driver!r}")
+        self.person_style = tuple([self.person_style] if isinstance(self.person_style, str) else self.person_style)
+        if not self.person_style or any(s not in PERSON_STYLES for s in self.person_style):
+            raise ValueError(f"person_style must be one or more of {tuple(PERSON_STYLES)}, got {self.person_style}")
+        if self.driver == "person" and self.corrupt != (0.0,):
+            raise ValueError("corrupt is the scripted driver's knob; the person driver makes its own slips")
 
 
 @dataclass
@@ -66,8 +82,11 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
         track_kwargs["n_obstacles"] = cfg.n_obstacles
     env = TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=cfg.reward,
                    image_size=cfg.image_size, time_limit=cfg.time_limit)
-    experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
-               for k, p in enumerate(cfg.corrupt)]
+    if cfg.driver == "person":
+        experts = [PersonDriver(style, seed=cfg.seed + k) for k, style in enumerate(cfg.person_style)]
+    else:
+        experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
+                   for k, p in enumerate(cfg.corrupt)]
     pixel_eps, state_eps, mistakes = [], [], []
     total, episode, offset_ns = 0, 0, 0
     bar = tqdm(total=cfg.transitions, desc="nac-demos", unit="tr", disable=not progress, dynamic_ncols=True)
@@ -96,7 +115,8 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
                 record = schema.step_record(
                     episode=episode, step=step, obs_stamp_ns=obs_stamp, next_obs_stamp_ns=next_stamp, action=a,
                     linear_x=twist.linear_x, angular_z=twist.angular_z, reward=reward, reward_kind=cfg.reward,
-                    info=info, terminated=terminated, truncated=truncated, behaviour_prob=float(mu[a]),
+                    info=info, terminated=terminated, truncated=truncated,
+                    behaviour_prob=None if mu is None else float(mu[a]),
                     mistake=mistake,
                 )
                 bag.write_step(record, next_stamp)
@@ -105,7 +125,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
                 states.append(env.state_observation())
                 acts.append(a)
                 rews.append(reward)
-                mus.append(mu[a])
+                mus.append(np.nan if mu is None else mu[a])
                 slips.append(mistake)
                 obs_stamp = next_stamp
                 step += 1

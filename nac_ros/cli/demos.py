@@ -1,6 +1,7 @@
 """nac-demos: write demonstration bags straight from the scripted demonstrator (no DDS needed).
 
     nac-demos --out bags/expert_p30 --corrupt 0.3 --transitions 3000 --style expert --seed 0
+    nac-demos --out bags/person --driver person --person-style normal --transitions 1500 --time-limit 400
 
 The bag has the schema recorder_node writes (nac_ros/bags/demos.py), so nac-train and any rosbag2
 reader treat it like a recording of sim_node driven by a human.
@@ -11,7 +12,7 @@ import argparse
 from pathlib import Path
 
 from nac_ros.bags.reader import read_bags
-from nac_ros.bags.demos import STYLES, DemoConfig, record_demonstrations
+from nac_ros.bags.demos import DRIVERS, PERSON_STYLES, STYLES, DemoConfig, record_demonstrations
 from nac_ros.cli.common import fail
 
 PROG = "nac-demos"
@@ -26,7 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "(e.g. 0,0.3,0.5) makes a mixed-quality bag, episode i driven with the (i mod n)-th value")
     p.add_argument("--epsilon", type=float, default=d.epsilon, help="uniform random actions on top")
     p.add_argument("--transitions", type=int, default=d.transitions)
-    p.add_argument("--style", choices=STYLES, default=d.style)
+    p.add_argument("--style", choices=STYLES, default=d.style, help="the scripted driver's style")
+    p.add_argument("--driver", choices=DRIVERS, default=d.driver,
+                   help="scripted: the expert with the --corrupt knob; person: a keyboard driver who taps the "
+                        "steering keys, holds a set-point, reacts late, slips and recovers (sim/person.py)")
+    p.add_argument("--person-style", default=",".join(d.person_style),
+                   help=f"the person driver's style, one of {', '.join(PERSON_STYLES)}; a comma list alternates by episode")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--track-seed", type=int, default=d.track_seed)
     p.add_argument("--n-obstacles", type=int, default=None)
@@ -47,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail(PROG, f"--corrupt must be numbers separated by commas, got {args.corrupt!r}")
     cfg = DemoConfig(transitions=args.transitions, corrupt=corrupt, epsilon=args.epsilon, style=args.style,
                      seed=args.seed, track_seed=args.track_seed, n_obstacles=args.n_obstacles, reward=args.reward,
-                     time_limit=args.time_limit, storage=args.storage)
+                     time_limit=args.time_limit, storage=args.storage, driver=args.driver,
+                     person_style=tuple(args.person_style.split(",")))
     try:
         cfg.validate()
     except ValueError as exc:
