@@ -13,12 +13,21 @@ Lateral offset ``d`` is measured from the road centreline (the dashed lane divid
 left of the driving direction (towards the inside of the oval). Lane 0 is the inner lane
 (centre ``d = +lane_width/2``), lane 1 the outer lane (``d = -lane_width/2``). The road edge lies at
 ``|d| = lane_width``, the walls at ``|d| = lane_width + shoulder``.
+
+Descriptions are untrusted (a bag's, a latched topic's): every field of :class:`TrackConfig` and of an
+obstacle is bounded — its type, finite, a physical range for this 1/10-scale world (``CONFIG_RANGES``,
+at most ``MAX_OBSTACLES`` obstacles) — and a description outside them is refused by
+:meth:`Track.from_description` with one ValueError line naming the field, before anything is
+allocated. Within these bounds what a track costs stays small: the ground texture has at most
+``MAX_TEXTURE_PIXELS`` pixels (coarser than asked on a track of more than ~12 times the default's
+ground area) and is computed in bands of rows.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import math
+import numbers
 import os
 import struct
 import tempfile
@@ -32,6 +41,49 @@ DESCRIPTION_FORMAT = "nac_ros.track/1"
 TEXTURE_VERSION = 1  # bump when ground_texture() changes, so cached PNGs are not reused
 INNER_LANE, OUTER_LANE = 0, 1
 _RAY_CHUNK = 256  # poses per block of Track.ray_distances_batch: its temporaries stay in cache (fastest)
+
+# What a track may be (metres; the default track is a 15 m straight and 5 m turns): field -> (low, high,
+# whether low itself is allowed). Far beyond any track this world drives, and small enough that nothing a
+# track allocates grows without bound.
+CONFIG_RANGES = {
+    "straight_length": (0.0, 100.0, False),
+    "radius": (0.0, 50.0, False),
+    "lane_width": (0.0, 5.0, False),
+    "shoulder": (0.0, 5.0, True),
+    "wall_height": (0.0, 5.0, False),
+    "wall_thickness": (0.0, 5.0, False),
+    "obstacle_length": (0.0, 5.0, False),
+    "obstacle_width": (0.0, 5.0, False),
+    "obstacle_height": (0.0, 5.0, False),
+    "obstacle_free_start": (0.0, 1000.0, True),
+    "obstacle_free_end": (0.0, 1000.0, True),
+    "min_obstacle_gap": (0.0, 1000.0, False),
+}
+MAX_OBSTACLES = 100  # the default has 5; each adds 4 segments to every range ray's test
+MAX_SEED = 2**64 - 1  # numpy's seeding takes any non-negative int; a uint64 is the widest any caller sends
+MAX_TEXTURE_PIXELS = 8_000_000  # the default track's ground is 0.68 M pixels at 0.025 m (24 MB at the cap)
+_TEXTURE_BAND_PIXELS = 1 << 18  # pixels per band of ground_texture(): its float64 temporaries stay ~20 MB
+
+
+def _shown(value) -> str:
+    """A value as an error message shows it: one short line, whatever the input."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int beyond Python's 4300-digit str() limit
+        return f"an integer of {value.bit_length()} bits"
+    return text if len(text) <= 40 else f"{text[:32]}... ({len(text)} characters)"
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _interval(low: float, high: float, closed_low: bool) -> str:
+    return f"{'[' if closed_low else '('}{low:g}, {high:g}]"
 
 
 @dataclass(frozen=True)
@@ -55,17 +107,20 @@ class TrackConfig:
     min_obstacle_gap: float = 4.0  # m between consecutive obstacles (room for a lane change)
 
     def __post_init__(self) -> None:
-        for name in ("straight_length", "radius", "lane_width", "wall_height", "wall_thickness",
-                     "obstacle_length", "obstacle_width", "obstacle_height", "min_obstacle_gap"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"TrackConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("shoulder", "obstacle_free_start", "obstacle_free_end"):
-            if not float(getattr(self, name)) >= 0:
-                raise ValueError(f"TrackConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not 0 <= self.obstacle_jitter < 0.5:
-            raise ValueError(f"TrackConfig.obstacle_jitter must be in [0, 0.5), got {self.obstacle_jitter!r}")
-        if int(self.n_obstacles) != self.n_obstacles or self.n_obstacles < 0:
-            raise ValueError(f"TrackConfig.n_obstacles must be an integer >= 0, got {self.n_obstacles!r}")
+        # Types and ranges first, each compared as given (no float() of a 400-digit int, no isfinite):
+        # NaN fails every comparison, so it is refused with the rest.
+        if not (_is_integer(self.seed) and 0 <= self.seed <= MAX_SEED):
+            raise ValueError(f"TrackConfig.seed must be an integer in 0..{MAX_SEED}, got {_shown(self.seed)}")
+        if not (_is_integer(self.n_obstacles) and 0 <= self.n_obstacles <= MAX_OBSTACLES):
+            raise ValueError(f"TrackConfig.n_obstacles must be an integer in 0..{MAX_OBSTACLES}, "
+                             f"got {_shown(self.n_obstacles)}")
+        for name, (low, high, closed_low) in CONFIG_RANGES.items():
+            v = getattr(self, name)
+            if not (_is_number(v) and (low <= v if closed_low else low < v) and v <= high):
+                raise ValueError(f"TrackConfig.{name} must be a number in {_interval(low, high, closed_low)} m, "
+                                 f"got {_shown(v)}")
+        if not (_is_number(self.obstacle_jitter) and 0 <= self.obstacle_jitter < 0.5):
+            raise ValueError(f"TrackConfig.obstacle_jitter must be in [0, 0.5), got {_shown(self.obstacle_jitter)}")
         if self.radius - self.lane_width - self.shoulder - self.wall_thickness <= 0:
             raise ValueError(
                 f"TrackConfig.radius={self.radius} is too small for two lanes of lane_width={self.lane_width}"
@@ -204,20 +259,46 @@ class Track:
 
     @classmethod
     def from_description(cls, d: dict) -> "Track":
+        """The track of a :meth:`description`, which is untrusted: ValueError (one line naming the field)
+        unless every field has its type and lies in its bounds (module docstring), checked before any
+        obstacle is built. The description's ``length`` is recomputed, its other keys are ignored."""
         if not isinstance(d, dict):
             raise ValueError(f"track description must be a dict, got {type(d).__name__}")
         if d.get("format") != DESCRIPTION_FORMAT:
-            raise ValueError(f"track description format must be {DESCRIPTION_FORMAT!r}, got {d.get('format')!r}")
-        try:
-            known = {f.name for f in fields(TrackConfig)}
-            unknown = set(d["config"]) - known
-            if unknown:
-                raise ValueError(f"track description config has unknown keys {sorted(unknown)}")
-            config = TrackConfig(**d["config"])
-            obstacles = [Obstacle(**ob) for ob in d["obstacles"]]
-        except (KeyError, TypeError) as e:
-            raise ValueError(f"track description is malformed: {e!r}") from e
-        return cls(config, obstacles)
+            raise ValueError(f"track description format must be {DESCRIPTION_FORMAT!r}, got {_shown(d.get('format'))}")
+        for key, kind in (("config", dict), ("obstacles", list)):
+            if not isinstance(d.get(key), kind):
+                raise ValueError(f"track description field {key!r} must be a JSON "
+                                 f"{'object' if kind is dict else 'array'}, got {_shown(d.get(key))}")
+        unknown = set(d["config"]) - {f.name for f in fields(TrackConfig)}
+        if unknown:
+            raise ValueError(f"track description config has unknown keys {_shown(sorted(unknown))}")
+        if len(d["obstacles"]) > MAX_OBSTACLES:
+            raise ValueError(f"track description has {len(d['obstacles'])} obstacles, more than {MAX_OBSTACLES}")
+        config = TrackConfig(**d["config"])  # ValueError naming the field
+        track = cls(config, ())
+        return cls(config, [track._obstacle_from_description(i, ob) for i, ob in enumerate(d["obstacles"])])
+
+    def _obstacle_from_description(self, i: int, ob) -> Obstacle:
+        """Obstacle ``i`` of a description, bounded: on this track's ground, sizes as a config's, a lane."""
+        where = f"track description obstacle {i}"
+        names = [f.name for f in fields(Obstacle)]
+        if not isinstance(ob, dict):
+            raise ValueError(f"{where} must be a JSON object, got {_shown(ob)}")
+        if set(ob) != set(names):
+            missing, unknown = sorted(set(names) - set(ob)), sorted(set(ob) - set(names))
+            raise ValueError(f"{where} " + (f"lacks {_shown(missing)}" if missing else f"has unknown keys {_shown(unknown)}"))
+        x0, y0, x1, y1 = self.ground_extent()
+        size_high = CONFIG_RANGES["obstacle_length"][1]
+        bounds = {"s": (0.0, self.length), "x": (x0, x1), "y": (y0, y1), "yaw": (-2 * math.pi, 2 * math.pi),
+                  "length": (0.0, size_high), "width": (0.0, size_high), "height": (0.0, size_high)}
+        for name, (low, high) in bounds.items():
+            v = ob[name]
+            if not (_is_number(v) and low <= v <= high) or (name in ("length", "width", "height") and v == 0):
+                raise ValueError(f"{where}: {name!r} must be a number in [{low:g}, {high:g}], got {_shown(ob[name])}")
+        if not (_is_integer(ob["lane"]) and ob["lane"] in (INNER_LANE, OUTER_LANE)):
+            raise ValueError(f"{where}: 'lane' must be {INNER_LANE} or {OUTER_LANE}, got {_shown(ob['lane'])}")
+        return Obstacle(**{name: int(ob[name]) if name == "lane" else float(ob[name]) for name in names})
 
     def digest(self) -> str:
         """Short content hash of the description (cache key for the ground texture)."""
@@ -439,19 +520,37 @@ class Track:
         half_x = cfg.straight_length / 2 + half_y
         return -half_x, -half_y, half_x, half_y
 
-    def ground_texture(self, metres_per_pixel: float = 0.025) -> np.ndarray:
-        """(H, W, 3) uint8 top-down image of road, markings and shoulders; row 0 = y_max."""
+    def ground_texture_size(self, metres_per_pixel: float = 0.025) -> tuple[int, int]:
+        """(width, height) in pixels of :meth:`ground_texture`: ``metres_per_pixel``, or coarser so that
+        there are at most MAX_TEXTURE_PIXELS."""
         x0, y0, x1, y1 = self.ground_extent()
-        w_px = int(round((x1 - x0) / metres_per_pixel))
-        h_px = int(round((y1 - y0) / metres_per_pixel))
+        if not 0 < metres_per_pixel <= 1:
+            raise ValueError(f"metres_per_pixel must be in (0, 1], got {metres_per_pixel!r}")
+        metres_per_pixel = max(metres_per_pixel, math.sqrt((x1 - x0) * (y1 - y0) / MAX_TEXTURE_PIXELS))
+        while True:  # rounding may add a row or a column: step up until it fits
+            w_px, h_px = (max(1, int(round(extent / metres_per_pixel))) for extent in (x1 - x0, y1 - y0))
+            if w_px * h_px <= MAX_TEXTURE_PIXELS:
+                return w_px, h_px
+            metres_per_pixel *= 1.001
+
+    def ground_texture(self, metres_per_pixel: float = 0.025) -> np.ndarray:
+        """(H, W, 3) uint8 top-down image of road, markings and shoulders; row 0 = y_max. Computed in
+        bands of rows (each pixel on its own, so the bands give the very pixels of one pass)."""
+        x0, y0, x1, y1 = self.ground_extent()
+        w_px, h_px = self.ground_texture_size(metres_per_pixel)
         xs = x0 + (np.arange(w_px) + 0.5) * (x1 - x0) / w_px
         ys = y1 - (np.arange(h_px) + 0.5) * (y1 - y0) / h_px
-        X, Y = np.meshgrid(xs, ys)
+        img = np.empty((h_px, w_px, 3), dtype=np.uint8)
+        rows = max(1, _TEXTURE_BAND_PIXELS // w_px)
+        for top in range(0, h_px, rows):
+            self._paint_ground(img[top:top + rows], *np.meshgrid(xs, ys[top:top + rows]))
+        return img
+
+    def _paint_ground(self, img: np.ndarray, X: np.ndarray, Y: np.ndarray) -> None:
         f = self.frame(X, Y)
         lw = self.config.lane_width
         ad = np.abs(f.offset)
         line = 0.06  # m, marking width
-        img = np.empty(X.shape + (3,), dtype=np.uint8)
         img[:] = (96, 128, 80)  # grass outside the walls / inside the oval
         img[ad <= self.wall_offset] = (150, 140, 120)  # shoulder (gravel)
         img[ad <= lw] = (60, 60, 64)  # asphalt
@@ -460,7 +559,6 @@ class Track:
         img[edge | dash] = (245, 245, 245)
         start = (ad <= lw) & ((f.s < 0.15) | (f.s > self.length - 0.15)) & (Y < 0)  # start/finish line
         img[start] = (200, 40, 40)
-        return img
 
     def ground_texture_file(self, metres_per_pixel: float = 0.025) -> str:
         """Path of a cached PNG of :meth:`ground_texture` (written once per track digest)."""

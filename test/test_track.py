@@ -155,3 +155,85 @@ def test_scalar_and_vectorised_frame_agree():
         g = t.frame(float(x[i]), float(y[i]))
         assert g.s == pytest.approx(f.s[i]) and g.offset == pytest.approx(f.offset[i])
         assert g.road_yaw == pytest.approx(f.road_yaw[i]) and g.curvature == f.curvature[i]
+
+
+def _described(change):
+    d = json.loads(json.dumps(Track().description()))
+    change(d)
+    return d
+
+
+@pytest.mark.parametrize("change, why", [
+    (lambda d: d["config"].update(straight_length=10**400), "TrackConfig.straight_length must be a number in (0, 100]"),
+    (lambda d: d["obstacles"][0].update(yaw=10**400), "obstacle 0: 'yaw' must be a number in"),
+    (lambda d: d["config"].update(radius=1e308), "TrackConfig.radius must be a number in (0, 50]"),
+    (lambda d: d["config"].update(n_obstacles=20_000_000, straight_length=1e9), "TrackConfig.n_obstacles must be"),
+    (lambda d: d.update(obstacles=d["obstacles"] * 1000), "5000 obstacles, more than 100"),
+    (lambda d: d["config"].update(lane_width=float("nan")), "TrackConfig.lane_width must be"),
+    (lambda d: d["config"].update(shoulder="0.3"), "TrackConfig.shoulder must be a number"),
+    (lambda d: d["config"].update(wall_height=True), "TrackConfig.wall_height must be a number"),
+    (lambda d: d["config"].update(seed=-1), "TrackConfig.seed must be an integer in 0.."),
+    (lambda d: d["config"].update(seed=2.5), "TrackConfig.seed must be an integer"),
+    (lambda d: d["config"].update(obstacle_jitter=1e308), "TrackConfig.obstacle_jitter must be in [0, 0.5)"),
+    (lambda d: d["config"].update(n_obstacles=100), "n_obstacles=100 does not fit"),
+    (lambda d: d["config"].update(min_obstacle_gap=0), "TrackConfig.min_obstacle_gap must be a number in (0, 1000]"),
+    (lambda d: d.update(config=[1]), "field 'config' must be a JSON object"),
+    (lambda d: d.update(obstacles={"a": 1}), "field 'obstacles' must be a JSON array"),
+    (lambda d: d["obstacles"][1].update(x=1e6), "obstacle 1: 'x' must be a number in"),
+    (lambda d: d["obstacles"][1].update(s=-1.0), "obstacle 1: 's' must be a number in [0, 61.4159]"),
+    (lambda d: d["obstacles"][2].update(height=0), "obstacle 2: 'height' must be a number in [0, 5]"),
+    (lambda d: d["obstacles"][2].update(lane=2), "obstacle 2: 'lane' must be 0 or 1"),
+    (lambda d: d["obstacles"][2].pop("y"), "obstacle 2 lacks ['y']"),
+    (lambda d: d["obstacles"].append("box"), "obstacle 5 must be a JSON object"),
+])
+def test_a_hostile_description_is_refused_in_one_line_naming_the_field(change, why):
+    """Every field of a description is bounded (type, finite, a physical range) and a refusal is one short
+    line, whatever the value (issue 24 items 6 and 8: a 400-digit length killed every policy_node)."""
+    with pytest.raises(ValueError) as err:
+        Track.from_description(_described(change))
+    text = str(err.value)
+    assert why in text and "\n" not in text and len(text) < 300, text
+
+
+def test_a_description_declaring_20_million_obstacles_is_refused_before_any_allocation():
+    """Item 8: a small description declaring 20 million obstacles on a 1e9 m straight made nac-train use
+    5.9 GB; it is refused (the same ValueError nac-train's reader turns into one line) having allocated ~nothing."""
+    import tracemalloc
+
+    d = _described(lambda d: d["config"].update(n_obstacles=20_000_000, straight_length=1e9, obstacle_free_start=0))
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match="n_obstacles must be an integer in 0..100"):
+            Track.from_description(d)
+        with pytest.raises(ValueError, match="straight_length"):
+            TrackConfig(straight_length=1e9)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, f"{peak} bytes allocated to refuse it"
+
+
+def test_the_largest_track_allowed_keeps_its_ground_texture_small_and_the_default_unchanged(monkeypatch):
+    """Within the bounds what a track allocates stays small: the ground texture (the one allocation that
+    grows with the ground's area) has at most MAX_TEXTURE_PIXELS and is computed in bands; the default
+    track's texture is the very image of one pass."""
+    import tracemalloc
+
+    from sim import track as track_module
+
+    big = Track(TrackConfig(straight_length=100, radius=50, lane_width=4.9, obstacle_width=4.0, shoulder=5,
+                            wall_thickness=5, n_obstacles=track_module.MAX_OBSTACLES, min_obstacle_gap=1.0))
+    w, h = big.ground_texture_size()
+    assert w * h <= track_module.MAX_TEXTURE_PIXELS
+    tracemalloc.start()
+    try:
+        img = big.ground_texture()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert img.shape == (h, w, 3)
+    assert peak < 4 * img.nbytes, f"{peak / 1e6:.0f} MB peak for a {img.nbytes / 1e6:.0f} MB texture"
+    assert Track().ground_texture_size() == (1176, 576)  # the default keeps 0.025 m a pixel
+    banded = Track().ground_texture()
+    monkeypatch.setattr(track_module, "_TEXTURE_BAND_PIXELS", 1 << 40)
+    assert np.array_equal(banded, Track().ground_texture())
