@@ -44,3 +44,38 @@ def test_hostile_records_are_refused_naming_the_problem(text, why):
 def test_parse_json_names_what_it_parsed():
     with pytest.raises(RecordError, match=r"^track/description: nested too deeply"):
         parse_json("[" * 100_000, "track/description", 1 << 20)
+
+
+@pytest.mark.parametrize("text, why", [
+    (json.dumps(GOOD | {"episode": 0}).replace('"episode": 0', '"episode": ' + "7" * 5000),
+     "integer 777777777777777777777777... (5000 characters) has 5000 digits, more than the 20 allowed"),
+    (json.dumps(GOOD | {"extra": 0}).replace('"extra": 0', '"extra": -' + "1" * 400), "has 400 digits"),
+    (json.dumps(GOOD | {"step": 10**20}), "has 21 digits, more than the 20 allowed"),
+    (json.dumps(GOOD | {"reward_terms": {"speed": 0}}).replace('"speed": 0', '"speed": ' + "9" * 4301), "4301 digits"),
+])
+def test_an_integer_of_too_many_digits_is_refused_in_one_short_line(text, why):
+    """Item 5: a 5000-digit integer raised json's own ValueError ("Exceeds the limit (4300 digits)"),
+    which parse_json let through and which killed policy_node and cockpit_node."""
+    with pytest.raises(RecordError) as err:
+        parse_step_record(text)
+    assert why in str(err.value) and len(str(err.value)) < 200
+
+
+def test_twenty_digit_integers_and_bytes_that_are_no_text():
+    assert parse_json('{"seed": 18446744073709551615, "n": -99999999999999999999}', "x") == \
+        {"seed": 2**64 - 1, "n": -(10**20 - 1)}
+    with pytest.raises(RecordError, match=r"^x is not JSON text: invalid start byte at byte 0$"):
+        parse_json(b"\x80{}", "x")
+
+
+def test_a_well_formed_record_takes_the_fast_path(monkeypatch):
+    """The checked parse (a Python call per number) is only for what the C scanner's parse refuses: a
+    record is parsed 5 times a second by every node, so its usual path must stay json's own speed."""
+    from nac_ros.bags import schema
+
+    def slow(text):
+        raise AssertionError("the checked parse ran on a well-formed record")
+
+    monkeypatch.setattr(schema, "_bounded_int", slow)
+    monkeypatch.setattr(schema, "_finite_float", slow)
+    assert parse_step_record(json.dumps(GOOD | {"big": 10**19, "small": -(10**19)}))["big"] == 10**19

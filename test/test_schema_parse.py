@@ -8,14 +8,14 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.bags.schema import RecordError, _finite_float, _no_constant, parse_json, parse_step_record
+from nac_ros.bags.schema import RecordError, _bounded_int, _finite_float, _no_constant, parse_json, parse_step_record
 
 BUNDLED = Path(__file__).resolve().parents[1] / "bags" / "demo_mixed"
 
 
 def checked(text):
     """The checked parse alone (what parse_json did on every message before the fast path)."""
-    return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+    return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float, parse_int=_bounded_int)
 
 
 def test_bundled_records_parse_as_the_checked_parse_does():
@@ -37,6 +37,8 @@ def test_bundled_records_parse_as_the_checked_parse_does():
     ('{"a": [NaN]}', "x: NaN is not a JSON number"),
     ('\ufeff{"a": 1}', "x is not JSON: Unexpected UTF-8 BOM"),
     ('{"a": 1,}', "x is not JSON: "),
+    ('{"a": [1, {"b": 123456789012345678901234567890}]}', "x: integer 123456789012345678901234567890 has 30 digits"),
+    ('{"a": -100000000000000000000}', "x: integer -100000000000000000000 has 21 digits"),
 ])
 def test_a_bad_number_anywhere_is_refused_with_the_checked_message(text, why):
     with pytest.raises(RecordError) as err:
@@ -45,7 +47,7 @@ def test_a_bad_number_anywhere_is_refused_with_the_checked_message(text, why):
 
 
 def test_what_the_checked_parse_accepts_is_accepted_alike():
-    for text in ('{"big": 123456789012345678901234567890, "tiny": 1e-400, "neg": -0.0}', "[]", '"s"', "1.5e308",
+    for text in ('{"big": 12345678901234567890, "tiny": 1e-400, "neg": -0.0, "low": -99999999999999999999}', "[]", '"s"', "1.5e308",
                  b'{"bytes": 2.5}', '{"nested": ' * 200 + "1" + "}" * 200):
         assert parse_json(text, "x", 1 << 20) == checked(text)
 

@@ -89,6 +89,9 @@ MAX_RECORD_BYTES = 64 * 1024  # an episode/step record is about 0.5 KB
 MAX_DESCRIPTION_BYTES = 1 << 20  # a track description is a few KB
 MAX_STAMP_NS = (1 << 63) - 1  # what an int64 time holds
 MAX_ABS_REWARD = 1e6  # far beyond either reward kind (|r| < 100 on any track); catches garbage such as 1e30
+MAX_INT_DIGITS = 20  # an integer literal's digits: a uint64 (seeds) has 20, an int64 stamp 19. Python refuses
+# more than 4300 with a ValueError of its own, and a 400-digit one overflows every float it meets later.
+_MAX_INT = 10 ** MAX_INT_DIGITS  # the literals of at most MAX_INT_DIGITS digits are the ints with |v| < this
 
 
 class RecordError(ValueError):
@@ -99,53 +102,73 @@ def _no_constant(name: str):
     raise RecordError(f"{name} is not a JSON number")
 
 
+def _shown(literal: str) -> str:
+    """A number's literal as an error message shows it: one short line even for 60 000 digits."""
+    return literal if len(literal) <= 32 else f"{literal[:24]}... ({len(literal)} characters)"
+
+
 def _finite_float(text: str) -> float:
     value = float(text)
     if not math.isfinite(value):
-        raise RecordError(f"number {text} does not fit a float")
+        raise RecordError(f"number {_shown(text)} does not fit a float")
     return value
 
 
-# The fast parse lets json's C scanner make every float (no Python call per number) and then checks
+def _bounded_int(text: str) -> int:
+    digits = len(text) - text.startswith("-")
+    if digits > MAX_INT_DIGITS:  # checked before int(), whose time grows with the digits
+        raise RecordError(f"integer {_shown(text)} has {digits} digits, more than the {MAX_INT_DIGITS} allowed")
+    return int(text)
+
+
+# The fast parse lets json's C scanner make every number (no Python call per number) and then checks
 # them; text it refuses, or bytes, goes through the checked parse, whose messages every refusal gives.
 _FAST_DECODER = json.JSONDecoder(parse_constant=_no_constant)
 
 
-def _all_finite(value) -> bool:
-    """Whether every float in a parsed JSON value is finite: with NaN and Infinity refused, the one way
-    the fast parser makes a non-finite float is a literal that overflows (1e400). No recursion."""
+def _all_bounded(value) -> bool:
+    """Whether every number in a parsed JSON value is what the checked parse accepts: floats finite
+    (with NaN and Infinity refused, the one way the fast parser makes a non-finite float is a literal
+    that overflows, 1e400) and ints of at most MAX_INT_DIGITS digits. No recursion."""
     stack = [value]
     while stack:
         v = stack.pop()
-        if type(v) is float:
+        t = type(v)
+        if t is float:
             if not math.isfinite(v):
                 return False
-        elif type(v) is dict:
+        elif t is int:
+            if not -_MAX_INT < v < _MAX_INT:
+                return False
+        elif t is dict:
             stack.extend(v.values())
-        elif type(v) is list:
+        elif t is list:
             stack.extend(v)
     return True
 
 
 def parse_json(text: str | bytes, what: str, max_bytes: int = MAX_RECORD_BYTES):
     """``text`` as JSON with limits: at most ``max_bytes``, finite numbers only (no NaN, Infinity or
-    1e400), nesting within the interpreter's recursion limit. Raises :class:`RecordError`."""
+    1e400), integers of at most MAX_INT_DIGITS digits, nesting within the interpreter's recursion
+    limit. Raises :class:`RecordError` (one line naming ``what``) and nothing else."""
     if len(text) > max_bytes:
         raise RecordError(f"{what}: {len(text)} bytes, more than the {max_bytes} allowed")
     if isinstance(text, str):
         try:
             value = _FAST_DECODER.decode(text)
         except (ValueError, RecursionError):  # refused below, with the checked parser's message
-            pass
+            pass  # (a literal of more than 4300 digits is a ValueError of int() in the C scanner)
         else:
-            if _all_finite(value):
-                return value  # what the checked parser returns: its float hook differs only on non-finite
+            if _all_bounded(value):
+                return value  # what the checked parser returns: its hooks differ only on what they refuse
     try:
-        return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+        return json.loads(text, parse_constant=_no_constant, parse_float=_finite_float, parse_int=_bounded_int)
     except RecursionError:
         raise RecordError(f"{what}: nested too deeply") from None
     except json.JSONDecodeError as exc:
         raise RecordError(f"{what} is not JSON: {exc}") from exc
+    except UnicodeDecodeError as exc:  # bytes that are no UTF-8/16/32 text
+        raise RecordError(f"{what} is not JSON text: {exc.reason} at byte {exc.start}") from None
     except RecordError as exc:
         raise RecordError(f"{what}: {exc}") from None
 
