@@ -18,7 +18,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.bags import crashsafe
+from nac_ros.bags import crashsafe, repair
 from nac_ros.bags.reader import BagError, read_bags
 from nac_ros.bags.writer import DemoBagWriter
 from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
@@ -119,7 +119,7 @@ def test_sigkill_while_closing_or_after_leaves_a_repairable_bag(tmp_path):
         bag = tmp_path / f"cut{cut}"
         bag.mkdir()
         (bag / f"{bag.name}.mcap").write_bytes(data[:cut])
-        crashsafe.reindex(bag)
+        repair.reindex(bag)
         steps = recorded_steps(bag)
         assert steps == list(range(len(steps)))
         if cut == len(data):

@@ -1,4 +1,4 @@
-"""Crash-safe rosbag2 writing (MCAP or sqlite3) and the repair of a bag whose writer never closed it.
+"""Crash-safe rosbag2 writing (MCAP or sqlite3), and how to tell that a bag is still being recorded.
 
 ``rosbags``' own MCAP writer keeps up to 1 MiB of messages in memory, writes chunks without a CRC and
 only makes the file readable when it is closed: a SIGKILL or a full disk lost the whole recording.
@@ -9,78 +9,215 @@ storages that
   with its message indexes in one ``write`` (so a killed writer leaves whole chunks and at most one
   cut-off tail); a sqlite3 bag commits at the same pace. :meth:`CrashSafeWriter.flush` does it on
   demand (the recorder calls it from a timer, so a quiet topic is on disk within a second too);
-* refuse to write a chunk that would leave less than :data:`HEADROOM_BYTES` free on the disk (or
-  under the process's file-size limit, ``RLIMIT_FSIZE``) and raise :class:`DiskFullError` instead:
-  the writer can then still be closed into a readable bag in the space kept free.
+* make every MCAP chunk self-describing: it holds the Schema and Channel records of every channel
+  with messages in it, so any chunk that survives damage can be read on its own (``nac-bag reindex``,
+  :mod:`nac_ros.bags.repair`, recovers each chunk that checks);
+* keep the room to close the bag reserved, so that a disk filled by *any* process (not only by this
+  writer) still takes the summary and metadata.yaml: the blocks past the MCAP file's end that its
+  summary needs (``fallocate`` with ``FALLOC_FL_KEEP_SIZE``: allocated, the file's size unchanged,
+  released when it closes) and those of metadata.yaml (written at close into a file reserved when
+  the bag opened, then renamed). A chunk that would not leave :data:`HEADROOM_BYTES` plus the summary
+  reserved (or would pass the process's file-size limit, ``RLIMIT_FSIZE``) is not written:
+  :class:`DiskFullError` instead, and the writer can still be closed into a readable bag. On a file
+  system without ``fallocate`` the free space is checked before each chunk instead (a disk that
+  another process fills there may still leave a bag to repair). A sqlite3 bag's disk-full errors are
+  :class:`DiskFullError` too: the last transaction is rolled back, the database keeps every commit;
+* hold an advisory lock (``flock``) on the storage file while recording: :func:`recording_in_progress`
+  names the living process that holds a bag's storage file open for writing (ours, by that lock and
+  ``/proc``, or anyone's ``ros2 bag record``, by ``/proc/*/fd``), so a repair or a reader refuses a
+  recording that is still going on instead of calling it crashed.
 
-What a crash leaves (no metadata.yaml, an MCAP file without its summary, or a sqlite3 file without
-its metadata) is repaired by :func:`reindex` (``nac-bag reindex BAG``, like ``ros2 bag reindex``):
-it keeps every chunk whose CRC checks and whose message indexes are complete, cuts the file after
-the last such chunk, writes the summary and footer, and (re)writes metadata.yaml. Data-flushed is
-not fsync'ed: a killed process loses nothing the kernel has, a power cut may lose more.
+What a crash leaves (no metadata.yaml, an MCAP file without its summary) is repaired by ``nac-bag
+reindex`` (:mod:`nac_ros.bags.repair`). Data flushed is not fsync'ed: a killed process loses nothing
+the kernel has, a power cut may lose more.
 """
 from __future__ import annotations
 
+import ctypes
 import errno
-import mmap
+import fcntl
 import os
 import resource
 import sqlite3
 import time
 from binascii import crc32
 from collections import defaultdict
-from dataclasses import dataclass, field
-from io import BytesIO, StringIO
+from io import BytesIO
 from pathlib import Path
-from struct import unpack_from
 
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.rosbag2.metadata import dump_qos_v9
-from rosbags.rosbag2.storage_mcap import Channel, McapWriter, PendingChunk, Schema, get_qos, write_record, \
+from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_channel, write_record, write_schema, \
     write_string, write_uint16, write_uint32, write_uint64
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
-from rosbags.typesys import Stores, get_typestore
-from ruamel.yaml import YAML
 
 CHUNK_SECONDS = 0.5  # a chunk (or sqlite3 transaction) is on disk at most this long after its first message
 CHUNK_BYTES = 1 << 20
 HEADROOM_BYTES = 2 << 20  # kept free for closing the bag (summary, metadata.yaml) when the disk fills
+METADATA_RESERVE_BYTES = 256 << 10  # reserved for metadata.yaml (~1 KiB a topic)
+METADATA_RESERVE_NAME = ".metadata.yaml.reserved"  # in the bag folder while it is recorded; empty
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
-_OP_DATA_END = 0x0F
-_OPS_METADATA = (0x09, 0x0C)  # attachment, metadata
+_OP_HEADER, _OP_CHUNK, _OP_MESSAGE_INDEX = 1, 6, 7
+_FALLOC_FL_KEEP_SIZE = 1
+STORAGE_SUFFIXES = (".mcap", ".db3")
 
 
 class DiskFullError(OSError):
     """Writing on would fill the disk (or pass the file-size limit); the bag can still be closed."""
 
 
-class ReindexError(ValueError):
-    """A bag that cannot be repaired; the message names the file."""
+# ------------------------------------------------------------------------------------------------
+# who is recording a bag
 
 
-def _headroom_problem(fd: int, offset: int, size: int) -> str | None:
-    """Why ``size`` more bytes at ``offset`` of the open file ``fd`` would leave too little room, or None."""
-    st = os.fstatvfs(fd)
-    free = st.f_bavail * st.f_frsize
-    if free - size < HEADROOM_BYTES:
-        return f"the disk is full ({free / 2**20:.1f} MiB free, {HEADROOM_BYTES / 2**20:.0f} MiB kept for closing the bag)"
-    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-    if limit != resource.RLIM_INFINITY and offset + size + HEADROOM_BYTES > limit:
-        return f"the file-size limit (RLIMIT_FSIZE {limit} bytes) is reached"
+def storage_files(bag: Path) -> list[Path]:
+    """The storage files of a bag folder (``*.mcap``, ``*.db3`` and a sqlite3 journal), or the file itself."""
+    if not bag.is_dir():
+        return [bag]
+    return sorted(p for p in bag.iterdir() if p.suffix in STORAGE_SUFFIXES
+                  or p.name.endswith((".db3-journal", ".db3-wal")))
+
+
+def _writers_of(files: list[Path]) -> list[tuple[int, str]]:
+    """(pid, command line) of each living process with one of ``files`` open for writing (/proc/*/fd)."""
+    wanted = set()
+    for f in files:
+        try:
+            st = f.stat()
+        except OSError:
+            continue
+        wanted.add((st.st_dev, st.st_ino))
+    found = []
+    if not wanted:
+        return found
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            fds = list((proc / "fd").iterdir())
+        except OSError:  # exited meanwhile, or not ours to read
+            continue
+        for fd in fds:
+            try:
+                st = os.stat(fd)
+                if (st.st_dev, st.st_ino) not in wanted:
+                    continue
+                flags = next(int(line.split()[1], 8) for line in (proc / "fdinfo" / fd.name).read_text().splitlines()
+                             if line.startswith("flags:"))
+            except (OSError, StopIteration, ValueError):
+                continue
+            if flags & os.O_ACCMODE in (os.O_WRONLY, os.O_RDWR):
+                try:
+                    cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+                except OSError:
+                    cmd = ""
+                found.append((int(proc.name), cmd or "?"))
+                break
+    return found
+
+
+def _locked(files: list[Path]) -> bool:
+    """Whether a writer of ours holds its lock on one of ``files`` (seen across pid namespaces too)."""
+    for f in files:
+        try:
+            fd = os.open(f, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        finally:
+            os.close(fd)  # also drops our shared lock
+    return False
+
+
+def recording_in_progress(bag: str | Path) -> str | None:
+    """Why the bag folder (or storage file) ``bag`` is still being recorded, as a phrase naming the
+    process ("still being recorded by PID 123 (python -m nac_ros.nodes.recorder_node ...)"), or None
+    when no living process holds its storage file open for writing."""
+    files = storage_files(Path(bag))
+    holders = _writers_of(files)
+    if holders:
+        pid, cmd = holders[0]
+        more = f" and {len(holders) - 1} other process(es)" if len(holders) > 1 else ""
+        return f"still being recorded by PID {pid} ({cmd[:160]}){more}"
+    if _locked(files):
+        return "still being recorded by another process (it holds the recording lock; its PID is not visible here)"
     return None
+
+
+# ------------------------------------------------------------------------------------------------
+# room kept for closing
+
+
+def _load_fallocate():
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).fallocate
+    except (OSError, AttributeError):  # not Linux / glibc: the free-space check alone
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_longlong, ctypes.c_longlong]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_fallocate = _load_fallocate()
+
+
+def reserve_blocks(fd: int, offset: int, length: int) -> bool:
+    """Allocate the blocks of bytes ``[offset, offset + length)`` of the open file ``fd`` without
+    changing its size (``FALLOC_FL_KEEP_SIZE``): later writes there cannot meet a full disk. False where
+    the file system cannot; OSError (ENOSPC) where the disk lacks the room."""
+    if _fallocate is None or length <= 0:
+        return False
+    if _fallocate(fd, _FALLOC_FL_KEEP_SIZE, offset, length) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL, errno.ENODEV):
+        return False
+    raise OSError(err, os.strerror(err))
+
+
+def _free_bytes(fd: int) -> int:
+    st = os.fstatvfs(fd)
+    return st.f_bavail * st.f_frsize
+
+
+def _room_problem(fd: int, offset: int, size: int, closing: int, can_reserve: bool) -> tuple[str | None, bool]:
+    """Why ``size`` more bytes at ``offset`` of ``fd``, with ``closing`` + HEADROOM_BYTES kept for
+    closing after them, cannot be written (or None), and whether the file system reserves blocks."""
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and offset + size + closing + HEADROOM_BYTES > limit:
+        return f"the file-size limit (RLIMIT_FSIZE {limit} bytes) is reached", can_reserve
+    keep = closing + HEADROOM_BYTES
+    if can_reserve:
+        try:
+            if reserve_blocks(fd, offset, size + keep):
+                return None, True
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            return (f"the disk is full ({_free_bytes(fd) / 2**20:.1f} MiB free; the room to close the bag "
+                    f"was reserved before)"), True
+    free = _free_bytes(fd)
+    if free - size < keep:
+        return f"the disk is full ({free / 2**20:.1f} MiB free, {keep / 2**20:.0f} MiB kept for closing the bag)", False
+    return None, False
 
 
 class _AppendFile:
     """The storage file as the MCAP writer sees it: ``write`` stages bytes, ``tell`` is the file offset
     they will have, :meth:`commit` appends everything staged with one ``write`` (retried if partial) or,
-    on any error, cuts the file back to what was committed before, so it never ends in half a record."""
+    on any error, cuts the file back to what was committed before, so it never ends in half a record.
+    The file is locked (``flock``) while open, and the blocks past its end kept for closing are
+    released when it closes."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # new file: nobody else holds it
         self.committed = 0
         self.pending = bytearray()
+        self.can_reserve = True  # until fallocate says this file system cannot
 
     def write(self, data) -> int:
         self.pending += data
@@ -89,11 +226,14 @@ class _AppendFile:
     def tell(self) -> int:
         return self.committed + len(self.pending)
 
-    def commit(self, *, keep_headroom: bool = True) -> None:
+    def commit(self, *, keep_headroom: bool = True, closing: int = 0) -> None:
+        """Append what is staged; with ``keep_headroom``, only if ``closing`` bytes (the summary) plus
+        HEADROOM_BYTES stay reserved after it (else :class:`DiskFullError`, nothing written)."""
         if not self.pending:
             return
         if keep_headroom:
-            problem = _headroom_problem(self.fd, self.committed, len(self.pending))
+            problem, self.can_reserve = _room_problem(self.fd, self.committed, len(self.pending), closing,
+                                                      self.can_reserve)
             if problem:
                 self.pending.clear()
                 raise DiskFullError(errno.ENOSPC, f"{self.path}: {problem}")
@@ -113,13 +253,53 @@ class _AppendFile:
         if self.fd >= 0:
             try:
                 self.commit(keep_headroom=False)
+                os.ftruncate(self.fd, self.committed)  # releases the blocks reserved past the end
             finally:
                 os.close(self.fd)
                 self.fd = -1
 
 
+class _ReservedMetadata:
+    """Where rosbags' ``Writer.close`` writes metadata.yaml (it is the writer's ``metapath``; close
+    calls ``with_suffix``, ``write_text``, ``replace``): a file in the bag folder whose blocks were
+    reserved when the bag opened, renamed to metadata.yaml once written, so a disk that another process
+    has filled meanwhile still takes it."""
+
+    def __init__(self, final: Path) -> None:
+        self.final = final
+        self.staging = final.with_name(METADATA_RESERVE_NAME)
+        self.fd = os.open(self.staging, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            reserve_blocks(self.fd, 0, METADATA_RESERVE_BYTES)
+        except OSError:  # no room even now: the writer's own checks stop the recording soon
+            pass
+
+    def with_suffix(self, _suffix: str) -> _ReservedMetadata:
+        return self
+
+    def write_text(self, text: str, encoding: str = "utf8") -> int:
+        data, written = text.encode(encoding), 0
+        while written < len(data):
+            written += os.pwrite(self.fd, data[written:], written)
+        os.ftruncate(self.fd, len(data))  # and releases the rest of the reservation
+        return len(text)
+
+    def replace(self, _target) -> Path:
+        self.discard(unlink=False)
+        os.replace(self.staging, self.final)
+        return self.final
+
+    def discard(self, unlink: bool = True) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+            if unlink:
+                self.staging.unlink(missing_ok=True)
+
+
 class CrashSafeMcapWriter(McapWriter):
-    """rosbags' MCAP storage with chunk CRCs, time-bounded chunks and whole-chunk writes (module doc)."""
+    """rosbags' MCAP storage with chunk CRCs, time-bounded self-describing chunks, whole-chunk writes
+    and the closing room reserved (module doc)."""
 
     def __init__(self, path: Path, compression) -> None:
         super().__init__(path, compression)
@@ -134,22 +314,52 @@ class CrashSafeMcapWriter(McapWriter):
         self.bio.commit()
         self.chunk_opened = time.monotonic()
         self.chunk_counts: dict[int, int] = defaultdict(int)  # messages per channel in the pending chunk
+        self.chunk_described: set[int] = set()  # channels whose Channel record the pending chunk holds
+        self.chunk_schemas: set[str] = set()  # and the schemas (by name) it holds
         self.committed_counts: dict[int, int] = defaultdict(int)  # messages per channel on disk
         self.committed_times = (2**63 - 1, 0)
         self.broken = False  # a commit failed: the pending chunk was dropped, the file ends at a chunk
 
+    def add_msgtype(self, connection) -> None:
+        super().add_msgtype(connection)  # into the pending chunk, as rosbags does
+        self.chunk_schemas.add(connection.msgtype)
+
+    def add_connection(self, connection, offered_qos_profiles: str) -> None:
+        super().add_connection(connection, offered_qos_profiles)  # into the pending chunk, as rosbags does
+        self.chunk_described.add(connection.id)
+
     def write(self, connection, timestamp: int, data) -> None:
         if not self.chunk.msgs:
             self.chunk_opened = time.monotonic()
+        if connection.id not in self.chunk_described:
+            self._describe(connection.id)
         self.chunk_counts[connection.id] += 1
         super().write(connection, timestamp, data)  # closes the chunk itself at 1 MiB
         if self.chunk.msgs and time.monotonic() - self.chunk_opened >= CHUNK_SECONDS:
             self.close_chunk()
 
+    def _describe(self, cid: int) -> None:
+        """Put the Schema and Channel records of channel ``cid`` in the pending chunk (before its first
+        message there): a chunk read alone, after the others were lost, still names its messages."""
+        channel = next(c for c in self.channels if c.id == cid)
+        if channel.schema not in self.chunk_schemas:
+            write_schema(self.chunk.bio, next(s for s in self.schemas if s.name == channel.schema))
+            self.chunk_schemas.add(channel.schema)
+        write_channel(self.chunk.bio, channel, self.schemas)
+        self.chunk_described.add(cid)
+
     def flush(self) -> None:
         """Put the pending chunk on disk now (if it holds anything)."""
         if self.chunk.bio.tell():
             self.close_chunk()
+
+    def closing_bytes(self) -> int:
+        """A bound on what closing writes after the last chunk: the summary (metadata record, schemas,
+        channels, a chunk index per chunk, statistics, offsets) and the footer."""
+        channels = len(self.channels)
+        return (8192 + sum(len(s.data) + len(s.name) + 64 for s in self.schemas)
+                + sum(2 * (len(c.metadata) + len(c.topic)) + 1024 for c in self.channels)
+                + (len(self.chunks) + 1) * (96 + 10 * channels))
 
     def close_chunk(self) -> None:
         """rosbags' chunk writer, with the chunk's CRC-32 and one commit for the chunk and its indexes."""
@@ -182,8 +392,9 @@ class CrashSafeMcapWriter(McapWriter):
         pending, counts = self.chunk, dict(self.chunk_counts)
         self.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
         self.chunk_counts = defaultdict(int)
+        self.chunk_described, self.chunk_schemas = set(), set()
         try:
-            self.bio.commit()
+            self.bio.commit(closing=self.closing_bytes())
         except OSError:
             self.broken = True
             raise
@@ -205,7 +416,7 @@ class CrashSafeMcapWriter(McapWriter):
 
 
 def _chunk_index(start: int, end: int, chunk_start: int, chunk_length: int, index_offsets, index_length: int,
-                 compression: str, compressed_size: int, uncompressed_size: int) -> BytesIO:
+                compression: str, compressed_size: int, uncompressed_size: int) -> BytesIO:
     """A Chunk Index record body (MCAP summary), as rosbags writes it."""
     rec = BytesIO()
     write_uint64(rec, start)
@@ -223,38 +434,57 @@ def _chunk_index(start: int, end: int, chunk_start: int, chunk_length: int, inde
     return rec
 
 
+def _sqlite_failure(path: Path, exc: sqlite3.Error) -> OSError:
+    """A sqlite3 error while recording, as the OSError the recorder stops on (one line)."""
+    text = str(exc)
+    if "full" in text:  # "database or disk is full"
+        return DiskFullError(errno.ENOSPC, f"{path}: the disk is full ({text})")
+    return OSError(errno.EIO, f"{path}: {text}")
+
+
 class CrashSafeSqlite3Writer(Sqlite3Writer):
     """rosbags' sqlite3 storage, committing at least every CHUNK_SECONDS (a killed writer keeps all
-    earlier transactions; the journal rolls back only the last)."""
+    earlier transactions; the journal rolls back only the last). Every sqlite3 error while recording
+    rolls back the last transaction and is an OSError (DiskFullError on a full disk)."""
 
     def __init__(self, path: Path, compression) -> None:
         super().__init__(path, compression)
         self.conn.commit()  # the schema tables, so even an empty killed bag opens
+        self._lock_fd = os.open(self.path, os.O_RDONLY)  # the recording lock (module doc); closed last
+        fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         self.last_commit = time.monotonic()
         self.committed_counts: dict[int, int] = defaultdict(int)
         self.pending_counts: dict[int, int] = defaultdict(int)
         self.broken = False
 
     def write(self, connection, timestamp: int, data) -> None:
-        super().write(connection, timestamp, data)
+        try:
+            super().write(connection, timestamp, data)
+        except sqlite3.Error as exc:  # the page cache spilled to a full disk mid-transaction
+            self._give_up_transaction()
+            raise _sqlite_failure(self.path, exc) from exc
         self.pending_counts[connection.id] += 1
         if time.monotonic() - self.last_commit >= CHUNK_SECONDS:
             self.flush()
 
-    def flush(self) -> None:
-        problem = _headroom_problem(self._dir_fd(), self.path.stat().st_size, 0)
+    def _give_up_transaction(self) -> None:
         try:
-            if problem:
-                raise DiskFullError(errno.ENOSPC, f"{self.path}: {problem}")
-            try:
-                self.conn.commit()
-            except sqlite3.OperationalError as exc:  # "database or disk is full"
-                raise DiskFullError(errno.ENOSPC, f"{self.path}: {exc}") from exc
-        except DiskFullError:
             self.conn.rollback()  # the last transaction's messages are lost; the file stays consistent
-            self.broken = True
-            self.pending_counts.clear()
-            raise
+        except sqlite3.Error:
+            pass
+        self.broken = True
+        self.pending_counts.clear()
+
+    def flush(self) -> None:
+        problem, _ = _room_problem(self._dir_fd(), self.path.stat().st_size, 0, 0, False)
+        if problem:
+            self._give_up_transaction()
+            raise DiskFullError(errno.ENOSPC, f"{self.path}: {problem}")
+        try:
+            self.conn.commit()
+        except sqlite3.Error as exc:
+            self._give_up_transaction()
+            raise _sqlite_failure(self.path, exc) from exc
         for cid, n in self.pending_counts.items():
             self.committed_counts[cid] += n
         self.pending_counts.clear()
@@ -268,17 +498,29 @@ class CrashSafeSqlite3Writer(Sqlite3Writer):
     def close(self, version: int, metadata: str) -> None:
         try:
             super().close(version, metadata)
+        except sqlite3.Error:  # the metadata row does not fit: the database keeps its committed messages
+            try:
+                self.conn.rollback()
+            except sqlite3.Error:
+                pass
+            self.conn.close()
         finally:
             if hasattr(self, "_stat_fd"):
                 os.close(self._stat_fd)
+            os.close(self._lock_fd)
 
 
 class CrashSafeWriter(Writer):
     """``rosbags.rosbag2.Writer`` with the crash-safe storages (module doc); same constructor and API,
     plus :meth:`flush`. After a :class:`DiskFullError` from ``write``/``flush``, :meth:`close` still
-    writes a readable bag of what reached the disk (metadata.yaml counts only that)."""
+    writes a readable bag of what reached the disk (metadata.yaml counts only that, and so does
+    :attr:`counts`, by connection id)."""
 
     STORAGE_PLUGINS = {StoragePlugin.MCAP: CrashSafeMcapWriter, StoragePlugin.SQLITE3: CrashSafeSqlite3Writer}
+
+    def open(self) -> None:
+        super().open()
+        self.metapath = _ReservedMetadata(Path(self.metapath))
 
     def flush(self) -> None:
         if self.storage is not None:
@@ -297,314 +539,7 @@ class CrashSafeWriter(Writer):
                 self.min_timestamp, self.max_timestamp = storage.committed_times
         super().close()
 
-
-# ------------------------------------------------------------------------------------------------
-# repair
-
-
-@dataclass
-class ReindexReport:
-    """What :func:`reindex` did, for one line of output."""
-
-    path: Path
-    storage: str
-    messages: int
-    topics: dict[str, int]
-    dropped_bytes: int = 0
-    why_dropped: str = ""
-    actions: list[str] = field(default_factory=list)
-
-    def line(self) -> str:
-        topics = ", ".join(f"{t}: {n}" for t, n in sorted(self.topics.items())) or "no messages"
-        dropped = f"; dropped the last {self.dropped_bytes} bytes ({self.why_dropped})" if self.dropped_bytes else ""
-        done = "; ".join(self.actions) or "nothing to repair"
-        return f"{self.path}: {done}: {self.messages} messages ({topics}){dropped}"
-
-
-def _read_record(data: memoryview, pos: int) -> tuple[int, memoryview, int] | None:
-    """(opcode, body, next position) of the record at ``pos``, or None if it does not fit in ``data``."""
-    if pos + 9 > len(data):
-        return None
-    op = data[pos]
-    (length,) = unpack_from("<Q", data, pos + 1)
-    end = pos + 9 + length
-    if end > len(data):
-        return None
-    return op, data[pos + 9:end], end
-
-
-def _decompress(compression: str, payload: bytes, size: int) -> bytes:
-    from rosbags.rosbag2.storage_mcap import DECOMPRESSORS  # zstd / lz4 / '' as rosbags reads them
-    if compression not in DECOMPRESSORS:
-        raise ValueError(f"unsupported chunk compression {compression!r}")
-    return DECOMPRESSORS[compression](payload, size)
-
-
-@dataclass
-class _Scan:
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    chunks: list[BytesIO] = field(default_factory=list)
-    counts: dict[int, int] = field(default_factory=lambda: defaultdict(int))
-    start: int = 2**63 - 1
-    end: int = 0
-    good_end: int = 0  # where the last complete chunk (with its indexes) ends
-    why_stop: str = ""
-
-
-def _string(body: memoryview, pos: int) -> tuple[str, int]:
-    (n,) = unpack_from("<I", body, pos)
-    return bytes(body[pos + 4:pos + 4 + n]).decode(), pos + 4 + n
-
-
-def _scan_chunk_content(raw: bytes, scan: _Scan) -> dict[int, list[int]]:
-    """Schemas and channels of a chunk (added to ``scan``) and the log times of its messages by channel."""
-    times: dict[int, list[int]] = defaultdict(list)
-    view, pos = memoryview(raw), 0
-    while pos < len(view):
-        rec = _read_record(view, pos)
-        if rec is None:
-            raise ValueError("a record runs past the end of its chunk")
-        op, body, pos = rec
-        if op == _OP_SCHEMA:
-            (sid,) = unpack_from("<H", body, 0)
-            name, p = _string(body, 2)
-            encoding, p = _string(body, p)
-            (n,) = unpack_from("<I", body, p)
-            scan.schemas[sid] = Schema(sid, name, encoding, bytes(body[p + 4:p + 4 + n]).decode())
-        elif op == _OP_CHANNEL:
-            cid, sid = unpack_from("<HH", body, 0)
-            topic, p = _string(body, 4)
-            encoding, p = _string(body, p)
-            (n,) = unpack_from("<I", body, p)
-            schema = scan.schemas.get(sid)
-            scan.channels[cid] = Channel(cid, schema.name if schema else "__schemaless__", topic, encoding,
-                                         bytes(body[p + 4:p + 4 + n]))
-        elif op == _OP_MESSAGE:
-            cid, _, log_time = unpack_from("<HIQ", body, 0)
-            times[cid].append(log_time)
-    return times
-
-
-def _scan_mcap(data: memoryview) -> _Scan:
-    """The complete chunks of an MCAP file, from its start (the summary, if any, is not trusted)."""
-    scan = _Scan()
-    head = bytes(data[:8])
-    if head != MCAP_MAGIC[:len(head)]:
-        raise ReindexError("not an MCAP file (bad magic)")
-    rec = _read_record(data, 8) if head == MCAP_MAGIC else None
-    if rec is None:  # killed while writing the header: nothing was recorded yet
-        scan.why_stop = "the file's header is cut off"
-        return scan
-    if rec[0] != _OP_HEADER:
-        raise ReindexError("no MCAP header record")
-    pos = scan.good_end = rec[2]
-    while True:
-        rec = _read_record(data, pos)
-        if rec is None:
-            scan.why_stop = "a record cut off by the crash" if pos < len(data) else ""
-            return scan
-        op, body, after = rec
-        if op in (_OP_DATA_END, _OP_FOOTER):
-            scan.why_stop = ""
-            return scan
-        if op in (_OP_SCHEMA, _OP_CHANNEL):  # outside chunks (other writers): take them as they come
-            _scan_chunk_content(bytes(data[pos:after]), scan)
-            pos = scan.good_end = after
-            continue
-        if op in _OPS_METADATA:  # a writer's metadata or attachments: kept, but a repair rewrites
-            pos = after  # the summary after the last chunk (the 'rosbag2' metadata record comes again)
-            continue
-        if op != _OP_CHUNK:
-            scan.why_stop = f"unexpected record 0x{op:02x} at offset {pos}"
-            return scan
-        start, end, size, crc = unpack_from("<QQQI", body, 0)
-        compression, p = _string(body, 28)
-        (csize,) = unpack_from("<Q", body, p)
-        payload = bytes(body[p + 8:p + 8 + csize])
-        try:
-            raw = _decompress(compression, payload, size)
-        except Exception as exc:  # a cut-off or damaged compressed chunk
-            scan.why_stop = f"chunk at offset {pos} does not decompress ({exc})"
-            return scan
-        if len(raw) != size or (crc and crc32(raw) != crc):
-            scan.why_stop = f"chunk at offset {pos} fails its CRC check"
-            return scan
-        try:
-            times = _scan_chunk_content(raw, scan)
-        except (ValueError, UnicodeDecodeError) as exc:
-            scan.why_stop = f"chunk at offset {pos} is malformed ({exc})"
-            return scan
-        # its message index records must follow, one per channel with messages in it
-        offsets, ipos = [], after
-        for _ in range(len(times)):
-            idx = _read_record(data, ipos)
-            if idx is None or idx[0] != _OP_MESSAGE_INDEX:
-                scan.why_stop = f"the message indexes of the chunk at offset {pos} are cut off"
-                return scan
-            offsets.append((unpack_from("<H", idx[1], 0)[0], ipos))
-            ipos = idx[2]
-        if sorted(c for c, _ in offsets) != sorted(times):
-            scan.why_stop = f"the message indexes of the chunk at offset {pos} do not match it"
-            return scan
-        scan.chunks.append(_chunk_index(start, end, pos, after - pos, offsets, ipos - after, compression, csize, size))
-        for cid, ts in times.items():
-            scan.counts[cid] += len(ts)
-            scan.start, scan.end = min(scan.start, min(ts)), max(scan.end, max(ts))
-        pos = scan.good_end = ipos
-
-
-def _topic_entry(topic: str, msgtype: str, encoding: str, qos, digest: str, count: int) -> dict:
-    return {"topic_metadata": {"name": topic, "type": msgtype, "serialization_format": encoding,
-                               "offered_qos_profiles": qos, "type_description_hash": digest},
-            "message_count": count}
-
-
-def _type_hash(msgtype: str) -> str:
-    store = get_typestore(Stores.ROS2_JAZZY)
-    try:
-        return store.hash_rihs01(msgtype)
-    except Exception:  # a type this typestore does not know: rosbags reads the bag without the hash
-        return ""
-
-
-def _write_metadata(bag: Path, storage: str, file_name: str, topics: list[dict], start: int, end: int) -> str:
-    count = sum(t["message_count"] for t in topics)
-    duration = max(0, end - start) if count else 0
-    start = start if count else 0
-    info = {
-        "version": 9, "storage_identifier": storage, "relative_file_paths": [file_name],
-        "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
-        "message_count": count, "topics_with_message_count": topics, "compression_format": "",
-        "compression_mode": "",
-        "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
-                   "duration": {"nanoseconds": duration}, "message_count": count}],
-        "custom_data": None, "ros_distro": "rosbags",
-    }
-    yaml = YAML(typ="safe")
-    yaml.default_flow_style = False
-    text = StringIO()
-    yaml.dump({"rosbag2_bagfile_information": info}, text)
-    tmp = bag / "metadata.yaml.tmp"
-    tmp.write_text(text.getvalue(), "utf8")
-    tmp.replace(bag / "metadata.yaml")
-    inner = StringIO()
-    yaml.dump(info, inner)
-    return inner.getvalue().strip()
-
-
-def _has_footer(path: Path) -> bool:
-    size = path.stat().st_size
-    if size < 8 + 37:
-        return False
-    with path.open("rb") as f:
-        f.seek(-37, 2)
-        tail = f.read()
-    return tail[-8:] == MCAP_MAGIC and tail[0] == _OP_FOOTER
-
-
-def _reindex_mcap(bag: Path, file: Path, force: bool) -> ReindexReport:
-    size = file.stat().st_size
-    with file.open("rb") as f:
-        mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else None
-    data = memoryview(mapped if mapped is not None else b"")
-    try:
-        scan = _scan_mcap(data)
-    except ReindexError as exc:
-        raise ReindexError(f"{file}: {exc}") from exc
-    finally:
-        data.release()
-        if mapped is not None:
-            mapped.close()
-    names = {cid: ch.topic for cid, ch in scan.channels.items()}
-    topics = {names[c]: n for c, n in scan.counts.items() if c in names}
-    complete = _has_footer(file) and not scan.why_stop  # closed by its writer; scan.good_end = its DataEnd
-    report = ReindexReport(bag, "mcap", sum(scan.counts.values()), topics)
-    if not complete:
-        report.dropped_bytes, report.why_dropped = size - scan.good_end, scan.why_stop or "no summary"
-    entries = [_topic_entry(ch.topic, ch.schema, ch.message_encoding, dump_qos_v9(get_qos(ch.metadata)),
-                            _type_hash(ch.schema), scan.counts.get(cid, 0))
-               for cid, ch in sorted(scan.channels.items())]
-    if complete and (bag / "metadata.yaml").exists() and not force:
-        return report
-    meta = _write_metadata(bag, "mcap", file.name, entries, scan.start, scan.end)
-    if not complete or force:
-        writer = CrashSafeMcapWriter.__new__(CrashSafeMcapWriter)  # its summary writer, on the kept part
-        writer.path = file
-        writer.bio = _ReopenedFile(file, scan.good_end)
-        if scan.good_end == 0:
-            header = BytesIO()
-            write_string(header, "ros2")
-            write_string(header, "nac_ros (rosbags)")
-            writer.bio.write(MCAP_MAGIC)
-            write_record(writer.bio, _OP_HEADER, header)
-        writer.schemas = [scan.schemas[k] for k in sorted(scan.schemas)]
-        writer.channels = [scan.channels[k] for k in sorted(scan.channels)]
-        writer.chunks = scan.chunks
-        writer.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
-        writer.committed_counts = {cid: scan.counts.get(cid, 0) for cid in scan.channels}
-        writer.channel_stats = dict(writer.committed_counts)
-        writer.committed_times = (scan.start, scan.end)
-        writer.broken = False
-        writer.close(9, meta)
-        report.actions.append(f"wrote the summary of {file.name}" if complete or report.dropped_bytes == 0
-                              else f"cut {file.name} after its last complete chunk and wrote its summary")
-    report.actions.append("wrote metadata.yaml")
-    return report
-
-
-class _ReopenedFile(_AppendFile):
-    """An existing file cut at ``offset``, appended to from there."""
-
-    def __init__(self, path: Path, offset: int) -> None:
-        self.path = path
-        self.fd = os.open(path, os.O_WRONLY)
-        os.ftruncate(self.fd, offset)
-        os.lseek(self.fd, offset, os.SEEK_SET)
-        self.committed = offset
-        self.pending = bytearray()
-
-
-def _reindex_sqlite3(bag: Path, file: Path, force: bool) -> ReindexReport:
-    try:
-        conn = sqlite3.connect(f"file:{file}", uri=True)  # read-write: rolls back a hot journal
-        rows = conn.execute("SELECT id, name, type, serialization_format, offered_qos_profiles, "
-                            "type_description_hash FROM topics").fetchall()
-        counts = dict(conn.execute("SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id").fetchall())
-        start, end = conn.execute("SELECT MIN(timestamp), MAX(timestamp) FROM messages").fetchone()
-        conn.close()
-    except sqlite3.DatabaseError as exc:
-        raise ReindexError(f"{file}: not a readable rosbag2 sqlite3 file ({exc})") from exc
-    yaml = YAML(typ="safe")
-    topics = {name: counts.get(tid, 0) for tid, name, *_ in rows}
-    report = ReindexReport(bag, "sqlite3", sum(counts.values()), topics)
-    if (bag / "metadata.yaml").exists() and not force:
-        try:
-            info = yaml.load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-            if int(info["message_count"]) == report.messages:
-                return report
-        except Exception:  # unreadable metadata.yaml: rewrite it
-            pass
-    entries = [_topic_entry(name, msgtype, fmt, yaml.load(qos) if qos else [], digest or _type_hash(msgtype),
-                            counts.get(tid, 0)) for tid, name, msgtype, fmt, qos, digest in rows]
-    _write_metadata(bag, "sqlite3", file.name, entries, start or 0, end or 0)
-    report.actions.append("wrote metadata.yaml")
-    return report
-
-
-def reindex(bag: str | Path, *, force: bool = False) -> ReindexReport:
-    """Repair the rosbag2 folder ``bag`` left by a writer that did not close it (module doc). A bag
-    that needs nothing is left as it is (``force`` rewrites its summary and metadata.yaml anyway)."""
-    bag = Path(bag)
-    if not bag.is_dir():
-        raise ReindexError(f"{bag}: not a bag folder")
-    mcaps, dbs = sorted(bag.glob("*.mcap")), sorted(bag.glob("*.db3"))
-    if len(mcaps) + len(dbs) != 1:
-        found = ", ".join(p.name for p in mcaps + dbs) or "none"
-        raise ReindexError(f"{bag}: expected one .mcap or .db3 file, found {found}")
-    if not os.access(bag, os.W_OK):
-        raise ReindexError(f"{bag}: folder is not writable")
-    try:
-        return _reindex_mcap(bag, mcaps[0], force) if mcaps else _reindex_sqlite3(bag, dbs[0], force)
-    except OSError as exc:
-        raise ReindexError(f"{bag}: {exc.strerror or exc}") from exc
+    def abort(self) -> None:
+        super().abort()
+        if isinstance(self.metapath, _ReservedMetadata):
+            self.metapath.discard()

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from nac_ros.bags.crashsafe import ReindexError, reindex
+from nac_ros.bags.repair import ReindexError, reindex
 from nac_ros.cli.common import fail
 
 PROG = "nac-bag"

@@ -192,7 +192,7 @@ class BagRecorder:
         received = sum(self.counts.values()) + in_flight  # and the message being written, if any
         try:
             self._close_writer()
-            kept = sum(self.writer.counts.values())
+            kept = sum(self.kept().values())
             outcome = (f"closed {self.path}, readable, with the {kept} messages written before "
                        f"(the last {received - kept} received did not fit)")
         except OSError as close_exc:
@@ -224,9 +224,17 @@ class BagRecorder:
                     self.node.get_logger().error(self.failure)
         if self.failure is not None:
             return self.failure
-        summary = ", ".join(f"{t}: {n}" for t, n in sorted(self.counts.items())) or "no messages"
+        kept = self.kept()
+        summary = ", ".join(f"{t}: {n}" for t, n in sorted(kept.items())) or "no messages"
+        lost = sum(self.counts.values()) - sum(kept.values())
         missing = sorted(set(self.wanted) - set(self.connections))
-        return f"closed {self.path} ({summary})" + (f"; never seen: {missing}" if missing else "")
+        return (f"closed {self.path} ({summary})" + (f"; {lost} messages received did not reach the disk" if lost else "")
+                + (f"; never seen: {missing}" if missing else ""))
+
+    def kept(self) -> dict[str, int]:
+        """Messages per topic that the bag holds: the writer's count of what reached the disk (after a
+        failed chunk or transaction, fewer than were received)."""
+        return {t: self.writer.counts.get(c.id, 0) for t, c in self.connections.items() if c is not None}
 
 
 def _check_output(path: Path) -> None:
