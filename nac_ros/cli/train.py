@@ -23,6 +23,7 @@ import numpy as np
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
 from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
+from nac_ros.experiments.advice import Recording, policy_advice, recording_advice
 from nac_ros.experiments.figures import plot_learning_curve
 from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.learning.config import (METHODS, TRAIN_PRESETS, LearnerConfig, load_config_json, parse_overrides,
@@ -254,25 +255,36 @@ def write_results(args: argparse.Namespace, cfg: LearnerConfig, data: DemoDatase
                            "mean_return": demo_return, "std_return": float(np.std(data.returns))},
         "final_eval": {"episodes": cfg.eval_episodes, "mean_return": final.mean_return,
                        "ci95_return": final.ci95_return, "std_return": final.std_return,
-                       "mean_length": final.mean_length, "returns": final.returns},
+                       "mean_length": final.mean_length, "crash_share": final.crash_share, "returns": final.returns,
+                       "lengths": final.lengths},
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     return metrics
 
 
-def print_summary(out: Path, cfg: LearnerConfig, metrics: list[dict], demo_return: float, final: EvalResult) -> None:
-    """The evaluations during training, the final one against the demonstrations, and where the files are."""
+def print_summary(out: Path, cfg: LearnerConfig, metrics: list[dict], demo_return: float, final: EvalResult,
+                  recording: Recording) -> None:
+    """The evaluations during training, the final one against the demonstrations, what the recording and
+    the policy's crashes suggest (nac_ros/experiments/advice.py), and where the files are."""
     evals = [r for r in metrics if r["name"] == "charts/eval_return"]
+    demo_length = recording.mean_length
     if evals:
+        other = {(r["name"], r["phase"], r["update"], r["env_step"]): r["value"] for r in metrics}
         print("\ngreedy evaluations during training (mean return over "
-              f"{cfg.eval_episodes} episodes; demonstrations: {demo_return:.2f})")
-        print(f"  {'phase':<9}{'update':>8}{'env step':>10}{'return':>10}")
+              f"{cfg.eval_episodes} episodes; demonstrations: {demo_return:.2f}, episodes of {demo_length:.0f} steps)")
+        print(f"  {'phase':<9}{'update':>8}{'env step':>10}{'return':>10}{'crashed':>9}{'length':>8}")
         for r in evals:
-            print(f"  {r['phase']:<9}{r['update']:>8}{r['env_step']:>10}{r['value']:>10.2f}")
+            key = (r["phase"], r["update"], r["env_step"])
+            crashed, length = other.get(("charts/eval_crash_share", *key)), other.get(("charts/eval_length", *key))
+            print(f"  {r['phase']:<9}{r['update']:>8}{r['env_step']:>10}{r['value']:>10.2f}"
+                  f"{'' if crashed is None else f'{crashed:.0%}':>9}{'' if length is None else f'{length:.0f}':>8}")
     verdict = "above" if final.mean_return > demo_return else "below"
     print(f"\nfinal greedy evaluation over {cfg.eval_episodes} episodes: mean return {final.mean_return:.2f} "
           f"± {final.ci95_return:.2f} (95 % interval of the mean; std {final.std_return:.2f}; {verdict} the "
-          f"demonstrations' {demo_return:.2f})")
+          f"demonstrations' {demo_return:.2f}); crashed {final.crash_share:.0%}, mean episode length "
+          f"{final.mean_length:.0f} steps (demonstrations: {demo_length:.0f})")
+    for line in policy_advice(final.crash_share, final.mean_length, recording) + recording_advice(recording):
+        print(f"advice: {line}")
     print(f"policy:         {out / 'policy.pt'}   (ros2 run nac_ros policy_node --ros-args -p checkpoint:={out / 'policy.pt'})")
     print(f"learning curve: {out / 'learning_curve.png'}")
     print(f"results:        {out / 'results.json'}   config: {out / 'config.json'}   logs: {out / 'metrics.csv'}, {out / 'tb'}")
@@ -290,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, ValueError) as exc:
         return fail(PROG, str(exc))
     print(data.summary())
+    recording = Recording.of(data.episodes)  # before the replay buffer takes the episodes
+    for line in recording_advice(recording):
+        print(f"advice: {line}")
     if data.track_description is None:
         return fail(PROG, f"{args.bag[0]}: no {topics.track} message: the track to fine-tune on is unknown")
     try:
@@ -323,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     final = final_evaluation(learner, eval_env)
     metrics = write_results(args, learner.cfg, data, reward_kind, final)
-    print_summary(args.out, learner.cfg, metrics, float(np.mean(data.returns)), final)
+    print_summary(args.out, learner.cfg, metrics, float(np.mean(data.returns)), final, recording)
     env.close()
     eval_env.close()
     return 0

@@ -45,6 +45,8 @@ class EvalResult:
     returns: list[float]
     lengths: list[int]
     successes: list[bool] = field(default_factory=list)  # info["success"] at the episode end, if the env says
+    terminated: list[bool] = field(default_factory=list)  # ended by the env's termination (a crash, off the
+    # road, wrong way, stuck), not by its time limit or the max_steps cap
 
     @property
     def mean_return(self) -> float:
@@ -62,6 +64,16 @@ class EvalResult:
     @property
     def mean_length(self) -> float:
         return float(np.mean(self.lengths))
+
+    @property
+    def crash_share(self) -> float:
+        """Share of the episodes that ended terminated (crashed, off the road, wrong way or stuck)."""
+        return float(np.mean(self.terminated)) if self.terminated else float("nan")
+
+    def line(self) -> str:
+        """Return with its 95 % interval, crash share and mean episode length, as every report shows them."""
+        return (f"{self.mean_return:.2f} ± {self.ci95_return:.2f} (crashed {self.crash_share:.0%} of "
+                f"{len(self.returns)}, mean length {self.mean_length:.0f} steps)")
 
     @property
     def success_rate(self) -> float:
@@ -82,7 +94,7 @@ def evaluate(q_net: nn.Module, env, n_episodes: int, seed: int = 0, frame_stack:
         finally:
             q_net.train(was_training)
     stacker = FrameStacker(frame_stack)
-    result = EvalResult([], [], [])
+    result = EvalResult([], [], [], [])
     for i in range(n_episodes):
         obs, _ = env.reset(seed=seed + i)
         state = stacker.reset(obs)
@@ -96,6 +108,7 @@ def evaluate(q_net: nn.Module, env, n_episodes: int, seed: int = 0, frame_stack:
                 break
         result.returns.append(total)
         result.lengths.append(steps)
+        result.terminated.append(bool(terminated))
         if "success" in info:
             result.successes.append(bool(info["success"]))
     q_net.train(was_training)
@@ -107,7 +120,7 @@ def _evaluate_vector(q_net: nn.Module, venv: gym.vector.VectorEnv, n_episodes: i
     """Episode k (seed ``seed + k``) on whichever environment is free; results in episode order. An
     environment with no episode left is reset once more and its steps ignored (all of them step together)."""
     n = venv.num_envs
-    returns, lengths = [0.0] * n_episodes, [0] * n_episodes
+    returns, lengths, ended = [0.0] * n_episodes, [0] * n_episodes, [False] * n_episodes
     success: dict[int, bool] = {}
     stackers = [FrameStacker(frame_stack) for _ in range(n)]
     episode = [-1] * n  # the episode each environment runs, -1: none
@@ -145,6 +158,7 @@ def _evaluate_vector(q_net: nn.Module, venv: gym.vector.VectorEnv, n_episodes: i
             lengths[k] += 1
             if terminated[i] or truncated[i] or (max_steps is not None and lengths[k] >= max_steps):
                 done[i] = True
+                ended[k] = bool(terminated[i])
                 if "success" in infos and infos.get("_success", np.ones(n, bool))[i]:
                     success[k] = bool(infos["success"][i])
         if done.any() and any(e >= 0 for e in episode):
@@ -152,4 +166,4 @@ def _evaluate_vector(q_net: nn.Module, venv: gym.vector.VectorEnv, n_episodes: i
             if finished_all:
                 break
             start(done)
-    return EvalResult(returns, lengths, [success[k] for k in sorted(success)] if success else [])
+    return EvalResult(returns, lengths, [success[k] for k in sorted(success)] if success else [], ended)

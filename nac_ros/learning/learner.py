@@ -143,6 +143,9 @@ class Learner:
         if res.returns and len(res.returns) > 1:
             self.logger.log(phase, self.updates, self.env_steps, "charts/eval_return_ci95", res.ci95_return)
         self.logger.log(phase, self.updates, self.env_steps, "charts/eval_length", res.mean_length)
+        self.logger.log(phase, self.updates, self.env_steps, "charts/eval_crash_share", res.crash_share)
+        if self.cfg.progress:  # a line per evaluation as it happens, above the progress bar
+            tqdm.write(f"evaluation ({phase}, update {self.updates}, env step {self.env_steps}): {res.line()}")
         if res.successes:
             self.logger.log(phase, self.updates, self.env_steps, "charts/eval_success", res.success_rate)
         return res.mean_return
