@@ -84,14 +84,67 @@ print(json.dumps({"steps": len(steps), "actions": sorted({s["action"] for s in s
 """
 
 
-def _run(script: str, arg: int, env) -> dict:
+OUT_OF_RANGE = r"""
+import json, sys, time
+import rclpy
+from geometry_msgs.msg import Twist
+from std_msgs.msg import String
+from nac_ros.bags import topics
+from nac_ros.nodes.qos import profile
+rclpy.init(); node = rclpy.create_node("out_of_range")
+twist_pub = node.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
+steps = []
+node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: steps.append(json.loads(m.data)),
+                         profile(topics.EPISODE_STEP))
+deadline = time.monotonic() + 60
+while (twist_pub.get_subscription_count() < 1 or node.count_publishers(topics.EPISODE_STEP.name) < 1) \
+        and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.05)
+for _ in range(20):
+    rclpy.spin_once(node, timeout_sec=0.05)
+for linear, angular in json.loads(sys.argv[1]):  # one at a time: each is one lock-step step
+    before = len(steps)
+    msg = Twist()
+    msg.linear.x, msg.angular.z = linear, angular
+    twist_pub.publish(msg)
+    deadline = time.monotonic() + 30
+    while len(steps) == before and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.02)
+print(json.dumps({"steps": [(s["linear_x"], s["angular_z"], s["action"]) for s in steps]}), flush=True)
+"""
+
+
+def test_clamp_twist_is_the_twist_semantics():
+    from sim import actions
+
+    assert actions.clamp_twist(5000.0, 0.0) == (actions.MAX_SPEED, 0.0)
+    assert actions.clamp_twist(-3.0, 50.0) == (0.0, actions.YAW_RATE)
+    assert actions.clamp_twist(2.5, -1e308) == (2.5, -actions.YAW_RATE)
+    assert actions.clamp_twist(1.5, 0.3) == (1.5, 0.3)
+
+
+def test_a_finite_cmd_vel_outside_the_twist_semantics_is_acted_on_and_recorded_clamped(tmp_path):
+    """Item 4: a cmd_vel of linear.x 5000 or 1e308 was recorded as such, and nac-train refused the whole
+    bag; now every step record holds the clamped set-point the car was given (sim/actions.py's rule)."""
+    sent = [(5000.0, 0.0), (1e308, 0.0), (2.0, 50.0), (2.0, -1e308), (-3.0, 0.0), (1.5, 0.5)]
+    result = _against_lockstep_sim(tmp_path, OUT_OF_RANGE, json.dumps(sent))
+    assert [(lx, az) for lx, az, _ in result["steps"]] == [(4.0, 0.0), (4.0, 0.0), (2.0, 1.2), (2.0, -1.2),
+                                                          (0.0, 0.0), (1.5, 0.5)], result
+    # decoded from the clamped Twist (index 3·steer + throttle): 4 after 0 accelerates (3), 4 after 4 holds (4),
+    # 2 after 4 brakes turning left (2), 2 after 2 holds turning right (7); unclamped, 1e308 after 4 would accelerate
+    assert [a for _, _, a in result["steps"]][:4] == [3, 4, 2, 7], result
+    log = (tmp_path / "sim.log").read_text()
+    assert "is outside the Twist semantics" in log and "Traceback" not in log
+
+
+def _run(script: str, arg, env) -> dict:
     out = subprocess.run([sys.executable, "-c", script, str(arg)], env=env, cwd=ROOT, capture_output=True,
                          text=True, timeout=240)
     assert out.returncode == 0, out.stdout + out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _against_lockstep_sim(tmp_path, script: str, arg: int) -> dict:
+def _against_lockstep_sim(tmp_path, script: str, arg) -> dict:
     """Run a client script against a fresh lock-step sim_node; the sim must stop cleanly after."""
     env = ros_env()
     log = tmp_path / "sim.log"

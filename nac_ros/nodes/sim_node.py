@@ -5,7 +5,11 @@ Usage: sim_node [--ros-args -p mode:=realtime|lockstep -p seed:=N ...]
 Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
 ``track/description`` (nac_ros/bags/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
 ``cmd_action``: an index received with a Twist that it matches is recorded in ``episode/step``
-as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule. In
+as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule.
+A Twist outside the Twist semantics (linear.x 0..4 m/s, angular.z ±1.2 rad/s) is clamped to them
+by sim/actions.py's ``clamp_twist`` (with a rate-limited warning) and acted on and recorded as
+clamped: a step record's ``linear_x`` / ``angular_z`` is the set-point the car was given; a
+non-finite one is ignored. In
 lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives first waits up to
 20 ms for its index). Services: ``reset`` (std_srvs/Trigger) starts a new episode; ``pause``
 (std_srvs/SetBool, data=true pauses, false resumes) stops stepping until resumed. Service requests
@@ -294,10 +298,18 @@ class SimNode(Node):
             self._lockstep_command(twist)
 
     def _on_cmd_vel(self, msg: Twist) -> None:
-        twist = (float(msg.linear.x), float(msg.angular.z))
-        if not all(math.isfinite(v) for v in twist):
-            self.get_logger().warn(f"ignoring non-finite cmd_vel {twist}", throttle_duration_sec=5.0)
+        received = (float(msg.linear.x), float(msg.angular.z))
+        if not all(math.isfinite(v) for v in received):
+            self.get_logger().warn(f"ignoring non-finite cmd_vel {received}", throttle_duration_sec=5.0)
             return
+        # Acted on and recorded clamped to the Twist semantics (sim/actions.py's one rule), so no bag of
+        # ours holds a command outside them (linear.x 5000 used to be recorded as such).
+        twist = tuple(actions.clamp_twist(*received))
+        if twist != received:
+            self.get_logger().warn(
+                f"cmd_vel (linear.x {received[0]:.6g}, angular.z {received[1]:.6g}) is outside the Twist semantics "
+                f"(0..{actions.MAX_SPEED:g} m/s, ±{actions.YAW_RATE:g} rad/s): acting on and recording "
+                f"({twist[0]:g}, {twist[1]:g})", throttle_duration_sec=10.0)
         self.last_twist = twist
         self.last_command_wall = self.steady.now()
         if self.mode != "lockstep":
