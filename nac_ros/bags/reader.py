@@ -30,12 +30,26 @@ Camera images may be ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage`` (J
 mono8 frame by nac_ros/bags/images.py's rule (``image_fit``, default ``center_crop``), the same rule
 policy_node applies to live images.
 
+Twist. A record's (or, by arrival, a ``cmd_vel``'s) finite ``linear_x`` / ``angular_z`` outside the
+Twist semantics (set-point 0..MAX_SPEED, yaw rate ±YAW_RATE, sim/actions.py) is clamped to them and
+counted (``DemoDataset.clamped``, a line of the summary), not the bag refused: another sim may record
+the raw command (5000 m/s), and a sim tracks the set-point it clamps, which is what the reader derives
+from ``linear_x`` anyway; the action comes from the record. Non-finite values are refused, naming the
+message, as are odometry beyond ±MAX_ODOM_ABS, rewards beyond the schema's bound, action indices
+beyond 8.
+
 Memory. Each frame is decoded once, straight into one array preallocated for all the bags of a read
 (one row per camera message, from the bags' metadata; the rows of re-sent frames are never touched,
 so the OS never backs them), and that array is then put in replay slot order in place: the episodes'
 ``observations`` are consecutive views of it, which ``ReplayBuffer.from_episodes(..., release=True)``
 adopts as its frame store instead of copying. Topics a read does not use are not decoded (no images
-for ``obs="state"``, no odometry for lossless ``pixels`` with the bag's reward).
+for ``obs="state"``, no odometry for lossless ``pixels`` with the bag's reward). What a bag declares is
+checked before it sizes anything (nac_ros/bags/limits.py): message counts against what its files can
+hold (at least limits.MIN_MESSAGE_BYTES a message: a metadata.yaml claiming 10^15 images is refused),
+each MCAP chunk the read will decompress against its file, limits.MAX_CHUNK_BYTES and the compression's
+ratio, and chunks with overlapping time ranges (rosbags holds them at once) against
+limits.MAX_OPEN_CHUNK_BYTES; rosbags' decompressors are replaced by ones that stop at the declared
+size, so a chunk that expands past it is refused having produced one byte more.
 
 Every problem is a :class:`BagError` whose message starts with the bag's path.
 """
@@ -49,13 +63,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import rosbags.rosbag2.reader as _rosbag2_reader
+import rosbags.rosbag2.storage_mcap as _storage_mcap
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.bags import topics
+from nac_ros.bags import limits, topics
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, ImageFormatError, check_fit, convert_message, image_format
-from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError, check_step_record, parse_json,
-                                 stamp_ns)
+from nac_ros.bags.schema import (MAX_ABS_REWARD, MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError,
+                                 check_step_record, parse_json, stamp_ns)
 from sim import actions
 from sim.observation import state_observations, yaw_from_quaternion
 from sim.episode import Episode
@@ -66,10 +82,49 @@ OBS_MODES = ("pixels", "state")
 REWARD_SOURCES = ("bag", *REWARD_KINDS)
 RESET_JUMP_M = 1.0
 ACTION_MATCH_NS = 50_000_000
+MAX_ODOM_ABS = 1e6  # m, m/s: a thousand km from the origin, where no track lies; beyond, the state's geometry overflows
+# Why a Twist value was clamped (DemoDataset.clamped counts them; module docstring, "Twist")
+CLAMP_LINEAR = f"linear_x out of 0..{actions.MAX_SPEED:g} m/s"
+CLAMP_ANGULAR = f"angular_z out of ±{actions.YAW_RATE:g} rad/s"
 
 
 class BagError(ValueError):
     """A bag that cannot be turned into demonstrations; the message names the file and the problem."""
+
+
+class _BoundedZstd:
+    """rosbags' zstd module as its per-message decompression (rosbag2 ``compression_mode: message``)
+    sees it: a message decompresses to at most a chunk's bound (limits.MAX_CHUNK_BYTES)."""
+
+    def __init__(self, module) -> None:
+        self._module = module
+
+    def __getattr__(self, name: str):
+        return getattr(self._module, name)
+
+    def decompress(self, data: bytes) -> bytes:
+        raw = limits.decompress_bounded(data, "zstd", limits.MAX_CHUNK_BYTES, "compressed message")
+        if len(raw) > limits.MAX_CHUNK_BYTES:
+            raise limits.ChunkError(f"compressed message of {len(data)} bytes expands to more than "
+                                    f"{limits.MAX_CHUNK_BYTES} bytes")
+        return raw
+
+
+def _bound_rosbags_decompression() -> None:
+    """rosbags decompresses an MCAP chunk (and a message of a bag compressed per message) with no bound
+    on its output and checks the size afterwards: a 64 KB zstd chunk fills 2 GiB first. Its
+    decompressors become limits.py's, which stop at the size the chunk declares (rosbags is pinned:
+    if its hooks move, importing the reader fails here rather than reading unbounded)."""
+    table = getattr(_storage_mcap, "DECOMPRESSORS", None)
+    if not isinstance(table, dict) or set(table) != {"", "lz4", "zstd"} or not hasattr(_rosbag2_reader, "zstd"):
+        raise ImportError("rosbags' decompressors are not where nac_ros/bags/reader.py bounds them")
+    for compression in ("", "lz4", "zstd"):
+        table[compression] = lambda data, size, c=compression: limits.decompress_chunk(data, c, size)
+    if not isinstance(_rosbag2_reader.zstd, _BoundedZstd):
+        _rosbag2_reader.zstd = _BoundedZstd(_rosbag2_reader.zstd)
+
+
+_bound_rosbags_decompression()
 
 
 @dataclass
@@ -125,6 +180,7 @@ class DemoDataset:
     track_description: dict | None
     sources: list[str] = field(default_factory=list)
     dropped: dict[str, int] = field(default_factory=dict)  # step records dropped, by reason (reader.DROP_*)
+    clamped: dict[str, int] = field(default_factory=dict)  # Twist values clamped, by reason (reader.CLAMP_*)
     transitions: int = field(init=False)
     returns: np.ndarray = field(init=False, repr=False)
     episode_lengths: np.ndarray = field(init=False, repr=False)
@@ -151,6 +207,7 @@ class DemoDataset:
             f"obs={self.obs_mode} {self.obs_shape}, reward={self.reward}",
             f"  episode ends: {self.episode_ends}",
             *([f"  {_dropped_text(self.dropped)}"] if self.dropped else []),
+            *([f"  {_clamped_text(self.clamped)}"] if self.clamped else []),
             f"  return: mean {ret.mean():.2f}  std {ret.std():.2f}  min {ret.min():.2f}  max {ret.max():.2f}",
             f"  episode length: mean {self.episode_lengths.mean():.1f}",
             "  actions: " + "  ".join(f"{actions.ACTION_NAMES[a]} {100 * hist[a] / total:.1f}%" for a in range(len(hist))),
@@ -185,6 +242,64 @@ def _open(path: Path) -> AnyReader:
     return reader
 
 
+def _storages(reader: AnyReader) -> list:
+    """The storage readers (rosbags' McapReader / Sqlite3Reader, one per file) behind an open bag."""
+    found = []
+    for bag in reader.readers:
+        storage = bag.storage
+        found += getattr(storage, "storages", None) or [storage]  # a folder's files, or the one file
+    return found
+
+
+def _check_declared(reader: AnyReader, path: Path, names: BagTopics) -> None:
+    """Refuse, before anything is allocated or decompressed for them, a bag whose metadata declares more
+    messages than its files can hold, or whose MCAP chunk index declares chunks no writer produces
+    (limits.py): what is later sized by these numbers stays proportional to the bag's real size."""
+    files = _storages(reader)
+    size = sum(Path(s.path).stat().st_size for s in files)
+    counts = [c.msgcount for c in reader.connections]
+    if not all(type(n) is int and n >= 0 for n in counts):
+        raise BagError(f"{path}: the bag's metadata declares message counts that are not counts: "
+                       f"{sorted({repr(n) for n in counts if type(n) is not int or n < 0})[:3]}")
+    declared = sum(counts)
+    if declared > size // limits.MIN_MESSAGE_BYTES:
+        raise BagError(f"{path}: the bag's metadata declares {declared} messages, more than its storage files "
+                       f"({size} bytes) can hold (a message takes at least {limits.MIN_MESSAGE_BYTES} bytes): "
+                       f"corrupt or hostile metadata; refusing it")
+    read = {getattr(names, key) for key in READ_TOPICS}
+    for storage in files:
+        chunks = getattr(storage, "chunks", None)  # an MCAP file's chunk index (None: sqlite3)
+        if chunks:
+            wanted = {c.id for c in storage.connections if c.topic in read}
+            _check_chunks(path, Path(storage.path), [c for c in chunks if wanted & c.channel_count.keys()])
+
+
+def _check_chunks(path: Path, file: Path, chunks: list) -> None:
+    """The chunks the read will decompress, as the MCAP summary declares them: inside the file, sizes
+    within limits.py's bounds, and no more declared bytes open at once (rosbags holds the chunks whose
+    time ranges overlap together) than limits.MAX_OPEN_CHUNK_BYTES."""
+    file_size = file.stat().st_size
+    for c in chunks:
+        where = f"{path}: chunk at offset {c.chunk_start_offset} of {file.name}"
+        if not (0 <= c.chunk_start_offset and 0 <= c.compressed_size <= c.chunk_length
+                and c.chunk_start_offset + c.chunk_length <= file_size):
+            raise BagError(f"{where} declares {c.chunk_length} bytes ({c.compressed_size} compressed) beyond the "
+                           f"file's {file_size} bytes: corrupt chunk index; refusing it")
+        problem = limits.chunk_problem(c.compression, c.uncompressed_size, c.compressed_size)
+        if problem:
+            raise BagError(f"{where} {problem}: a decompression bomb or a corrupt index; refusing it before "
+                           f"decompressing")
+    events = sorted([(c.message_start_time, 0, c.uncompressed_size) for c in chunks]
+                    + [(c.message_end_time, 1, -c.uncompressed_size) for c in chunks])  # opens before closes
+    open_bytes = 0
+    for t, _, change in events:
+        open_bytes += change
+        if open_bytes > limits.MAX_OPEN_CHUNK_BYTES:
+            raise BagError(f"{path}: chunks of {file.name} overlapping at {t} ns declare {open_bytes} bytes "
+                           f"uncompressed, more than the {limits.MAX_OPEN_CHUNK_BYTES} a reader may hold at once; "
+                           f"refusing it")
+
+
 def bag_topic_names(path: str | Path) -> set[str]:
     """The topics a bag holds; :class:`BagError` if it cannot be opened."""
     reader = _open(Path(path))
@@ -213,6 +328,8 @@ def _read_guarded(reader: AnyReader, path: Path, obs: str, reward: str, names: B
         if "checksum mismatch" in str(exc):  # rosbags checks the MCAP chunk CRCs our writers record
             raise BagError(f"{path}: corrupt bag: a chunk fails its CRC check (flipped bytes?); refusing to "
                            f"read altered data") from exc
+        if isinstance(exc, limits.ChunkError):  # the bounded decompressors (_bound_rosbags_decompression)
+            raise BagError(f"{path}: corrupt or hostile bag: a {exc}; refusing it") from exc
         raise BagError(f"{path}: cannot read messages: {type(exc).__name__}: {exc}") from exc
 
 
@@ -230,7 +347,14 @@ def _read(reader: AnyReader, path: Path, obs: str, reward: str, names: BagTopics
     if not episodes:
         why = f" ({_dropped_text(ctx.dropped)})" if ctx.dropped else ""
         raise BagError(f"{path}: no complete transition in the bag{why}")
-    return episodes, decoded.description, dict(ctx.dropped)
+    return episodes, decoded.description, dict(ctx.dropped), dict(decoded.clamped)
+
+
+def _clamped_text(clamped: dict[str, int]) -> str:
+    total = sum(clamped.values())
+    reasons = "; ".join(f"{n}: {why}" for why, n in clamped.items())
+    return (f"clamped {total} Twist value{'s' if total != 1 else ''} to their semantics by the set-point rule "
+            f"of sim/actions.py ({reasons})")
 
 
 def _dropped_text(dropped: dict[str, int]) -> str:
@@ -337,6 +461,7 @@ class _Decoded:
     records: list[dict] = field(default_factory=list)
     description: dict | None = None
     image_format: tuple[int, int, str] | None = None  # (width, height, encoding) of the first image
+    clamped: Counter = field(default_factory=Counter)  # Twist values clamped, by reason (CLAMP_*)
 
     def add_image(self, path: Path, msg, t: int, image_size: int, image_fit: str) -> None:
         try:  # an Image's fields, or a CompressedImage's size and kind from its header
@@ -359,9 +484,15 @@ class _Decoded:
         if self.arrivals is not None:
             self.arrivals.append((t, "obs_image", stamp))
 
-    def add_odom(self, msg, t: int) -> None:
+    def add_odom(self, path: Path, topic: str, msg, t: int) -> None:
         stamp = stamp_ns(msg.header)
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        for name, v in (("pose.position.x", p.x), ("pose.position.y", p.y), ("orientation.x", q.x),
+                        ("orientation.y", q.y), ("orientation.z", q.z), ("orientation.w", q.w),
+                        ("twist.linear.x", msg.twist.twist.linear.x)):
+            if not abs(v) <= MAX_ODOM_ABS:  # NaN fails too
+                raise BagError(f"{path}: {topic} message at {t} ns: {name} is {v!r}, not a number within "
+                               f"±{MAX_ODOM_ABS:g}")
         self.odoms.setdefault(stamp, _Odom(p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x))
         if self.arrivals is not None:
             self.arrivals.append((t, "obs_odom", stamp))
@@ -385,16 +516,21 @@ def _collect(reader: AnyReader, path: Path, names: BagTopics, lossless: bool, ob
         if topic == names.image:
             got.add_image(path, msg, t, image_size, image_fit)
         elif topic == names.odom:
-            got.add_odom(msg, t)
+            got.add_odom(path, topic, msg, t)
         elif topic == names.episode_step:
-            got.records.append(_step_record(path, f"{topic} message at {t} ns", msg.data))
+            got.records.append(_step_record(path, f"{topic} message at {t} ns", msg.data, got.clamped))
         elif topic == names.track:
             got.description = _json(path, topic, msg.data, MAX_DESCRIPTION_BYTES)
         elif topic == names.cmd_vel:
-            got.arrivals.append((t, "cmd_vel", (msg.linear.x, msg.angular.z)))
+            got.arrivals.append((t, "cmd_vel", _command(path, f"{topic} message at {t} ns", msg, got.clamped)))
         elif topic == names.cmd_action:
+            if not 0 <= msg.data < actions.NUM_ACTIONS:
+                raise BagError(f"{path}: {topic} message at {t} ns: action {msg.data} is not 0..{actions.NUM_ACTIONS - 1}")
             got.arrivals.append((t, "cmd_action", int(msg.data)))
         elif topic == names.reward:
+            if not abs(msg.data) <= MAX_ABS_REWARD:
+                raise BagError(f"{path}: {topic} message at {t} ns: reward {float(msg.data)!r} is not a number "
+                               f"within ±{MAX_ABS_REWARD:g}")
             got.arrivals.append((t, "reward", float(msg.data)))
     return got
 
@@ -412,10 +548,33 @@ _RECORD_FIELDS = ("episode", "step", "obs_stamp_ns", "next_obs_stamp_ns", "actio
                   "behaviour_prob", "terminated", "mistake")
 
 
-def _step_record(path: Path, what: str, text: str) -> dict:
+def _clamp_twist(linear_x, angular_z, clamped: Counter) -> tuple:
+    """A finite Twist's values clamped to the Twist semantics (set-point 0..MAX_SPEED, yaw rate within
+    ±YAW_RATE), each clamp counted in ``clamped``; anything else (NaN, a string) is returned as is."""
+    if type(linear_x) in (int, float) and math.isfinite(linear_x) and not 0 <= linear_x <= actions.MAX_SPEED:
+        linear_x = min(max(linear_x, 0.0), actions.MAX_SPEED)
+        clamped[CLAMP_LINEAR] += 1
+    if type(angular_z) in (int, float) and math.isfinite(angular_z) and not abs(angular_z) <= actions.YAW_RATE:
+        angular_z = min(max(angular_z, -actions.YAW_RATE), actions.YAW_RATE)
+        clamped[CLAMP_ANGULAR] += 1
+    return linear_x, angular_z
+
+
+def _command(path: Path, what: str, msg, clamped: Counter) -> tuple[float, float]:
+    """A cmd_vel Twist as (linear_x, angular_z): clamped to the Twist semantics, refused if not finite."""
+    for name, v in (("linear.x", msg.linear.x), ("angular.z", msg.angular.z)):
+        if not math.isfinite(v):
+            raise BagError(f"{path}: {what}: {name} is {v!r}, not a finite number")
+    return _clamp_twist(float(msg.linear.x), float(msg.angular.z), clamped)
+
+
+def _step_record(path: Path, what: str, text: str, clamped: Counter) -> dict:
     """A parsed and checked step record: a non-finite reward, an action of 3.7 or a missing field is
-    refused naming the message, never trained on."""
+    refused naming the message, never trained on; a finite Twist outside its semantics is clamped."""
     record = _json(path, what, text, MAX_RECORD_BYTES)
+    if isinstance(record, dict):
+        twist = _clamp_twist(record.get("linear_x"), record.get("angular_z"), clamped)
+        record.update((k, v) for k, v in zip(("linear_x", "angular_z"), twist) if k in record)
     try:
         check_step_record(record)
     except RecordError as exc:
@@ -750,19 +909,21 @@ def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTop
     if reward not in REWARD_SOURCES:
         raise ValueError(f"reward must be one of {REWARD_SOURCES}, got {reward!r}")
     check_fit(image_fit)  # images.IMAGE_FITS: the crop/resize rule policy_node applies too
-    episodes, description, dropped = [], None, Counter()
+    episodes, description, dropped, clamped = [], None, Counter(), Counter()
     readers: list[AnyReader] = []
     try:  # all bags open first: their camera message counts size the one frame array
         for path in paths:
             readers.append(_open(path))
+            _check_declared(readers[-1], path, topics)
         frame_rows = 0 if obs == "state" else sum(c.msgcount for r in readers for c in r.connections
                                                   if c.topic == topics.image)
         store = _Observations(frame_rows, image_size)
         for path, reader in zip(paths, readers):
-            eps, desc, drops = _read_guarded(reader, path, obs, reward, topics, image_size, image_fit, store)
+            eps, desc, drops, clamps = _read_guarded(reader, path, obs, reward, topics, image_size, image_fit, store)
             episodes += eps
             description = description if description is not None else desc
             dropped.update(drops)
+            clamped.update(clamps)
     finally:
         for reader in readers:
             reader.close()
@@ -773,4 +934,4 @@ def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTop
         ep.observations = slots[start:start + len(ep.observations)]
         start += len(ep.observations)
     return DemoDataset(episodes, obs, tuple(slots.shape[1:]), slots.dtype, reward, description,
-                       [str(p) for p in paths], dict(dropped))
+                       [str(p) for p in paths], dict(dropped), dict(clamped))
