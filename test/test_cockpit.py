@@ -539,3 +539,81 @@ async def main():
     print(json.dumps(out))
 asyncio.run(main())
 """
+
+
+def _http_status(port: int, path: str, host: str | None, extra: dict | None = None) -> tuple[int, str]:
+    """(status, body's first line) of one raw HTTP/1.1 request with exactly this Host header (None: none)."""
+    import socket
+
+    lines = [f"GET {path} HTTP/1.1"] + ([f"Host: {host}"] if host is not None else [])
+    lines += [f"{k}: {v}" for k, v in (extra or {"Connection": "close"}).items()]
+    with socket.create_connection(("127.0.0.1", port), timeout=20) as s:
+        s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        data = b""
+        while b"\r\n\r\n" not in data:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+        head, _, body = data.partition(b"\r\n\r\n")
+        length = re.search(rb"(?im)^content-length: *(\d+)", head)
+        while length and len(body) < int(length[1]):  # a 101 has no body; others say their length
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            body += chunk
+    return int(head.split()[1]), body.decode(errors="replace").split("\n", 1)[0]
+
+
+def test_dns_rebinding_a_foreign_host_is_refused_on_every_request(tmp_path):
+    """Item 10: a request whose Host names another site (a page that rebinds its own DNS name to
+    127.0.0.1) got the page, /api/bags and a websocket (101) that records and drives. Now every request
+    must name a host the cockpit serves, with its port; else 403 and one line."""
+    env = ros_env()
+    log = tmp_path / "cockpit.log"
+    cockpit = start_node("cockpit_node", "port:=0", f"bag_dir:={tmp_path / 'bags'}", env=env, log=log)
+    try:
+        port = int(cockpit_url(log).rsplit(":", 1)[1].strip("/"))
+        paths = ("/", "/static/cockpit.js", "/api/bags", "/report/x", "/ws")
+
+        def upgrade(host):
+            return {"Connection": "Upgrade", "Upgrade": "websocket", "Sec-WebSocket-Version": "13",
+                    "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==", "Origin": f"http://{host}"}
+
+        def request(path, host):
+            return _http_status(port, path, host, upgrade(host) if path == "/ws" else None)
+
+        foreign = [f"evil.example:{port}", f"127.0.0.1.evil.example:{port}", f"localhost:{port + 1}",
+                   f"localhost@evil.example:{port}", "evil.example"]
+        for host in foreign:
+            for path in paths:
+                status, line = request(path, host)
+                assert status == 403, (path, host, status, line)
+                assert "is not a name this cockpit serves" in line, line
+        assert all(request(path, None)[0] == 400 for path in paths)  # no Host at all: aiohttp refuses it itself
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}"):
+            assert [request(path, host)[0] for path in paths] == [200, 200, 200, 404, 101], host
+        assert cockpit.poll() is None
+    finally:
+        assert stop(cockpit) == 0, log.read_text()
+    text = log.read_text()
+    assert "refused a request" in text and "Traceback" not in text
+    assert not (tmp_path / "bags").exists() or not any((tmp_path / "bags").iterdir())
+
+
+@pytest.mark.parametrize("header, bound, port, served", [
+    ("127.0.0.1:8765", "127.0.0.1", 8765, True), ("localhost:8765", "127.0.0.1", 8765, True),
+    ("[::1]:8765", "127.0.0.1", 8765, True), ("LOCALHOST:8765", "127.0.0.1", 8765, True),
+    ("127.0.0.1", "127.0.0.1", 80, True), ("192.168.1.5:8765", "192.168.1.5", 8765, True),
+    ("10.0.0.2:8765", "0.0.0.0", 8765, True), ("[2001:db8::1]:8765", "::", 8765, True),
+    ("evil.example:8765", "127.0.0.1", 8765, False), ("evil.example:8765", "0.0.0.0", 8765, False),
+    ("127.0.0.1:8766", "127.0.0.1", 8765, False), ("127.0.0.1", "127.0.0.1", 8765, False),
+    ("192.168.1.5:8765", "127.0.0.1", 8765, False), ("127.0.0.2:8765", "127.0.0.1", 8765, False),
+    ("a@127.0.0.1:8765", "127.0.0.1", 8765, False), ("127.0.0.1:8765/x", "127.0.0.1", 8765, False),
+    ("127.0.0.1:port", "127.0.0.1", 8765, False), ("[::1", "127.0.0.1", 8765, False), ("", "127.0.0.1", 8765, False),
+    (None, "127.0.0.1", 8765, False),
+])
+def test_served_host_names(header, bound, port, served):
+    from nac_ros.nodes.cockpit_node import served_host
+
+    assert served_host(header, bound, port) is served

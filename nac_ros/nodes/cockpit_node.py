@@ -25,6 +25,18 @@ Recording runs in this process with recorder_node's :class:`BagRecorder` (same t
 and closing) into ``bag_dir/teleop-YYYYmmdd-HHMMSS``; stopping it, quitting the node or closing it by
 SIGTERM leaves a closed bag that ``nac-train --bag`` reads.
 
+Every request (the page, /static, /api, /report, the websocket) must name a host this cockpit serves
+in its ``Host`` header: ``localhost``, ``127.0.0.1`` or ``[::1]`` (and the ``host`` parameter's
+address; any IP address when that is a wildcard such as 0.0.0.0), with the port it listens on.
+Anything else is refused with 403 and one line (and a rate-limited warning in the log): a web page
+whose own name an attacker rebinds to 127.0.0.1 (DNS rebinding) reaches the port, but its requests
+carry its name. Websockets must also come from the page this server served (``Origin``).
+
+Every message is untrusted: step records and the track description are parsed with limits
+(nac_ros/bags/schema.py) and the description must pass sim/track.py's bounds (the page is sent the
+track as sim/track.py rebuilt it); odometry outside physical bounds (schema.odometry_pose) and
+camera frames that cannot be decoded are dropped with a rate-limited warning; the node keeps running.
+
 Parameters (read at start-up; set_parameters on a running node refuses them):
   host (string, "127.0.0.1")  address the page listens on; anything but loopback exposes the driving
                               and recording controls to the network (a warning is logged)
@@ -46,7 +58,7 @@ from __future__ import annotations
 import asyncio
 import importlib.resources
 import ipaddress
-import json
+import logging
 import math
 import queue
 import re
@@ -59,6 +71,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 from aiohttp import WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy._rclpy_pybind11 import RCLError
@@ -69,7 +82,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from nac_ros.bags import topics
 from nac_ros.bags.images import ImageFormatError, decode_image
-from nac_ros.bags.schema import MAX_DESCRIPTION_BYTES, RecordError, parse_json, parse_step_record
+from nac_ros.bags.schema import MAX_DESCRIPTION_BYTES, RecordError, odometry_pose, parse_json, parse_step_record
 from nac_ros.bags.summary import list_bags, summarize_bag
 from nac_ros.experiments.inspect_files import report_of
 from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
@@ -77,7 +90,7 @@ from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.qos import profile
 from nac_ros.nodes.recorder_node import STORAGES, BagRecorder, RecorderError
 from sim import actions
-from sim.observation import yaw_from_quaternion
+from sim.track import Track
 
 PARAMETERS = {"host": "127.0.0.1", "port": 8765, "bag_dir": "bags", "storage": "mcap", "rate_hz": 5.0,
               "drive": True}
@@ -91,11 +104,17 @@ STATIC_FILES = ("cockpit.js", "cockpit.css")
 
 
 # --- the cockpit's logic: small pure pieces ---------------------------------------------------------
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")  # the Host names a cockpit always serves ([::1] in a header)
+
+
 def parse_description(text: str) -> dict:
+    """A ``track/description`` message as the page draws it: the track sim/track.py rebuilds from it (its
+    bounds checked), described again; RecordError (one line) otherwise."""
     description = parse_json(text, "track/description", MAX_DESCRIPTION_BYTES)
-    if not isinstance(description, dict):
-        raise RecordError(f"track/description is a JSON object, got {type(description).__name__}")
-    return description
+    try:
+        return Track.from_description(description).description()
+    except ValueError as exc:
+        raise RecordError(f"track/description: {exc}") from None
 
 
 class Driver:
@@ -130,7 +149,7 @@ class Driver:
         if "episode" in record:
             self.episode_seen = int(record["episode"])
         ended = record.get("terminated") or record.get("truncated")
-        self.base = 0.0 if ended else min(max(float(record["linear_x"]), 0.0), actions.MAX_SPEED)
+        self.base = 0.0 if ended else actions.clamp_speed_setpoint(record["linear_x"])
 
     def new_episode(self, episode: int | None = None) -> None:
         """Start from rest; ``episode``: the sim said which one starts (its reset reply)."""
@@ -176,10 +195,10 @@ def image_packet(msg) -> bytes:
 
 
 def odom_dict(msg: Odometry) -> dict:
-    q = msg.pose.pose.orientation
-    return {"x": msg.pose.pose.position.x, "y": msg.pose.pose.position.y,
-            "yaw": yaw_from_quaternion(q.x, q.y, q.z, q.w), "speed": msg.twist.twist.linear.x,
-            "yaw_rate": msg.twist.twist.angular.z,
+    """What the page shows of an odometry message; RecordError if it is outside physical bounds."""
+    q, pos, twist = msg.pose.pose.orientation, msg.pose.pose.position, msg.twist.twist
+    x, y, yaw, speed = odometry_pose(pos.x, pos.y, q.x, q.y, q.z, q.w, twist.linear.x, twist.angular.z)
+    return {"x": x, "y": y, "yaw": yaw, "speed": speed, "yaw_rate": float(twist.angular.z),
             "stamp_ns": msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec}
 
 
@@ -200,6 +219,35 @@ def same_origin(origin: str | None, host_header: str | None) -> bool:
     return bool(host_header) and urlsplit(origin).netloc == host_header
 
 
+def served_host(host_header: str | None, bound_host: str, port: int) -> bool:
+    """Whether a request's ``Host`` header names this cockpit: a loopback name or the bound address (any
+    IP address when bound to a wildcard: no DNS name can be rebound onto an address literal), with the
+    port it listens on (or none on port 80). The DNS-rebinding guard of every request."""
+    if not host_header:
+        return False
+    try:
+        parts = urlsplit(f"//{host_header}")
+        name, header_port = parts.hostname, parts.port
+    except ValueError:  # a port that is no number, an unclosed [ ...
+        return False
+    if name is None or parts.netloc != host_header or "@" in host_header:  # a path, a query, user info
+        return False
+    if (header_port if header_port is not None else 80) != port:
+        return False
+    bound = bound_host.strip("[]").lower()
+    if name in LOOPBACK_NAMES or name == bound:
+        return True
+    return _is_ip(name) and _is_ip(bound) and ipaddress.ip_address(bound).is_unspecified
+
+
+def _is_ip(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
+
+
 def url_of(host: str, port: int) -> str:
     return f"http://[{host}]:{port}/" if ":" in host else f"http://{host}:{port}/"
 
@@ -207,6 +255,24 @@ def url_of(host: str, port: int) -> str:
 def static_dir() -> Path:
     """nac_ros/web/ (located by path: the page's folder is data, not code this layer imports)."""
     return Path(str(importlib.resources.files("nac_ros"))) / "web"
+
+
+class _MalformedRequestLog(logging.Filter):
+    """aiohttp logs a malformed request (no Host header, a garbled request line) with a traceback: that is
+    the client's fault and gets one line in the node's log instead; anything else (a bug here) keeps its
+    traceback."""
+
+    def __init__(self, node: Node) -> None:
+        super().__init__()
+        self.node = node
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, HttpProcessingError):
+            self.node.get_logger().warn(f"refused a malformed HTTP request: {' '.join(str(exc).split())[:200]}",
+                                        throttle_duration_sec=10.0)
+            return False
+        return True
 
 
 def _file_handler(path: Path):
@@ -314,8 +380,7 @@ class CockpitNode(Node):
         post = self.web.post
         self.create_subscription(Image, topics.IMAGE.name, lambda m: post(self.web.on_image, self._image(m)),
                                  profile(topics.IMAGE))
-        self.create_subscription(Odometry, topics.ODOM.name, lambda m: post(self.web.on_odom, odom_dict(m)),
-                                 profile(topics.ODOM))
+        self.create_subscription(Odometry, topics.ODOM.name, self._odom, profile(topics.ODOM))
         self.create_subscription(String, topics.EPISODE_STEP.name,
                                  lambda m: self._json(m, parse_step_record, self.web.on_step), profile(topics.EPISODE_STEP))
         self.create_subscription(String, topics.TRACK_DESCRIPTION.name,
@@ -334,6 +399,14 @@ class CockpitNode(Node):
         except ImageFormatError as exc:
             self.get_logger().warn(f"cannot show camera image: {exc}", throttle_duration_sec=10.0)
             return None
+
+    def _odom(self, msg: Odometry) -> None:
+        try:
+            odom = odom_dict(msg)
+        except RecordError as exc:
+            self.get_logger().warn(f"dropping odometry: {exc}", throttle_duration_sec=10.0)
+            return
+        self.web.post(self.web.on_odom, odom)
 
     def _json(self, msg: String, parse: Callable[[str], dict], handler: Callable[[dict], None]) -> None:
         try:
@@ -442,6 +515,7 @@ class CockpitWeb:
         self.next_due = 0.0
         self._tasks: list[asyncio.Task] = []
         self._runner: web.AppRunner | None = None
+        self.bound_host, self.port = "127.0.0.1", 0  # set once bound; port 0 admits no request before
 
     # --- lifecycle (called from the ROS thread) ------------------------------------------------
     def start(self, host: str, port: int) -> tuple[str, int]:
@@ -493,8 +567,21 @@ class CockpitWeb:
             except RuntimeError:  # closed between the check and the call
                 pass
 
+    @web.middleware
+    async def _only_served_hosts(self, request: web.Request, handler):
+        """Every request names this cockpit in its Host header, or gets 403 (served_host: DNS rebinding)."""
+        host = request.headers.get("Host")
+        if not served_host(host, self.bound_host, self.port):
+            shown = repr(host[:80]) if host is not None else "none"
+            self.node.get_logger().warn(f"refused a request for {request.path[:80]!r} with Host {shown}: not a name "
+                                        "this cockpit serves (DNS rebinding?)", throttle_duration_sec=10.0)
+            return web.Response(status=403, text=f"cockpit_node: Host {shown} is not a name this cockpit serves "
+                                                 f"(localhost, 127.0.0.1, [::1] on port {self.port})\n")
+        return await handler(request)
+
     async def _serve(self, host: str, port: int) -> tuple[str, int]:
-        app = web.Application()
+        app = web.Application(middlewares=[self._only_served_hosts])
+        logging.getLogger("aiohttp.server").addFilter(_MalformedRequestLog(self.node))
         web_dir = static_dir()
         app.router.add_get("/", _file_handler(web_dir / "index.html"))
         app.router.add_get("/ws", self._websocket)
@@ -506,6 +593,7 @@ class CockpitWeb:
         await self._runner.setup()
         await web.TCPSite(self._runner, host, port).start()
         bound = self._runner.addresses[0]
+        self.bound_host, self.port = host, int(bound[1])  # what served_host admits, from the first request on
         self._tasks = [asyncio.ensure_future(self._periodic_commands()), asyncio.ensure_future(self._heartbeat())]
         asyncio.ensure_future(self._refresh_bags())
         return host, int(bound[1])
@@ -730,7 +818,7 @@ class CockpitWeb:
     async def _on_message(self, page: Page, data: str) -> None:
         msg: dict = {}
         try:
-            parsed = json.loads(data)
+            parsed = parse_json(data, "page message")  # same-origin, still bounded like every message
             if not isinstance(parsed, dict):
                 raise ValueError("a message must be a JSON object")
             msg = parsed
