@@ -79,3 +79,32 @@ def test_a_well_formed_record_takes_the_fast_path(monkeypatch):
     monkeypatch.setattr(schema, "_bounded_int", slow)
     monkeypatch.setattr(schema, "_finite_float", slow)
     assert parse_step_record(json.dumps(GOOD | {"big": 10**19, "small": -(10**19)}))["big"] == 10**19
+
+
+@pytest.mark.parametrize("values, why", [
+    ((1e308, 0, 0, 0, 0, 1, 0), "position (1e+308, 0) is not within ±10000 m"),
+    ((float("nan"), 0, 0, 0, 0, 1, 0), "position (nan, 0)"),
+    ((0, -float("inf"), 0, 0, 0, 1, 0), "position (0, -inf)"),
+    ((0, 0, 0, 0, 0, 1, 1e308), "speed 1e+308 m/s"),
+    ((0, 0, 0, 0, 0, 1, 0, float("nan")), "yaw rate nan rad/s"),
+    ((0, 0, 0, 0, 0, 2, 0), "orientation (0, 0, 0, 2) is not a unit quaternion"),
+    ((0, 0, 1e308, 1e308, 0, 1, 0), "is not a unit quaternion"),
+    ((0, 0, 0, 0, 0, 0, 0), "is not a unit quaternion"),
+])
+def test_odometry_outside_physical_bounds_is_refused(values, why):
+    """Item 6: odometry at 1e308 was acted on (policy_node) and sent to the page (cockpit_node)."""
+    from nac_ros.bags.schema import odometry_pose
+
+    with pytest.raises(RecordError) as err:
+        odometry_pose(*values)
+    assert why in str(err.value)
+
+
+def test_odometry_within_bounds_gives_the_pose():
+    import math
+
+    from nac_ros.bags.schema import odometry_pose
+
+    s = math.sin(0.25)
+    assert odometry_pose(3.0, -5.4, 0.0, 0.0, s, math.cos(0.25), 1.5, 0.2) == pytest.approx((3.0, -5.4, 0.5, 1.5))
+    assert odometry_pose(0, 0, 0, 0, 0, 1.004, 0)[2] == 0.0  # within tf2's normalisation tolerance

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim import actions
+from sim.observation import yaw_from_quaternion
 
 CONTROL_PERIOD_NS = 200_000_000  # 5 Hz (docs/ARCHITECTURE.md, control rate); a reset also takes one period of sim time
 CAMERA_FRAME = "camera"
@@ -225,6 +226,28 @@ def check_step_record(record) -> dict:
 def parse_step_record(text: str | bytes) -> dict:
     """One ``episode/step`` message, parsed with limits and checked (:class:`RecordError` otherwise)."""
     return check_step_record(parse_json(text, "episode/step record"))
+
+
+# Physical bounds of odometry (the car tops out at actions.MAX_SPEED = 4 m/s; the largest track sim/track.py
+# allows is ~230 m across): what lies outside is garbage, never a pose to act on.
+MAX_ODOM_POSITION_M = 1e4  # |x|, |y| in the odom frame
+MAX_ODOM_SPEED = 100.0  # |forward speed| (m/s) and |yaw rate| (rad/s)
+QUATERNION_TOLERANCE = 0.01  # | |q|^2 - 1 |: tf2's QUATERNION_NORMALIZATION_TOLERANCE, beyond which it drops a transform
+
+
+def odometry_pose(x: float, y: float, qx: float, qy: float, qz: float, qw: float, speed: float,
+                  yaw_rate: float = 0.0) -> tuple[float, float, float, float]:
+    """``(x, y, yaw, speed)`` of untrusted odometry (position, orientation quaternion, forward speed and
+    yaw rate of a nav_msgs/Odometry), or :class:`RecordError` saying which value is outside its
+    physical bounds (NaN and infinities included)."""
+    if not (abs(x) <= MAX_ODOM_POSITION_M and abs(y) <= MAX_ODOM_POSITION_M):  # NaN fails every comparison
+        raise RecordError(f"odometry position ({x:.6g}, {y:.6g}) is not within ±{MAX_ODOM_POSITION_M:g} m")
+    if not (abs(speed) <= MAX_ODOM_SPEED and abs(yaw_rate) <= MAX_ODOM_SPEED):
+        raise RecordError(f"odometry speed {speed:.6g} m/s or yaw rate {yaw_rate:.6g} rad/s is not within "
+                          f"±{MAX_ODOM_SPEED:g}")
+    if not abs(qx * qx + qy * qy + qz * qz + qw * qw - 1.0) <= QUATERNION_TOLERANCE:  # 1e308 squares to inf
+        raise RecordError(f"odometry orientation ({qx:.6g}, {qy:.6g}, {qz:.6g}, {qw:.6g}) is not a unit quaternion")
+    return float(x), float(y), yaw_from_quaternion(qx, qy, qz, qw), float(speed)
 
 
 def stamp_ns(header) -> int:
