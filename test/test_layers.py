@@ -32,6 +32,7 @@ THIRD_PARTY = {
     **{pkg: {"nodes", "web"} for pkg in ROS_PACKAGES},
     "torch": {"learning", "experiments", "nodes", "web", "cli"},
     "rosbags": {"bags", "experiments", "nodes", "web", "cli"},
+    "mcap": {"bags"},  # MCAP records below rosbags: the repair (nac_ros/bags/repair.py)
 }
 MATPLOTLIB_OWNER = "nac_ros/experiments/figures.py"
 

@@ -107,9 +107,10 @@ def _writers_of(files: list[Path]) -> list[tuple[int, str]]:
                 continue
             if flags & os.O_ACCMODE in (os.O_WRONLY, os.O_RDWR):
                 try:
-                    cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+                    cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
                 except OSError:
                     cmd = ""
+                cmd = " ".join("".join(ch if ch.isprintable() else " " for ch in cmd).split())  # one line
                 found.append((int(proc.name), cmd or "?"))
                 break
     return found

@@ -224,18 +224,24 @@ class _Odom:
 
 
 def _open(path: Path) -> AnyReader:
+    from nac_ros.bags.crashsafe import recording_in_progress  # a bag still being recorded is not a crashed one
+
     if not path.exists():
         raise BagError(f"{path}: no such file or folder")
     if path.is_dir() and not (path / "metadata.yaml").exists():
         if not any(path.glob("*.mcap")) and not any(path.glob("*.db3")):
             raise BagError(f"{path}: not a rosbag2 folder (no metadata.yaml, .mcap or .db3 file)")
+        if live := recording_in_progress(path):
+            raise BagError(f"{path}: {live}; stop the recording first, then read it")
         raise BagError(f"{path}: the recording was never closed (no metadata.yaml: recorder killed?); "
                        f"repair it with `nac-bag reindex {path}`")
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
         reader.open()
     except Exception as exc:  # rosbags raises several types for unreadable storage
-        if "end magic is invalid" in str(exc):  # an MCAP file without its summary (crashsafe.py repairs it)
+        if "end magic is invalid" in str(exc) and (live := recording_in_progress(path)):
+            raise BagError(f"{path}: {live}; stop the recording first, then read it") from exc
+        if "end magic is invalid" in str(exc):  # an MCAP file without its summary (nac_ros/bags/repair.py repairs it)
             raise BagError(f"{path}: cannot open bag: the recording was never closed (no MCAP summary); repair "
                            f"it with `nac-bag reindex {path if path.is_dir() else path.parent}`") from exc
         raise BagError(f"{path}: cannot open bag: {exc}") from exc

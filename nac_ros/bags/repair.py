@@ -284,7 +284,7 @@ def _walk(data) -> _Walk:
                 why = f"an unknown record (opcode 0x{op:02x})"
         found = _next_chunk(data, pos + 1, walk)
         resumed = found[0] if found else len(data)
-        walk.dropped.append(f"{why} at offset {pos} ({resumed - pos} bytes)")
+        walk.dropped.append(f"at offset {pos} ({resumed - pos} bytes): {why}")
         if found is None:
             return walk
         walk.chunks.append(found[1])
