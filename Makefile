@@ -9,7 +9,7 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators results inspect-results clean
+.PHONY: venv demo test bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge results inspect-results clean
 
 # The dev/test environment includes the optional Ray, ONNX and d3rlpy extras (requirements-ray.txt,
 # requirements-onnx.txt, requirements-d3rlpy.txt), so the tests cover nac-repro's parallel path,
@@ -68,6 +68,14 @@ repro: venv
 # held-out demonstrations (seed 1) and seeds (100-102); how nac_ros's NAC defaults were chosen.
 estimators: venv
 	$(BIN)/nac-repro --preset quick --experiments estimators --out runs/estimators
+
+# The driving study (docs/LEARNING.md): hours of cells; each finished one is kept in docs/results/driving/cells
+# (commit them), so the same command continues on another machine. Then the held-out judgement.
+driving: venv
+	$(BIN)/nac-repro --preset quick --experiments driving --keep docs/results/driving --out runs/driving
+
+driving-judge: venv
+	$(BIN)/nac-repro --preset quick --experiments driving_judge --keep docs/results/driving-judge --out runs/driving-judge
 
 repro-pixels: venv
 	$(BIN)/nac-repro --preset pixels --out runs/repro-pixels --experiments imperfect --conditions 30% \

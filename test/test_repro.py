@@ -290,3 +290,28 @@ def test_more_seeds_after_fewer_run_only_the_new_seeds(tiny_run, tmp_path):
         assert cell["status"] == "done" and cell["cell"]["seed"] == 1 and not cell["resumed"]
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert len(summary["experiments"]["baselines"]["expert demonstrations"]["nac"]["final"]) == 2
+
+
+def test_kept_cells_make_a_study_continue_on_a_fresh_machine(tmp_path):
+    """--keep: each finished cell leaves a small summary there; a fresh run folder (another machine) with the
+    same keep folder runs nothing again and still reports every cell, with crash share and episode length."""
+    keep = tmp_path / "kept"
+    args = ["--experiments", "driving", "--conditions", "expert", "--methods", "default", "--keep", keep, *TINY]
+    first = nac_repro("--out", tmp_path / "machine1", *args)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "4 done" in first.stdout  # the bag and its 3 cells
+    kept = sorted((keep / "cells").glob("*.json"))
+    assert [p.stem for p in kept] == [f"drv_expert_d1_t0-nac-default-s{s}" for s in (100, 101, 102)]
+    summary = json.loads(kept[0].read_text())
+    assert summary["cell"]["seed"] == 100 and summary["config"]["seed"] == 100
+    assert summary["results"]["final_eval"]["crash_share"] in (0.0, 1.0) and summary["evals"]
+    assert max(p.stat().st_size for p in kept) < 20_000  # small enough to commit
+    second = nac_repro("--out", tmp_path / "machine2", *args)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "0 done, 3 already finished" in second.stdout
+    assert not (tmp_path / "machine2" / "cells").exists()  # nothing trained again
+    report = (keep / "report.md").read_text()
+    assert "| expert | default |" in report and "3/3" in report and "crashed" in report
+    # a cell whose budget differs is not taken for a kept one
+    third = nac_repro("--out", tmp_path / "machine3", *args[:-2], "--eval-episodes", "2", "--dry-run")
+    assert third.returncode == 0

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from nac_ros.cli.common import fail
 from nac_ros.experiments.grid import (EXPERIMENTS, PRESETS, BagSpec, Cell, Grid, GridworldCell, ReproPreset,
                                        build_grid)
+from nac_ros.experiments.report import keep_cell, kept_cell
 
 PROG = "nac-repro"
 
@@ -96,14 +97,19 @@ def make_bag(spec: BagSpec, root: Path) -> dict:
     return {"id": spec.name, "status": "done", "wall_s": wall}
 
 
-def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = None) -> dict:
-    """One cell: skipped if finished, resumed if it has a checkpoint, otherwise started afresh."""
+def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = None, keep: Path | None = None) -> dict:
+    """One cell: skipped if finished (in ``root`` or kept in ``keep``), resumed if it has a checkpoint,
+    otherwise started afresh; once finished, its summary is kept in ``keep`` (report.keep_cell)."""
     out = root / "cells" / cell.id
+    if keep is not None and not isinstance(cell, GridworldCell) and kept_cell(keep, cell) is not None:
+        return {"id": cell.id, "status": "kept"}
     if bag_status is not None and bag_status["status"] != "done" and bag_status["status"] != "cached":
         return {"id": cell.id, "status": bag_status["status"], "why": f"bag {bag_status['id']} {bag_status['status']}"}
     if (root / STOP_FILE).exists():
         return {"id": cell.id, "status": "stopped"}
     if (out / "cell.json").exists() and json.loads((out / "cell.json").read_text()).get("status") == "done":
+        if keep is not None and not isinstance(cell, GridworldCell):
+            keep_cell(keep, cell, out)
         return {"id": cell.id, "status": "cached"}
     cmd = cell.argv(root)
     if isinstance(cell, GridworldCell):
@@ -121,23 +127,26 @@ def run_cell(cell: Cell | GridworldCell, root: Path, bag_status: dict | None = N
     record = {"id": cell.id, "status": status, "rc": rc, "wall_s": wall, "resumed": resumed, "command": cmd,
               "cell": asdict(cell), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     (out / "cell.json").write_text(json.dumps(record, indent=2) + "\n")
+    if status == "done" and keep is not None and not isinstance(cell, GridworldCell):
+        keep_cell(keep, cell, out)
     return {"id": cell.id, "status": status, "rc": rc, "wall_s": wall, "log": str(out / "train.log")}
 
 
-def run_serial(bags: list[BagSpec], cells: list, root: Path, bar: tqdm) -> list[dict]:
+def run_serial(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, keep: Path | None) -> list[dict]:
     results, bag_status = [], {}
     for spec in bags:
         bag_status[spec.name] = make_bag(spec, root)
         results.append(bag_status[spec.name])
         bar.update(1)
     for cell in cells:
-        results.append(run_cell(cell, root, bag_status.get(getattr(cell, "bag", None))))
+        results.append(run_cell(cell, root, bag_status.get(getattr(cell, "bag", None)), keep))
         bar.set_postfix_str(f"{results[-1]['id']}: {results[-1]['status']}")
         bar.update(1)
     return results
 
 
-def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: str | None, jobs: int) -> list[dict]:
+def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: str | None, jobs: int,
+            keep: Path | None) -> list[dict]:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # Ray's telemetry would leave this machine
     if not address or address.rsplit(":", 1)[0] in ("127.0.0.1", "localhost", "[::1]"):
         # Ray's single-machine switch: node IP 127.0.0.1, so its servers listen on the loopback interface
@@ -159,7 +168,7 @@ def run_ray(bags: list[BagSpec], cells: list, root: Path, bar: tqdm, address: st
         cell_task = ray.remote(num_cpus=1)(run_cell)
         bag_refs = {b.name: bag_task.remote(b, root) for b in bags}
         # a cell waits for its bag: Ray resolves the ObjectRef argument before starting it
-        refs = list(bag_refs.values()) + [cell_task.remote(c, root, bag_refs.get(getattr(c, "bag", None)))
+        refs = list(bag_refs.values()) + [cell_task.remote(c, root, bag_refs.get(getattr(c, "bag", None)), keep)
                                           for c in cells]
         results, pending = [], refs
         while pending:
@@ -201,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
     p.add_argument("--dry-run", action="store_true", help="print the bags and cells with their commands")
     p.add_argument("--report-only", action="store_true", help="only (re)write the figures and tables")
+    p.add_argument("--keep", type=Path, default=None,
+                   help="folder (committed) where each finished cell's small summary is kept; a cell kept there "
+                        "counts as finished, so a long study continues on another machine (e.g. docs/results/driving)")
     return p
 
 
@@ -282,6 +294,9 @@ def run_cells(args: argparse.Namespace, grid: Grid, cells: list, root: Path, pre
     if (jobs > 1 or args.address) and not ray:
         return fail(PROG, "--jobs > 1 and --address need Ray: pip install -r requirements-ray.txt"), []
     bags = list(grid.bags.values())
+    if args.keep is not None:  # a bag only kept cells use is not made again
+        needed = {c.bag for c in cells if not isinstance(c, GridworldCell) and kept_cell(args.keep, c) is None}
+        bags = [b for b in bags if b.name in needed]
     print(f"nac-repro {preset.name}: {len(bags)} bags, {len(cells)} cells, "
           f"{'Ray ' + (args.address or f'local, {jobs} at once') if jobs > 1 or args.address else 'one at a time'}"
           f" -> {root}")
@@ -299,9 +314,9 @@ def run_cells(args: argparse.Namespace, grid: Grid, cells: list, root: Path, pre
     signal.signal(signal.SIGINT, on_interrupt)
     try:
         if jobs > 1 or args.address:
-            results = run_ray(bags, cells, root, bar, args.address, jobs)
+            results = run_ray(bags, cells, root, bar, args.address, jobs, args.keep)
         else:
-            results = run_serial(bags, cells, root, bar)
+            results = run_serial(bags, cells, root, bar, args.keep)
     except KeyboardInterrupt:
         bar.close()
         print("nac-repro: aborted; finished cells are kept, the same command resumes the rest", file=sys.stderr)
@@ -323,19 +338,19 @@ def run_cells(args: argparse.Namespace, grid: Grid, cells: list, root: Path, pre
 def print_outcome(results: list[dict], failed: list[dict], wall: float) -> None:
     print(f"ran {len(results)} bags and cells in {wall:.0f} s: "
           f"{sum(r['status'] == 'done' for r in results)} done, "
-          f"{sum(r['status'] == 'cached' for r in results)} already finished, {len(failed)} failed")
+          f"{sum(r['status'] in ('cached', 'kept') for r in results)} already finished, {len(failed)} failed")
     for r in failed:
         print(f"  FAILED {r['id']}: {r.get('why') or 'exit ' + str(r.get('rc'))}, log {r.get('log')}",
               file=sys.stderr)
 
 
-def write_report_for(grid: Grid, root: Path, preset: ReproPreset) -> None:
-    """Figures and tables in ``root/report`` from the training cells finished so far."""
+def write_report_for(grid: Grid, root: Path, preset: ReproPreset, keep: Path | None = None) -> None:
+    """Figures and tables in ``root/report`` (and in ``keep``, if given) from the training cells finished so far."""
     from nac_ros.experiments.report import load_cell, write_report
 
     results_by_id = {c.id: r for c in grid.cells
-                     if (r := load_cell(c, root / "cells" / c.id, preset.pretrain_updates)) is not None}
-    report = write_report(grid, root, results_by_id, root / "report")
+                     if (r := load_cell(c, root / "cells" / c.id, preset.pretrain_updates, keep)) is not None}
+    report = write_report(grid, root, results_by_id, root / "report" if keep is None else keep)
     print(f"report: {report} ({len(results_by_id)}/{len(grid.cells)} training cells finished)")
 
 
@@ -360,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         rc, failed = run_cells(args, grid, cells, root, preset, argv)
         if rc is not None:
             return rc
-    write_report_for(grid, root, preset)
+    write_report_for(grid, root, preset, args.keep)
     return 1 if failed else 0
 
 

@@ -24,6 +24,8 @@ WIDE_COMPARISON = ("nac", "dqfd", "bc", "dqn", "soft_q", "pcl")  # Fig. 4 right 
 # experiments, on state observations, when d3rlpy is installed (build_grid's ``peers``).
 PEER_METHODS = ("d3rlpy_cql", "d3rlpy_bc")
 EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft", "estimators")
+# Studies of our own, run on request (--experiments driving), not part of the paper's grid: hours of cells.
+STUDIES = ("driving", "driving_judge")
 
 # The estimator study (docs/LEARNING.md): NAC after the demonstrations with one change each from the paper's
 # literal form (eq. 8-11 as written: one-sample V̂, 1-step Q̂, actor scale 1, hard target copies every T,
@@ -40,6 +42,25 @@ ESTIMATOR_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "soft_q": ("soft_q", ()),
     "bc": ("bc", ()),
 }
+# The driving study (docs/LEARNING.md, "The driving study"): what the whole run (estimator, demonstrations
+# kept while fine-tuning, update ratio, targets, what the state carries) does to NAC after the demonstrations
+# and after fine-tuning, one change at a time from the default. Chosen on DRIVING_CHOICE bags and seeds; the
+# choice is then judged on DRIVING_JUDGE bags and seeds, which nothing is chosen on. name -> (method, --set items).
+DRIVING_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "default": ("nac", ()),
+    "mix": ("nac", ("nac_v_hat=mix",)),
+    "demos_25": ("nac", ("demo_fraction_online=0.25",)),  # a DQfD-like share of demonstrations kept
+    "demos_50": ("nac", ("demo_fraction_online=0.5",)),  # RLPD's half-and-half (Ball et al. 2023)
+    "utd_2": ("nac", ("updates_per_step=2",)),
+    "n_step_10": ("nac", ("nac_n_step=10",)),
+    "polyak": ("nac", ("target_tau=0.005",)),
+    "bc": ("bc", ()),  # the imitation reference
+}
+DRIVING_CHOICE_SEEDS = (100, 101, 102)  # learner seeds; demonstrations of seed 1 on the default track (0)
+DRIVING_JUDGE_SEEDS = (300, 301, 302, 303, 304)  # learner seeds; demonstrations of seed 7 on track 3
+DRIVING_JUDGE_METHODS = ("default", "paper", "bc")  # + d3rlpy's CQL where installed
+PERSON_TIME_LIMIT = 400  # steps per episode of a person-like recording (a person resets after ~80 s)
+PERSON_SHARE = 0.5  # a person-like recording holds half the preset's demonstrations: 1500 steps, ~5 minutes at 5 Hz
 ESTIMATOR_LEVELS = (0.0, 0.3, 0.5)  # demonstrations: expert, 30 % and 50 % imperfect
 ESTIMATOR_SEED_BASE = 100  # study seeds 100, 101, ... and demonstrations of seed 1: apart from the grid's
 
@@ -99,11 +120,16 @@ class BagSpec:
     transitions: int = 3000
     time_limit: int = 200
     seed: int = 0
+    driver: str = "scripted"  # or "person": the keyboard driver (sim/person.py), in its person_style
+    person_style: str = "normal"
+    track_seed: int = 0
 
     def command(self, out: Path) -> list[str]:
-        return ["nac-demos", "--out", str(out), "--corrupt", str(self.corrupt), "--style", self.style,
-                "--transitions", str(self.transitions), "--time-limit", str(self.time_limit),
-                "--seed", str(self.seed), "--no-progress"]
+        who = (["--driver", "person", "--person-style", self.person_style] if self.driver == "person" else
+               ["--corrupt", str(self.corrupt), "--style", self.style])
+        track = ["--track-seed", str(self.track_seed)] if self.track_seed else []
+        return ["nac-demos", "--out", str(out), *who, *track, "--transitions", str(self.transitions),
+                "--time-limit", str(self.time_limit), "--seed", str(self.seed), "--no-progress"]
 
 
 @dataclass(frozen=True)
@@ -221,12 +247,16 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
     """The cells of ``experiments`` under ``preset``; ``methods`` / ``conditions`` keep only those
     (method names as in the figures, e.g. ``dqn (no demos)`` or ``dqn``; condition names such as ``30%``);
     ``peers`` adds d3rlpy's :data:`PEER_METHODS` to the baselines and imperfect experiments (state only)."""
-    unknown = set(experiments) - set(EXPERIMENTS)
+    unknown = set(experiments) - set(EXPERIMENTS) - set(STUDIES)
     if unknown:
-        raise ValueError(f"unknown experiments {sorted(unknown)}; choose from {', '.join(EXPERIMENTS)}")
+        raise ValueError(f"unknown experiments {sorted(unknown)}; choose from {', '.join(EXPERIMENTS + STUDIES)}")
     n_study_seeds = preset.study_seeds if seeds is None else len(seeds)  # --seeds N: N of them, from 100 on
     seeds = list(range(preset.seeds)) if seeds is None else list(seeds)
     bags: dict[str, BagSpec] = {}
+
+    def add_bag(spec: BagSpec) -> str:
+        bags.setdefault(spec.name, spec)
+        return spec.name
 
     def bag(kind: str, n: int, corrupt: float = 0.0, style: str = "expert", seed: int = 0) -> str:
         name = f"{kind}_{n}" if seed == 0 else f"{kind}_{n}_d{seed}"
@@ -280,6 +310,8 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
             e = Experiment(name, "Which V̂ and target make NAC learn from demonstrations? (the estimator study, "
                                  "docs/LEARNING.md; after the demonstrations, held-out demonstrations and seeds)",
                            [Condition(_percent(p), study(p)) for p in ESTIMATOR_LEVELS])
+        elif name in STUDIES:
+            e = _driving(name, preset, methods, add_bag, peers)
         else:  # minecraft
             e = Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4, on generated maps)",
                            gridworld=GridworldCell(preset.gridworld_seeds, preset.gridworld_maps,
@@ -291,3 +323,36 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
             out.append(e)
     used = {c.bag for e in out for c in e.cells}
     return Grid(preset, {k: v for k, v in bags.items() if k in used}, out)
+
+
+def _driving(name: str, preset: ReproPreset, methods: tuple[str, ...] | None, add_bag, peers: bool) -> Experiment:
+    """The driving study's choice grid (``driving``) or its held-out judgement (``driving_judge``): one
+    condition per bag, its cells every variant x seed (docs/LEARNING.md, "The driving study")."""
+    judge = name == "driving_judge"
+    seed, track = (7, 3) if judge else (1, 0)
+    n, limit = preset.demo_transitions, preset.time_limit
+    specs = {"expert": BagSpec(f"drv_expert_d{seed}_t{track}", 0.0, transitions=n, time_limit=limit, seed=seed,
+                               track_seed=track),
+             "50%": BagSpec(f"drv_p50_d{seed}_t{track}", 0.5, transitions=n, time_limit=limit, seed=seed,
+                            track_seed=track)}
+    for style in ("normal", "careful", "fast") if judge else ("normal",):
+        specs[f"person {style}"] = BagSpec(f"drv_person_{style}_d{seed}_t{track}", driver="person", person_style=style,
+                                           transitions=round(n * PERSON_SHARE), time_limit=PERSON_TIME_LIMIT, seed=seed,
+                                           track_seed=track)
+    variants = {v: DRIVING_VARIANTS[v] if v in DRIVING_VARIANTS else ESTIMATOR_VARIANTS[v]
+                for v in (DRIVING_JUDGE_METHODS if judge else DRIVING_VARIANTS)}
+    seeds = DRIVING_JUDGE_SEEDS if judge else DRIVING_CHOICE_SEEDS
+    conditions = []
+    for label, spec in specs.items():
+        base = Cell("nac", add_bag(spec), 0, preset.obs, train_preset=preset.train_preset,
+                    pretrain_updates=preset.pretrain_updates, online_steps=preset.online_steps,
+                    eval_interval=preset.eval_interval, eval_episodes=preset.eval_episodes)
+        cells = [replace(base, method=m, variant=v, overrides=o, seed=s) for v, (m, o) in variants.items() for s in seeds]
+        if judge and peers and preset.obs == "state":
+            cells += [replace(base, method="d3rlpy_cql", seed=s, online_steps=0) for s in seeds]
+        conditions.append(Condition(label, [c for c in cells if methods is None or c.label in methods
+                                            or c.variant in methods]))
+    question = ("Judged on bags and seeds nothing was chosen on: does the chosen default drive?" if judge else
+                "Which whole-run settings make NAC drive what it was shown, after the demonstrations and after "
+                "fine-tuning? (one change at a time from the default; chosen by the rule of docs/LEARNING.md)")
+    return Experiment(name, question, conditions)

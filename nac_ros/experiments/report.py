@@ -7,8 +7,10 @@ seeds with a 95 % Student-t confidence interval, after the demonstrations and at
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,22 +37,72 @@ class CellResult:
     after_demos: float | None  # greedy return at the end of pretraining (None without demonstrations)
     final: float  # final greedy evaluation (mean over its episodes)
     demo_return: float
+    final_crash_share: float = math.nan  # share of the final evaluation's episodes that ended terminated
+    final_length: float = math.nan  # their mean length (steps)
+    after_demos_crash_share: float = math.nan
+    after_demos_length: float = math.nan
+    demo_length: float = math.nan  # the demonstrations' mean episode length
 
 
-def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int) -> CellResult | None:
-    """The finished cell in ``cell_dir``, or None if it has not finished."""
-    res_path = cell_dir / "results.json"
-    if not res_path.exists():
+KEPT_METRICS = "charts/eval_"  # the metrics.csv rows a kept cell summary holds: its evaluations
+
+
+def keep_cell(keep: Path, cell: Cell, cell_dir: Path) -> Path:
+    """A finished cell's small summary, ``keep/cells/<id>.json`` (a few KB: the cell, its command, config,
+    results.json and evaluation rows), written atomically; committed, it makes the cell finished anywhere."""
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).parent).stdout.strip()
+    record = json.loads((cell_dir / "cell.json").read_text()) if (cell_dir / "cell.json").exists() else {}
+    summary = {"cell": json.loads(json.dumps(dataclasses.asdict(cell))), "commit": commit or None,
+               "command": record.get("command"), "wall_s": record.get("wall_s"), "finished": record.get("finished"),
+               "config": json.loads((cell_dir / "config.json").read_text()),
+               "results": json.loads((cell_dir / "results.json").read_text()),
+               "evals": [r for r in read_csv(cell_dir / "metrics.csv") if r["name"].startswith(KEPT_METRICS)]}
+    path = keep / "cells" / f"{cell.id}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def kept_cell(keep: Path, cell: Cell) -> dict | None:
+    """The kept summary of ``cell`` if there is one for exactly this cell (same method, bag, seed, budgets
+    and overrides), else None."""
+    path = keep / "cells" / f"{cell.id}.json"
+    if not path.exists():
         return None
-    res = json.loads(res_path.read_text())
-    rows = [r for r in read_csv(cell_dir / "metrics.csv") if r["name"] == "charts/eval_return"]
+    summary = json.loads(path.read_text())
+    return summary if summary.get("cell") == json.loads(json.dumps(dataclasses.asdict(cell))) else None
+
+
+def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int, keep: Path | None = None) -> CellResult | None:
+    """The finished cell in ``cell_dir`` (or kept in ``keep``), or None if it has not finished."""
+    res_path = cell_dir / "results.json"
+    kept = kept_cell(keep, cell) if keep is not None else None
+    if kept is not None:
+        res, metrics = kept["results"], kept["evals"]
+    elif res_path.exists():
+        res, metrics = json.loads(res_path.read_text()), read_csv(cell_dir / "metrics.csv")
+    else:
+        return None
+    rows = [r for r in metrics if r["name"] == "charts/eval_return"]
     xs, ys = [], []
     for r in rows:
         xs.append(int(r["update"]) if r["phase"] == "pretrain" else pretrain_offset + int(r["env_step"]))
         ys.append(float(r["value"]))
     pre = [float(r["value"]) for r in rows if r["phase"] == "pretrain" and int(r["update"]) == cell.pretrain_updates]
-    return CellResult(cell, xs, ys, pre[-1] if pre else None, float(res["final_eval"]["mean_return"]),
-                      float(res["demonstrations"]["mean_return"]))
+
+    def at_pretrain_end(name: str) -> float:
+        v = [float(r["value"]) for r in metrics if r["name"] == name and r["phase"] == "pretrain"
+             and int(r["update"]) == cell.pretrain_updates]
+        return v[-1] if v else math.nan
+
+    final, demos = res["final_eval"], res["demonstrations"]
+    return CellResult(cell, xs, ys, pre[-1] if pre else None, float(final["mean_return"]), float(demos["mean_return"]),
+                      float(final.get("crash_share", math.nan)), float(final.get("mean_length", math.nan)),
+                      at_pretrain_end("charts/eval_crash_share"), at_pretrain_end("charts/eval_length"),
+                      float(demos["transitions"]) / max(1, int(demos["episodes"])))
 
 
 @dataclass
@@ -197,6 +249,93 @@ def experiment_table(exp: Experiment, results: dict[str, CellResult]) -> str:
     return "\n".join(lines)
 
 
+# The driving study's rule (docs/LEARNING.md, "The driving study"), fixed before its cells ran.
+KEEP_GAIN = 0.05  # a change is kept if it raises the final score by this much (a share of the reference return)
+KEEP_DEMOS_LOSS = 0.05  # ... and lowers the score after the demonstrations by no more than this
+MAX_CRASH_SHARE = 0.2  # the new default is chosen among variants whose final episodes crash at most this often
+
+
+def _reference(cond_name: str, exp: Experiment, results: dict[str, CellResult]) -> float:
+    """A condition's reference return: its demonstrations' mean return, but for an imperfect bag the expert
+    bag's (same seed and track): the imperfect demonstrator's own return says nothing of driving well."""
+    name = "expert" if cond_name.endswith("%") else cond_name
+    cond = next((c for c in exp.conditions if c.name == name), None)
+    for c in cond.cells if cond is not None else []:
+        if c.id in results:
+            return results[c.id].demo_return
+    return math.nan
+
+
+def driving_scores(exp: Experiment, results: dict[str, CellResult]) -> dict[str, dict]:
+    """Per variant: the rule's scores (mean over bags of the mean over seeds of return / reference, after the
+    demonstrations and final), mean final crash share and episode length, and cells finished / planned."""
+    out: dict[str, dict] = {}
+    for v in dict.fromkeys(c.variant for c in exp.cells):
+        finals, demos, crashes, lengths, done, total = [], [], [], [], 0, 0
+        for cond in exp.conditions:
+            ref = _reference(cond.name, exp, results)
+            rs = [results[c.id] for c in cond.cells if c.variant == v and c.id in results]
+            total += sum(c.variant == v for c in cond.cells)
+            done += len(rs)
+            if rs and ref > 0:
+                finals.append(np.mean([r.final for r in rs]) / ref)
+                demos.append(np.mean([r.after_demos for r in rs if r.after_demos is not None]) / ref)
+                crashes += [r.final_crash_share for r in rs]
+                lengths += [r.final_length for r in rs]
+        complete = done == total and len(finals) == len(exp.conditions)
+        out[v] = {"final": float(np.mean(finals)) if finals else math.nan,
+                  "after_demos": float(np.mean(demos)) if demos else math.nan,
+                  "crash_share": float(np.nanmean(crashes)) if crashes else math.nan,
+                  "length": float(np.nanmean(lengths)) if lengths else math.nan,
+                  "done": done, "total": total, "complete": complete}
+    return out
+
+
+def driving_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
+    """The rule applied to the finished cells: which single changes are kept, and the choice."""
+    scores = driving_scores(exp, results)
+    base = scores.get("default")
+    lines = ["| variant | score after the demonstrations | final score | final crash share | final episode length "
+             "| cells | kept |", "|---|---|---|---|---|---|---|"]
+    kept = []
+    for v, s in scores.items():
+        keep = (v not in ("default", "bc") and base is not None and s["complete"] and base["complete"]
+                and s["final"] - base["final"] >= KEEP_GAIN and s["after_demos"] >= base["after_demos"] - KEEP_DEMOS_LOSS)
+        kept += [v] if keep else []
+        lines.append(f"| {v} | {s['after_demos']:.3f} | {s['final']:.3f} | {s['crash_share']:.0%} | {s['length']:.0f} "
+                     f"| {s['done']}/{s['total']} | {'yes' if keep else ''} |")
+    if not all(s["complete"] for s in scores.values()):
+        missing = sum(s["total"] - s["done"] for s in scores.values())
+        return "\n".join(lines + ["", f"Verdict: not yet: {missing} cells to run."])
+    candidates = [v for v in scores if v != "bc" and (v == "default" or v in kept)]
+    safe = [v for v in candidates if scores[v]["crash_share"] <= MAX_CRASH_SHARE] or candidates
+    choice = max(safe, key=lambda v: scores[v]["final"])
+    return "\n".join(lines + ["", f"Kept changes: {', '.join(kept) or 'none'}. Choice among "
+                               f"{', '.join(safe)}: **{choice}**" + (" (with two or more kept changes, run their "
+                                                                    "combination next, docs/LEARNING.md)" if len(kept) > 1 else "")])
+
+
+def driving_table(exp: Experiment, results: dict[str, CellResult]) -> str:
+    """Per bag and variant: return, crash share and episode length after the demonstrations and at the end."""
+    lines = ["| bag | variant | after demonstrations: return | crashed | length | final: return | crashed | length "
+             "| seeds | demonstrations (length) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for cond in exp.conditions:
+        for v in dict.fromkeys(c.variant or c.method for c in cond.cells):
+            rs = [results[c.id] for c in cond.cells if (c.variant or c.method) == v and c.id in results]
+            total = sum((c.variant or c.method) == v for c in cond.cells)
+            if not rs:
+                lines.append(f"| {cond.name} | {v} | – | | | – | | | 0/{total} | |")
+                continue
+            after = [r.after_demos for r in rs if r.after_demos is not None]
+            pct = lambda xs: "–" if not xs or all(math.isnan(x) for x in xs) else f"{np.nanmean(xs):.0%}"  # noqa: E731
+            num = lambda xs: "–" if not xs or all(math.isnan(x) for x in xs) else f"{np.nanmean(xs):.0f}"  # noqa: E731
+            lines.append(f"| {cond.name} | {v} | {fmt_ci(after)} | {pct([r.after_demos_crash_share for r in rs])} | "
+                         f"{num([r.after_demos_length for r in rs])} | {fmt_ci([r.final for r in rs])} | "
+                         f"{pct([r.final_crash_share for r in rs])} | {num([r.final_length for r in rs])} | "
+                         f"{len(rs)}/{total} | {rs[0].demo_return:.1f} ({rs[0].demo_length:.0f}) |")
+    return "\n".join(lines)
+
+
 def gridworld_section(out: Path) -> str:
     res = out / "results.json"
     if not res.exists():
@@ -267,7 +406,12 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_
             plot_bars(exp, results, png, f" ({p.name})")
         else:
             plot_experiment(exp, results, p.pretrain_updates, png, f" ({p.name})")
-        md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
+        if exp.name.startswith("driving"):
+            md += [f"![{exp.name}]({png.name})", "", driving_table(exp, results), ""]
+            if exp.name == "driving":
+                md += ["### The rule's verdict", "", driving_verdict(exp, results), ""]
+        else:
+            md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
         summary["experiments"][exp.name] = {
             cond.name: {label: {"seeds": s.seeds, "after_demos": s.after_demos, "final": s.final,
                                 "final_mean_ci95": mean_ci(s.final), "after_demos_mean_ci95": mean_ci(s.after_demos),
