@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from backports import zstd
+from mcap.writer import Writer as McapFileWriter
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -194,6 +195,26 @@ def test_the_repair_keeps_the_original_and_never_overwrites_a_kept_one(tmp_path,
     assert recorded_steps(bag) == list(range(STEPS))
 
 
+def test_a_copy_that_does_not_read_back_changes_nothing(tmp_path):
+    """A crashed MCAP file of JSON messages (another tool's, not ROS 2 CDR) repairs into a file that
+    rosbags cannot read: the copy fails its verification, and the bag is left exactly as it was."""
+    bag = tmp_path / "json"
+    bag.mkdir()
+    with (bag / "json.mcap").open("wb") as f:
+        writer = McapFileWriter(f)
+        writer.start(profile="", library="another tool")
+        channel = writer.register_channel("/points", "json", writer.register_schema("Point", "jsonschema", b"{}"), {})
+        for i in range(50):
+            writer.add_message(channel, i * 1000, json.dumps({"x": i}).encode(), i * 1000)
+        writer.finish()
+    data = (bag / "json.mcap").read_bytes()
+    (bag / "json.mcap").write_bytes(data[:next(start for op, start, _ in _records(data) if op in (0x0C, 0x0F))])
+    before = _files(bag)
+    line = _one_line(_nac_bag("reindex", str(bag)), 2)
+    assert line.startswith(f"nac-bag: error: {bag}: the repaired copy does not read back") and "left as it was" in line
+    assert _files(bag) == before and sorted(p.name for p in bag.iterdir()) == ["json.mcap"]
+
+
 def _in_small_fs(tmp_path: Path, size: str, script: str, env=None) -> subprocess.CompletedProcess:
     """Run ``script`` (sh) as root of a user + mount namespace with a tmpfs of ``size`` at $FS."""
     if subprocess.run(["unshare", "-rm", "true"], capture_output=True).returncode != 0:
@@ -337,9 +358,8 @@ fd, block, taken = os.open(fill, os.O_WRONLY | os.O_CREAT), 1 << 16, 0
 while not os.path.exists(stopped) and time.monotonic() < deadline:  # fill the disk, keep taking what frees up
     try:
         taken += os.write(fd, bytes(block))
-    except OSError:
+    except OSError:  # full: from now on, a page at a time, without pause (the recorder stops within a second)
         block = 4096
-        time.sleep(0.002)
 print("filler took", taken, flush=True)
 """
 

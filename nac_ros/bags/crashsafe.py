@@ -178,6 +178,11 @@ def reserve_blocks(fd: int, offset: int, length: int) -> bool:
     raise OSError(err, os.strerror(err))
 
 
+def release_reserve(path: Path) -> None:
+    """Free the blocks reserved past the end of the closed file ``path`` (a truncation to its own size)."""
+    os.truncate(path, path.stat().st_size)
+
+
 def _free_bytes(fd: int) -> int:
     st = os.fstatvfs(fd)
     return st.f_bavail * st.f_frsize
@@ -209,8 +214,8 @@ class _AppendFile:
     """The storage file as the MCAP writer sees it: ``write`` stages bytes, ``tell`` is the file offset
     they will have, :meth:`commit` appends everything staged with one ``write`` (retried if partial) or,
     on any error, cuts the file back to what was committed before, so it never ends in half a record.
-    The file is locked (``flock``) while open, and the blocks past its end kept for closing are
-    released when it closes."""
+    The file is locked (``flock``) while open; the blocks reserved past its end for closing stay
+    allocated after it closes, until :func:`release_reserve` (once metadata.yaml is written too)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -254,7 +259,6 @@ class _AppendFile:
         if self.fd >= 0:
             try:
                 self.commit(keep_headroom=False)
-                os.ftruncate(self.fd, self.committed)  # releases the blocks reserved past the end
             finally:
                 os.close(self.fd)
                 self.fd = -1
@@ -539,6 +543,8 @@ class CrashSafeWriter(Writer):
             if isinstance(storage, CrashSafeMcapWriter):
                 self.min_timestamp, self.max_timestamp = storage.committed_times
         super().close()
+        if isinstance(storage, CrashSafeMcapWriter):
+            release_reserve(storage.path)  # after metadata.yaml: the disk may be full of others' data
 
     def abort(self) -> None:
         super().abort()

@@ -516,7 +516,10 @@ def _reindex_mcap(bag: Path, file: Path, force: bool) -> ReindexReport:
         try:
             topics, report.orphans, meta = _write_mcap(data, walk, work / file.name, file.name)
             (work / "metadata.yaml").write_text(meta, "utf8")
-            _verify(work, work / file.name, topics)
+            try:
+                _verify(work, work / file.name, topics)
+            except ReindexError as exc:
+                raise ReindexError(f"{bag}: {exc}") from exc
             report.topics, report.messages = topics, sum(topics.values())
             kept = _swap_in(work / file.name, file)
             kept_meta = _swap_in(work / "metadata.yaml", bag / "metadata.yaml")
@@ -590,7 +593,10 @@ def _reindex_sqlite3(bag: Path, file: Path, force: bool) -> ReindexReport:
         (work / "metadata.yaml").write_text(meta, "utf8")
         if db is file:
             os.symlink(file, work / file.name)  # verified in place: the database itself is not changed
-        _verify(work, work / file.name, topics)
+        try:
+            _verify(work, work / file.name, topics)
+        except ReindexError as exc:
+            raise ReindexError(f"{bag}: {exc}") from exc
         if db is not file:
             # the original and its journal move together (a journal beside the new file would be rolled
             # back into it); the original stays at its name until the new file replaces it

@@ -20,9 +20,10 @@ Parameters (read at start-up; set_parameters on a running node refuses them):
 Ctrl-C or SIGTERM closes the bag, which then reads back with any rosbag2 reader. The writer is
 nac_ros/bags/crashsafe.py's: what was received is on disk within about a second (MCAP chunks with
 CRCs, or sqlite3 commits), so a SIGKILL or a power-less stop loses at most the last second; such a
-bag lacks metadata.yaml until ``nac-bag reindex BAG`` repairs it. When the disk fills (or the
-file-size limit is reached) recording stops with one line, the bag is closed in the space kept free
-and stays readable, and the node exits with status 1. An output that exists (or appears while
+bag lacks metadata.yaml until ``nac-bag reindex BAG`` repairs it (which refuses while this node still
+records it). When the disk fills, by this node or any other process (or the file-size limit is
+reached), recording stops with one line, the bag is closed in the room reserved for closing it and
+stays readable with the messages it holds (the line counts those), and the node exits with status 1. An output that exists (or appears while
 starting: two recorders on one path), a read-only folder or a file where a folder should be is one
 line and exit status 2. The recording itself is :class:`BagRecorder`, which cockpit_node uses too
 (same topics, QoS metadata and closing).
