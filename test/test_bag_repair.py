@@ -215,6 +215,39 @@ def test_a_copy_that_does_not_read_back_changes_nothing(tmp_path):
     assert _files(bag) == before and sorted(p.name for p in bag.iterdir()) == ["json.mcap"]
 
 
+KILLED_MID_TRANSACTION = r"""
+import json, os, signal, sys
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.typesys import Stores, get_typestore
+from nac_ros.bags import crashsafe
+crashsafe.CHUNK_SECONDS = 1e9  # no commit by the clock: only the flush below (a loaded machine is slow)
+ts = get_typestore(Stores.ROS2_JAZZY)
+String = ts.types["std_msgs/msg/String"]
+writer = crashsafe.CrashSafeWriter(sys.argv[1], version=9, storage_plugin=StoragePlugin.SQLITE3)
+writer.open()
+conn = writer.add_connection("/episode/step", "std_msgs/msg/String", typestore=ts)
+for i in range(int(sys.argv[2])):
+    writer.write(conn, i, ts.serialize_cdr(String(data=json.dumps({"step": i, "pad": "x" * 20000})), String.__msgtype__))
+    if i == 99:
+        writer.flush()  # 100 committed; the rest (12 MB) spills from sqlite's cache into the file, journalled
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_sqlite3_bag_killed_mid_transaction_is_rolled_back_in_a_copy(tmp_path):
+    bag = tmp_path / "db"
+    subprocess.run([sys.executable, "-c", KILLED_MID_TRANSACTION, str(bag), "700"], cwd=ROOT, timeout=120)
+    journal = bag / "db.db3-journal"
+    assert journal.exists(), sorted(p.name for p in bag.iterdir())  # a hot journal: the file holds half a transaction
+    before = _files(bag)
+    line = _one_line(_nac_bag("reindex", str(bag)), 0)
+    assert "rolled back" in line and "db.db3.orig" in line, line
+    assert recorded_steps(bag) == list(range(100))
+    after = _files(bag)
+    assert after["db.db3.orig"] == before["db.db3"] and after["db.db3.orig-journal"] == before["db.db3-journal"]
+    assert not journal.exists()
+
+
 def _in_small_fs(tmp_path: Path, size: str, script: str, env=None) -> subprocess.CompletedProcess:
     """Run ``script`` (sh) as root of a user + mount namespace with a tmpfs of ``size`` at $FS."""
     if subprocess.run(["unshare", "-rm", "true"], capture_output=True).returncode != 0:

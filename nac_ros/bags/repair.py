@@ -454,18 +454,21 @@ def _backup_name(path: Path) -> Path:
     return candidate
 
 
-def _swap_in(new: Path, target: Path) -> Path | None:
-    """Put ``new`` at ``target``; the original ``target`` (if any) stays under a backup name, which is
-    returned. A hard link first, so that ``target`` exists at every moment; a rename where the file
-    system has no hard links."""
-    if not target.exists():
-        os.replace(new, target)
-        return None
+def _keep_original(target: Path) -> Path:
+    """Give ``target`` a backup name too (returned): a hard link, so that ``target`` exists at every
+    moment until it is replaced; a rename where the file system has no hard links."""
     backup = _backup_name(target)
     try:
         os.link(target, backup)
     except OSError:
         os.rename(target, backup)
+    return backup
+
+
+def _swap_in(new: Path, target: Path) -> Path | None:
+    """Put ``new`` at ``target``; the original ``target`` (if any) stays under a backup name, which is
+    returned."""
+    backup = _keep_original(target) if target.exists() else None
     os.replace(new, target)
     return backup
 
@@ -600,8 +603,7 @@ def _reindex_sqlite3(bag: Path, file: Path, force: bool) -> ReindexReport:
         if db is not file:
             # the original and its journal move together (a journal beside the new file would be rolled
             # back into it); the original stays at its name until the new file replaces it
-            kept = _backup_name(file)
-            os.link(file, kept)
+            kept = _keep_original(file)
             os.rename(journal, kept.with_name(kept.name + "-journal"))
             os.replace(db, file)
             report.actions.append(f"rolled back the last transaction of {file.name} (the original is {kept.name})")
