@@ -206,3 +206,37 @@ def test_hostile_input_is_dropped_and_the_node_keeps_driving(tmp_path, mode, pix
     text = log.read_text()
     assert "Traceback" not in text
     assert "ignoring an episode/step message" in text and "a new stream" in text
+    if mode == "state":  # issue 24 item 6: hostile descriptions killed a state policy_node (warnings are rate-limited)
+        assert "cannot use track/description" in text and "dropping odometry" in text
+
+
+@pytest.mark.parametrize("case", ["track straight_length of 400 digits", "track obstacle yaw of 400 digits"])
+def test_a_state_policy_started_after_a_hostile_latched_description_waits_for_a_good_one(tmp_path, state_policy, case):
+    """Issue 24 item 6: a latched track/description with a 400-digit number killed every state policy_node
+    started after it. Now it says so in one line, keeps waiting, and drives on the next good description."""
+    import subprocess
+    import sys
+
+    from rosgraph import ROOT
+
+    env = ros_env()
+    log = tmp_path / "policy.log"
+    client = subprocess.Popen([sys.executable, str(ROOT / "test" / "ros_client.py"), "latched", case], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    policy = None
+    try:
+        assert json.loads(client.stdout.readline()) == {"latched": case}
+        policy = start_node("policy_node", f"checkpoint:={state_policy}", env=env, log=log)
+        out, err = client.communicate(timeout=180)
+        assert client.returncode == 0, err
+        assert policy.poll() is None, "policy_node died on the latched description:\n" + log.read_text()
+    finally:
+        if client.poll() is None:
+            client.kill()
+        if policy is not None:
+            stop(policy)
+    results = {c["case"]: c["actions"] for c in map(json.loads, out.splitlines())}
+    assert results == {"odom while only the hostile track is known": [], "good track": [],
+                       "probe": results["probe"]} and len(results["probe"]) == 1, results
+    text = log.read_text()
+    assert "Traceback" not in text and "(still waiting for a usable one)" in text, text

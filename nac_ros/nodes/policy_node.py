@@ -16,8 +16,12 @@ after an episode's last step (the sim publishes it for recorders, then resets), 
 repeated stamp. The frame stack and speed set-point restart with each new episode.
 
 Every message is untrusted: step records and the track description are parsed with limits
-(nac_ros/bags/schema.py), odometry must be finite, frames above 4K are refused, stamps are checked
-by the gate; what is dropped is said in a rate-limited warning, and the node keeps running.
+(nac_ros/bags/schema.py: sizes, nesting, finite numbers, integers of at most 20 digits) and a
+description must pass sim/track.py's bounds on every field (a state policy keeps waiting for a usable
+one, and takes a later good one); odometry must lie within physical bounds (schema.odometry_pose: a
+position within 10 km, speeds within 100, a unit quaternion) and, for a state policy, on the track's
+ground; frames above 4K are refused, stamps are checked by the gate. What is dropped is said in a
+rate-limited warning, the node keeps running and acts on the next well-formed observation.
 
 Parameters: checkpoint (string, required; a ``policy.pt`` written by nac-train), sample (bool,
 false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_for_subscribers
@@ -49,7 +53,6 @@ recorder_node beside it (``nac-loop drive --learn --record BAG``).
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from pathlib import Path
 
@@ -69,14 +72,38 @@ from nac_ros.bags.images import DEFAULT_IMAGE_FIT, MAX_IMAGE_PIXELS, ImageFormat
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.qos import profile
 from nac_ros.learning.policy import Policy
-from nac_ros.bags.schema import MAX_DESCRIPTION_BYTES, RecordError, parse_json, parse_step_record, stamp_ns
+from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, RecordError, odometry_pose, parse_json, parse_step_record,
+                                  stamp_ns)
 from sim import actions
-from sim.observation import yaw_from_quaternion
 from sim.observation import state_observation
 from sim.track import Track
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
 INPUT_IMAGE_TOPIC = "policy/input_image"  # publish_input:=true; reliable, so any subscriber matches it
+
+
+def track_from_message(text: str) -> Track:
+    """The track of a ``track/description`` message; ValueError (one line) for anything unusable."""
+    return Track.from_description(parse_json(text, "track/description", MAX_DESCRIPTION_BYTES))
+
+
+def odometry_on_track(msg: Odometry, track: Track) -> tuple[float, float, float, float]:
+    """``(x, y, yaw, speed)`` of an Odometry a state policy may act on: within physical bounds and on the
+    track's ground (the car cannot leave the walls); RecordError saying what is wrong otherwise."""
+    q, pos, twist = msg.pose.pose.orientation, msg.pose.pose.position, msg.twist.twist
+    x, y, yaw, speed = odometry_pose(pos.x, pos.y, q.x, q.y, q.z, q.w, twist.linear.x, twist.angular.z)
+    x0, y0, x1, y1 = track.ground_extent()
+    if not (x0 <= x <= x1 and y0 <= y <= y1):
+        raise RecordError(f"odometry position ({x:.6g}, {y:.6g}) is off the track's ground "
+                          f"[{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] m")
+    return x, y, yaw, speed
+
+
+def frame_from_message(msg: Image | CompressedImage, size: int, fit: str):
+    """The policy's ``size``² mono8 frame of a camera message; ImageFormatError (one line) otherwise."""
+    if isinstance(msg, Image) and msg.width * msg.height > MAX_IMAGE_PIXELS:  # before touching the data
+        raise ImageFormatError(f"image is {msg.width}x{msg.height}: more than {MAX_IMAGE_PIXELS} pixels")
+    return convert_message(msg, size=size, target="mono8", fit=fit)
 
 
 class ObservationGate:
@@ -174,8 +201,8 @@ class ObservationGate:
 
 
 class PolicyNode(Node):
-    def __init__(self) -> None:
-        super().__init__("policy_node")
+    def __init__(self, **node_options) -> None:
+        super().__init__("policy_node", **node_options)  # options: an in-process test's context, parameters
         self.declare_parameter("checkpoint", "")
         self.declare_parameter("sample", False)
         self.declare_parameter("seed", 0)
@@ -295,20 +322,18 @@ class PolicyNode(Node):
 
     def _on_track(self, msg: String) -> None:
         try:
-            self.track = Track.from_description(parse_json(msg.data, "track/description", MAX_DESCRIPTION_BYTES))
-            if self.online is not None:
-                self.online.set_track(self.track)
-        except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
-            self.get_logger().error(f"cannot use track/description: {exc}", throttle_duration_sec=5.0)
+            track = track_from_message(msg.data)
+        except ValueError as exc:  # RecordError from the parse, ValueError naming the field from the bounds
+            waiting = " (still waiting for a usable one)" if self.track is None else " (keeping the one before)"
+            self.get_logger().warn(f"cannot use track/description: {exc}{waiting}", throttle_duration_sec=5.0)
+            return
+        self.track = track
+        if self.online is not None:
+            self.online.set_track(self.track)
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
-        size = self.policy.spec.image_size
-        if isinstance(msg, Image) and msg.width * msg.height > MAX_IMAGE_PIXELS:
-            self.get_logger().warn(f"dropping a {msg.width}x{msg.height} camera image: more than {MAX_IMAGE_PIXELS} "
-                                   "pixels", throttle_duration_sec=5.0)
-            return
         try:  # a CompressedImage's size is read from its header and checked before decoding
-            frame = convert_message(msg, size=size, target="mono8", fit=self.image_fit)
+            frame = frame_from_message(msg, self.policy.spec.image_size, self.image_fit)
         except ImageFormatError as exc:
             self.get_logger().warn(f"dropping camera image: {exc}", throttle_duration_sec=5.0)
             return
@@ -329,12 +354,11 @@ class PolicyNode(Node):
         if self.track is None:
             self.get_logger().warn("waiting for track/description before acting on odom", throttle_duration_sec=5.0)
             return
-        q, pos = msg.pose.pose.orientation, msg.pose.pose.position
-        values = (pos.x, pos.y, q.x, q.y, q.z, q.w, msg.twist.twist.linear.x)
-        if not all(math.isfinite(v) for v in values):
-            self.get_logger().warn("dropping odometry with a non-finite pose or speed", throttle_duration_sec=5.0)
+        try:
+            pose = odometry_on_track(msg, self.track)
+        except RecordError as exc:
+            self.get_logger().warn(f"dropping odometry: {exc}", throttle_duration_sec=5.0)
             return
-        pose = (pos.x, pos.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x)
         if self.online is not None:
             self.online.observe(stamp_ns(msg.header), pose)
         self._offer(stamp_ns(msg.header), pose)
