@@ -158,20 +158,29 @@ def test_a_damaged_chunk_length_drops_only_that_chunk(tmp_path, good, chunk, len
     _steps_lost(bag, {chunk})
 
 
-def test_messages_whose_channel_was_lost_are_dropped_and_counted(tmp_path):
-    """rosbags' own writer defines each channel (and schema) only in the chunk where it was added: with
-    that chunk's length damaged in a crashed bag, the messages of its channels cannot be named and are
-    dropped, counted; a channel defined in a later chunk with a schema of its own (/late) keeps its
-    messages."""
+@pytest.mark.parametrize("closed", [False, True], ids=["crashed", "closed"])
+def test_channels_lost_with_a_chunk_come_from_the_summary_or_their_messages_are_counted(tmp_path, closed):
+    """rosbags' own writer defines each channel (and schema) only in the chunk where it was added.
+    With that chunk's length damaged, a closed bag's summary still names the channels, and every other
+    chunk is kept whole; in a crashed bag (no summary) the messages of those channels cannot be named
+    and are dropped, counted, while a channel defined in a later chunk with a schema of its own (/late)
+    keeps its messages."""
     _write_bag(tmp_path / "plain", writer_class=Writer, late_topic=True)
     data = (tmp_path / "plain" / "plain.mcap").read_bytes()
     start, _ = _chunks(data)[0]
-    bag = _bag_of(tmp_path, "orphans", _set_length(_crashed(data), start, 1))  # its chunks have no CRC to fail
+    damaged = _set_length(data if closed else _crashed(data), start, 1)  # its chunks have no CRC to fail
+    bag = _bag_of(tmp_path, "lost", damaged, tmp_path / "plain" / "metadata.yaml" if closed else None)
     line = _one_line(_nac_bag("reindex", str(bag)), 0)
-    assert "whose channel record was lost" in line, line
+    assert "kept 15 chunks" in line, line
     with AnyReader([bag], default_typestore=TYPESTORE) as reader:
-        counts = {c.topic: c.msgcount for c in reader.connections}
-    assert counts == {"/late": STEPS - 8 * PER_CHUNK}, counts
+        counts = {c.topic: c.msgcount for c in reader.connections if c.msgcount}
+    late = STEPS - 8 * PER_CHUNK
+    if closed:
+        assert "channel record was lost" not in line, line
+        assert counts == {"/episode/step": STEPS - PER_CHUNK, "/other": 100, "/late": late}, counts
+    else:
+        assert "whose channel record was lost" in line, line
+        assert counts == {"/late": late}, counts
 
 
 # ------------------------------------------------------------------------------------------------

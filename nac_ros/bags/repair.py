@@ -12,7 +12,8 @@ were damaged. It never destroys a recording:
   swapped in, each by one rename; the originals stay beside them as ``FILE.orig`` and
   ``metadata.yaml.orig`` (``.orig.1``, ``.orig.2`` … if those exist: nothing is ever overwritten or
   deleted). The original is hard-linked to its new name before the swap, so the bag never lacks its
-  file. Where the disk lacks the room for the copy, the repair refuses, changing nothing.
+  file. Where the disk lacks the room for the copy, the repair refuses, changing nothing. One repair
+  of a bag runs at a time (a lock on its folder); the next one removes a killed repair's copy.
 
 MCAP: the file is walked record by record from its start (a summary is not trusted for the data, but
 its Schema and Channel records are used where a chunk that defined them was lost). Every chunk is
@@ -31,6 +32,7 @@ consistent pair), and metadata.yaml is (re)written from the database.
 """
 from __future__ import annotations
 
+import fcntl
 import mmap
 import os
 import shutil
@@ -633,10 +635,19 @@ def reindex(bag: str | Path, *, force: bool = False) -> ReindexReport:
                            f"it); nothing was changed")
     if not os.access(bag, os.W_OK):
         raise ReindexError(f"{bag}: folder is not writable")
+    folder = os.open(bag, os.O_RDONLY)
     try:
+        try:
+            fcntl.flock(folder, fcntl.LOCK_EX | fcntl.LOCK_NB)  # one repair of a bag at a time
+        except OSError:
+            raise ReindexError(f"{bag}: another nac-bag reindex is repairing it; nothing was changed") from None
+        for stale in bag.glob(".nac-bag-repair-*"):  # a killed repair's copy: never swapped in, the input kept
+            shutil.rmtree(stale, ignore_errors=True)
         report = _reindex_mcap(bag, mcaps[0], force) if mcaps else _reindex_sqlite3(bag, dbs[0], force)
     except OSError as exc:
         raise ReindexError(f"{bag}: {exc.strerror or exc}") from exc
+    finally:
+        os.close(folder)
     reserve = bag / METADATA_RESERVE_NAME
     if report.actions and reserve.is_file() and reserve.stat().st_size == 0:
         reserve.unlink()  # a killed recorder's empty reservation for its metadata.yaml: it holds nothing
