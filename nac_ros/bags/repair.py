@@ -92,7 +92,8 @@ class ReindexReport:
         if self.dropped:
             lost = f" (about {self.dropped_messages} messages, by their indexes)" if self.dropped_messages else ""
             text += f"; dropped {len(self.dropped)} damaged region{'s' if len(self.dropped) != 1 else ''}{lost}: "
-            text += "; ".join(self.dropped[:5]) + (f"; and {len(self.dropped) - 5} more" if len(self.dropped) > 5 else "")
+            more = len(self.dropped) - 5
+            text += "; ".join(self.dropped[:5]) + (f"; and {more} more" if more > 0 else "")
         if self.orphans:
             text += f"; dropped {self.orphans} messages whose channel record was lost with a damaged chunk"
         return text
@@ -221,7 +222,8 @@ def _next_chunk(data, start: int, walk: _Walk) -> tuple[int, _KeptChunk] | None:
         if rec is not None and rec[2] - rec[1] >= 40:
             n = unpack_from("<I", data, rec[1] + 28)[0]
             # a chunk as writers frame it: its data ends its record (and a cheap way to pass most bytes by)
-            if n <= 4 and rec[1] + 40 + n <= rec[2] and rec[1] + 40 + n + unpack_from("<Q", data, rec[1] + 32 + n)[0] == rec[2]:
+            framed = n <= 4 and rec[1] + 40 + n <= rec[2]
+            if framed and rec[1] + 40 + n + unpack_from("<Q", data, rec[1] + 32 + n)[0] == rec[2]:
                 try:
                     return pos, _check_chunk(data, pos, rec[1], rec[2], walk)
                 except _Damage:

@@ -23,9 +23,9 @@ CRCs, or sqlite3 commits), so a SIGKILL or a power-less stop loses at most the l
 bag lacks metadata.yaml until ``nac-bag reindex BAG`` repairs it (which refuses while this node still
 records it). When the disk fills, by this node or any other process (or the file-size limit is
 reached), recording stops with one line, the bag is closed in the room reserved for closing it and
-stays readable with the messages it holds (the line counts those), and the node exits with status 1. An output that exists (or appears while
-starting: two recorders on one path), a read-only folder or a file where a folder should be is one
-line and exit status 2. The recording itself is :class:`BagRecorder`, which cockpit_node uses too
+stays readable with the messages it holds (the line counts those), and the node exits with status 1.
+An output that exists (or appears while starting: two recorders on one path), a read-only folder or
+a file where a folder should be is one line and exit status 2. The recording itself is :class:`BagRecorder`, which cockpit_node uses too
 (same topics, QoS metadata and closing).
 """
 from __future__ import annotations
@@ -229,7 +229,8 @@ class BagRecorder:
         summary = ", ".join(f"{t}: {n}" for t, n in sorted(kept.items())) or "no messages"
         lost = sum(self.counts.values()) - sum(kept.values())
         missing = sorted(set(self.wanted) - set(self.connections))
-        return (f"closed {self.path} ({summary})" + (f"; {lost} messages received did not reach the disk" if lost else "")
+        return (f"closed {self.path} ({summary})"
+                + (f"; {lost} messages received did not reach the disk" if lost else "")
                 + (f"; never seen: {missing}" if missing else ""))
 
     def kept(self) -> dict[str, int]:
