@@ -25,8 +25,8 @@ records it). When the disk fills, by this node or any other process (or the file
 reached), recording stops with one line, the bag is closed in the room reserved for closing it and
 stays readable with the messages it holds (the line counts those), and the node exits with status 1.
 An output that exists (or appears while starting: two recorders on one path), a read-only folder or
-a file where a folder should be is one line and exit status 2. The recording itself is :class:`BagRecorder`, which cockpit_node uses too
-(same topics, QoS metadata and closing).
+a file where a folder should be is one line and exit status 2. The recording itself is
+:class:`BagRecorder`, which cockpit_node uses too (same topics, QoS metadata and closing).
 """
 from __future__ import annotations
 
