@@ -335,7 +335,7 @@ def _read_guarded(reader: AnyReader, path: Path, obs: str, reward: str, names: B
             raise BagError(f"{path}: corrupt bag: a chunk fails its CRC check (flipped bytes?); refusing to "
                            f"read altered data") from exc
         if isinstance(exc, limits.ChunkError):  # the bounded decompressors (_bound_rosbags_decompression)
-            raise BagError(f"{path}: corrupt or hostile bag: a {exc}; refusing it") from exc
+            raise BagError(f"{path}: cannot read messages: a {exc} (a corrupt or hostile bag); refusing it") from exc
         raise BagError(f"{path}: cannot read messages: {type(exc).__name__}: {exc}") from exc
 
 
