@@ -63,7 +63,7 @@ def decompress_chunk(data: bytes, compression: str, size: int) -> bytes:
     problem = chunk_problem(compression, size, len(data))
     if problem:
         raise ChunkError(f"chunk {problem}")
-    raw = decompress_bounded(data, compression, size)
+    raw = decompress_bounded(data, compression, size, "chunk")
     if len(raw) > size:
         raise ChunkError(f"chunk decompresses to more than the {size} bytes it declares")
     if len(raw) < size:
@@ -71,9 +71,10 @@ def decompress_chunk(data: bytes, compression: str, size: int) -> bytes:
     return raw
 
 
-def decompress_bounded(data: bytes, compression: str, limit: int) -> bytes:
+def decompress_bounded(data: bytes, compression: str, limit: int, what: str = "data") -> bytes:
     """``data`` decompressed to at most ``limit + 1`` bytes (one more than ``limit`` tells the caller the
-    data holds more): concatenated frames, each decompressed only as far as the bound allows."""
+    data holds more): concatenated frames, each decompressed only as far as the bound allows. Errors
+    (:class:`ChunkError`) start with ``what``."""
     if compression == "":
         return bytes(data[:limit + 1])
     if compression not in COMPRESSION_RATIO:
@@ -85,12 +86,12 @@ def decompress_bounded(data: bytes, compression: str, limit: int) -> bytes:
         try:
             out = d.decompress(rest, max_length=limit + 1 - total)
         except Exception as exc:  # zstd.ZstdError, RuntimeError (lz4): corrupt compressed data
-            raise ChunkError(f"data does not decompress: {exc}") from exc
+            raise ChunkError(f"{what} does not decompress: {exc}") from exc
         parts.append(out)
         total += len(out)
         if not d.eof:  # stopped at the bound, or the data ends inside a frame
             if total <= limit:
-                raise ChunkError(f"data ends inside a compressed frame after {total} bytes")
+                raise ChunkError(f"{what} ends inside a compressed frame after {total} bytes")
             break
         rest = memoryview(d.unused_data or b"")
     return b"".join(parts)
