@@ -40,7 +40,7 @@ def test_failed_write_leaves_old_checkpoint_intact(tmp_path, monkeypatch):
         f.write(b"PK\x03\x04 half a zip")  # some bytes reach the disk, then the process "crashes"
         raise OSError("disk full")
 
-    monkeypatch.setattr(ckpt.torch, "save", crashing_save)
+    monkeypatch.setattr(torch, "save", crashing_save)  # checkpoint.py imports torch when it writes
     with pytest.raises(OSError, match="disk full"):
         save_checkpoint(path, {"step": 2})
     assert path.read_bytes() == old_bytes

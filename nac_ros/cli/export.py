@@ -14,6 +14,7 @@ from pathlib import Path
 
 from nac_ros.bags.images import IMAGE_FITS
 from nac_ros.cli.common import fail
+from nac_ros.learning.checkpoint import checkpoint_problem
 from nac_ros.learning.export import FORMATS, ExportError, export_policy
 
 PROG = "nac-export"
@@ -35,8 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not args.checkpoint.is_file():
-        return fail(PROG, f"--checkpoint {args.checkpoint}: no such file")
+    if problem := checkpoint_problem(args.checkpoint):  # a folder, results.json, an .onnx: what to pass instead
+        return fail(PROG, f"--checkpoint: {problem}")
     try:
         model, spec = export_policy(args.checkpoint, args.format, args.out, image_fit=args.image_fit)
     except ExportError as exc:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from nac_ros.bags import topics
 from nac_ros.cli.common import fail
+from nac_ros.learning.checkpoint import checkpoint_problem
 from nac_ros.nodes.launch import Launcher, NodeSpec, run_until_interrupted
 
 PROG = "nac-loop"
@@ -89,8 +90,10 @@ def check(args: argparse.Namespace) -> str | None:
     if not 0 < args.port < 65536:
         return f"--port must be 1..65535, got {args.port}"
     if args.mode == "drive":
-        if not args.checkpoint.is_file():
+        if not args.checkpoint.exists():
             return f"--checkpoint {args.checkpoint}: no such file (train one with nac-train)"
+        if args.checkpoint.suffix != ".onnx" and (problem := checkpoint_problem(args.checkpoint)):
+            return f"--checkpoint: {problem}"  # a folder, results.json, a replay file: what to pass instead
         if args.record is not None and args.record.exists():
             return f"--record {args.record} already exists; refusing to overwrite it"
         if args.learn and not (args.checkpoint.parent / "checkpoint.pt").is_file() and not (

@@ -118,7 +118,9 @@ def export_policy(checkpoint: str | Path, fmt: str, out: str | Path | None = Non
     try:
         policy = Policy.from_checkpoint(checkpoint)
         _, cfg = load_policy(checkpoint)
-    except (CheckpointError, OSError) as exc:
+    except CheckpointError as exc:  # names the file, and what to pass instead
+        raise ExportError(str(exc)) from exc
+    except OSError as exc:
         raise ExportError(f"cannot load {checkpoint}: {exc}") from exc
     except ValueError as exc:  # a table policy
         raise ExportError(str(exc)) from exc
@@ -154,37 +156,106 @@ def _export_onnx(net: nn.Module, example: torch.Tensor, out: Path) -> None:
                           verbose=False)
 
 
+MAX_FRAME_STACK, IMAGE_SIZES, MAX_STATE_DIM = 64, (8, 1024), 4096  # what a spec may declare
+MAX_ALPHA = 1e3  # the temperature of pi_Q; the paper's is 0.1
+_MAX_NAME = 128  # an ONNX input/output name
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _at(doc, field: str):
+    """The value at a dotted ``field`` of a parsed spec (KeyError naming the field when one is missing)."""
+    value = doc
+    for key in field.split("."):
+        if not isinstance(value, dict):
+            raise _SpecFieldError(field, f"must sit in an object, but {field.rsplit('.', 1)[0]!r} is not one")
+        if key not in value:
+            raise _SpecFieldError(field, "is missing")
+        value = value[key]
+    return value
+
+
+class _SpecFieldError(Exception):
+    def __init__(self, field: str, problem: str):
+        super().__init__(f"field {field!r} {problem}")
+
+
+def _shown(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _int(doc, field: str, low: int, high: int) -> int:
+    value = _at(doc, field)
+    if type(value) is not int or not low <= value <= high:
+        raise _SpecFieldError(field, f"must be an integer in {low}..{high}, got {_shown(value)}")
+    return value
+
+
+def _str(doc, field: str, choices=None) -> str:
+    value = _at(doc, field)
+    if not isinstance(value, str) or not 0 < len(value) <= _MAX_NAME or (choices and value not in choices):
+        want = f"one of {', '.join(map(repr, choices))}" if choices else f"a name of 1..{_MAX_NAME} characters"
+        raise _SpecFieldError(field, f"must be {want}, got {_shown(value)}")
+    return value
+
+
+def _shape(doc, field: str, want: list) -> None:
+    value = _at(doc, field)
+    if value != want or not isinstance(value, list) or any(type(v) is bool for v in value):
+        raise _SpecFieldError(field, f"must be {want} (the observation block's), got {_shown(value)}")
+
+
+def _check_spec(doc) -> ObservationSpec:
+    """The ObservationSpec a parsed spec declares, after checking every field a runner reads: types,
+    ranges, and that input/output shapes agree with the observation block and the 9 actions."""
+    if not isinstance(doc, dict):
+        raise _SpecFieldError("(top level)", f"must be a JSON object, got {type(doc).__name__}")
+    if doc.get("format") != SPEC_FORMAT:
+        raise _SpecFieldError("format", f"must be {SPEC_FORMAT!r}, got {_shown(doc.get('format'))}")
+    mode = _str(doc, "observation.mode", ("pixels", "state"))
+    if mode == "pixels":
+        k = _int(doc, "observation.frame_stack", 1, MAX_FRAME_STACK)
+        size = _int(doc, "observation.image_size", *IMAGE_SIZES)
+        fit = _str(doc, "observation.image_fit", tuple(FIT_RULES))
+        spec, dtype, shape = ObservationSpec("pixels", k, size, None, fit), "uint8", ["batch", k, size, size]
+    else:
+        dim = _int(doc, "observation.state_dim", 1, MAX_STATE_DIM)
+        spec, dtype, shape = ObservationSpec("state", 1, None, dim), "float32", ["batch", dim]
+    _str(doc, "input.name")
+    _str(doc, "input.dtype", (dtype,))
+    _shape(doc, "input.shape", shape)
+    _str(doc, "output.name")
+    _str(doc, "output.dtype", ("float32",))
+    _shape(doc, "output.shape", ["batch", actions.NUM_ACTIONS])
+    alpha = _at(doc, "policy.alpha")
+    if type(alpha) not in (int, float) or not 0 < alpha <= MAX_ALPHA:
+        raise _SpecFieldError("policy.alpha", f"must be a number in (0, {MAX_ALPHA:g}], got {_shown(alpha)}")
+    return spec
+
+
 def load_spec(model_path: str | Path) -> dict:
-    """The spec JSON beside an exported model, checked enough to drive with; errors name the file."""
+    """The spec JSON beside an exported model, every field a runner reads checked (:func:`_check_spec`);
+    errors are one :class:`ExportError` line naming the file and the field."""
     path = spec_path(model_path)
     try:
-        text = path.read_bytes()
+        with path.open("rb") as f:
+            text = f.read(MAX_SPEC_BYTES + 1)
     except OSError as exc:
         raise ExportError(f"{path}: cannot read the observation spec of {Path(model_path).name} ({exc.strerror}); "
                           "nac-export writes it beside the model") from exc
     if len(text) > MAX_SPEC_BYTES:
         raise ExportError(f"{path}: more than {MAX_SPEC_BYTES} bytes; not a spec nac-export wrote")
     try:
-        doc = json.loads(text)
-        if doc.get("format") != SPEC_FORMAT:
-            raise ExportError(f"{path}: format {doc.get('format')!r}, expected {SPEC_FORMAT!r}")
-        obs, alpha = doc["observation"], float(doc["policy"]["alpha"])
-        if obs["mode"] == "pixels":
-            spec = ObservationSpec("pixels", int(obs["frame_stack"]), int(obs["image_size"]), None, obs["image_fit"])
-            if spec.image_fit not in FIT_RULES:
-                raise ExportError(f"{path}: image_fit {spec.image_fit!r} is not one of {', '.join(FIT_RULES)}")
-            if not (1 <= spec.frame_stack <= 64 and 8 <= spec.image_size <= 1024):
-                raise ExportError(f"{path}: frame_stack {spec.frame_stack} / image_size {spec.image_size} out of range")
-        elif obs["mode"] == "state":
-            spec = ObservationSpec("state", 1, None, int(obs["state_dim"]))
-        else:
-            raise ExportError(f"{path}: observation mode {obs['mode']!r} is neither pixels nor state")
-        if not (np.isfinite(alpha) and alpha > 0):
-            raise ExportError(f"{path}: policy alpha {alpha} is not a positive number")
-    except ExportError:
-        raise
-    except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        raise ExportError(f"{path}: not a usable policy spec ({type(exc).__name__}: {exc})") from exc
+        doc = json.loads(text, parse_constant=_refuse_constant)  # no NaN / Infinity
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise ExportError(f"{path}: not a JSON policy spec ({type(exc).__name__}: {str(exc)[:120]})") from exc
+    try:
+        spec = _check_spec(doc)
+    except _SpecFieldError as exc:
+        raise ExportError(f"{path}: {exc}") from None
     doc["_spec"] = spec
     return doc
 

@@ -17,6 +17,7 @@ phase; :meth:`Learner.resume` continues a run from its last checkpoint.
 from __future__ import annotations
 
 import copy
+import secrets
 import time
 from pathlib import Path
 
@@ -51,6 +52,19 @@ def replay_file_name(env_steps: int) -> str:
     """The online replay's file for a checkpoint at ``env_steps``: a new name per checkpoint, so a crash
     while writing leaves the previous checkpoint with its own replay."""
     return f"replay-{env_steps:010d}.npz"
+
+
+# The names replay_file_name gives (and replay.npz, of runs from before the pairing): the only files a
+# checkpoint may name (ckpt.run_file)
+REPLAY_FILE_PATTERN = r"replay-[0-9]{10,19}\.npz|replay\.npz"
+
+
+def replay_file_of(state: dict, run: Path) -> Path | None:
+    """The replay file the checkpoint ``state`` of the run folder ``run`` goes with (None: it has none),
+    confined to that folder: a checkpoint naming ``../../etc/hostname`` is a CheckpointError."""
+    if not state.get("has_replay") and not state.get("replay_file"):
+        return None
+    return ckpt.run_file(run, state.get("replay_file") or "replay.npz", "replay file", REPLAY_FILE_PATTERN)
 
 
 class Learner:
@@ -418,7 +432,10 @@ class Learner:
         self.logger.flush()
         state = self.state_dict()
         if self.replay is not None:  # written first, under a name of its own: the old pair stays whole
-            self.replay.save(self.out_dir / state["replay_file"])
+            # one token in both files ties the pair by content: a replay of another run (or of another
+            # checkpoint of this one) is refused on resume, whatever its name and slot count
+            state["replay_token"] = secrets.token_hex(16)
+            self.replay.save(self.out_dir / state["replay_file"], token=state["replay_token"])
         ckpt.save_checkpoint(self.out_dir / "checkpoint.pt", state)  # the commit point of the pair
         for old in self.out_dir.glob("replay*.npz"):
             if old.name != state["replay_file"]:
@@ -454,8 +471,13 @@ class Learner:
     def _from_state(cls, state: dict, out: Path, observation_space: gym.Space, n_actions: int) -> "Learner":
         replay = None
         if state["has_replay"]:
-            replay_path = out / (state.get("replay_file") or "replay.npz")  # runs from before the pairing
-            replay = ReplayBuffer.load(replay_path)
+            replay_path = replay_file_of(state, out)
+            replay = ReplayBuffer.load(replay_path, capacity=state["config"].get("replay_capacity"))
+            token = state.get("replay_token")  # None: a run from before the tokens (matched by slot count alone)
+            if token is not None and replay.pair_token != token:
+                raise ckpt.CheckpointError(f"replay file {replay_path} does not belong to {out / 'checkpoint.pt'}: "
+                                           f"it was written with another checkpoint (another run's, or another "
+                                           f"step's of this one)")
             expected = state.get("replay_next_pos")
             if expected is not None and replay.next_position != expected:
                 raise ckpt.CheckpointError(f"replay file {replay_path} does not belong to {out / 'checkpoint.pt'} "

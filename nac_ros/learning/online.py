@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from nac_ros.learning import checkpoint as ckpt
-from nac_ros.learning.learner import Learner
+from nac_ros.learning.learner import Learner, replay_file_of
 from nac_ros.learning.policy import FrameStacker
 from sim import actions
 from sim.observation import state_observation
@@ -116,9 +116,10 @@ def start_run(source: str | Path, learn_dir: str | Path, learn_steps: int = 0) -
         if out.resolve() == run.resolve():
             raise ValueError(f"learn_dir {out} is the nac-train run itself; name a folder of its own")
         state = ckpt.load_checkpoint(src)
+        replay = replay_file_of(state, run)  # confined to the run folder (a CheckpointError otherwise)
         out.mkdir(parents=True, exist_ok=True)
-        if state.get("replay_file"):
-            shutil.copy2(run / state["replay_file"], out / state["replay_file"])
+        if replay is not None and replay.is_file():  # a missing one is refused by Learner.resume, naming it
+            shutil.copy2(replay, out / replay.name)
         for name in ("metrics.csv", "config.json"):
             if (run / name).is_file():
                 shutil.copy2(run / name, out / name)

@@ -29,6 +29,8 @@ per sampled element.
 """
 from __future__ import annotations
 
+import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +40,10 @@ from nac_ros.learning.batch import Batch, SequenceBatch
 from nac_ros.learning.checkpoint import atomic_write
 
 _FORMAT_VERSION = 1
+MAX_FRAME_STACK = 64  # far beyond the paper's 4; frame stacks are gathered per sample
+MAX_POSITION = 1 << 62  # absolute slot counter: beyond, position arithmetic in int64 overflows
+MAX_OBS_DIMS, MAX_OBS_SIDE = 4, 4096  # an observation's shape: a 4K frame's side, a stack of channels
+_STEP_BYTES = 4 + 4 + 4 + 1 + 1 + 1 + 8  # action, reward, mu, terminated, truncated, has_step, episode_start
 # Rejection sampling draws uniform slots and keeps sampleable ones; after this many rounds
 # (only reachable when most slots are unusable, e.g. tiny buffers of 1-step episodes) it falls back
 # to enumerating the sampleable positions, which is exact but O(capacity).
@@ -497,25 +503,34 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ persistence
 
-    def save(self, path) -> None:
-        """Write the buffer to ``path`` (an .npz, no pickle), atomically (tmp file + rename)."""
+    def save(self, path, token: str | None = None) -> None:
+        """Write the buffer to ``path`` (an .npz, no pickle), atomically (tmp file + rename). ``token``
+        (a short string) is stored with it: the learner's checkpoint records the same one, tying the
+        pair by content (Learner.save_checkpoint)."""
         path = Path(path)
         meta = np.array([_FORMAT_VERSION, self.capacity, self.frame_stack, int(self.is_demo),
                          self._next_pos, int(self._episode_open), self._num_steps], dtype=np.int64)
         used = min(self._next_pos, self.capacity)  # slots past it were never written: not saved
         arrays = {k: a[:used] for k, a in self._arrays().items()}
+        if token is not None:
+            arrays["pair_token"] = np.array(str(token))
         atomic_write(path, lambda f: np.savez(f, meta=meta, obs_shape=np.array(self.obs_shape, dtype=np.int64),
                                               obs_dtype=np.array(self.obs_dtype.str), **arrays))
 
     @classmethod
-    def load(cls, path) -> "ReplayBuffer":
-        """Read a buffer written by :meth:`save`."""
+    def load(cls, path, capacity: int | None = None) -> "ReplayBuffer":
+        """Read a buffer written by :meth:`save`; ``capacity``, if given, is the one it must have (the
+        run's config). Every size the file declares is checked against the arrays it really holds and
+        against this machine's memory before anything is allocated (ValueError, one line)."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"replay file {path} does not exist")
         try:
+            _check_members(path)
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in data.files}
+        except ReplayFileError:
+            raise
         except Exception as e:  # truncated zip, bad header, pickled content ...
             raise ValueError(f"replay file {path} is not a readable replay buffer: {e}") from e
         required = {"meta", "obs_shape", "obs_dtype", "obs", "action", "reward", "behaviour_prob",
@@ -524,23 +539,33 @@ class ReplayBuffer:
         if missing:
             raise ValueError(f"replay file {path} lacks arrays {sorted(missing)}")
         meta = arrays["meta"]
-        if meta.shape != (7,) or int(meta[0]) != _FORMAT_VERSION:
-            raise ValueError(f"replay file {path} has an unknown format (meta {meta.tolist()})")
-        _, capacity, frame_stack, is_demo, next_pos, episode_open, _ = (int(x) for x in meta)
-        try:
-            buf = cls(capacity, tuple(arrays["obs_shape"].tolist()), np.dtype(str(arrays["obs_dtype"])),
-                      frame_stack, is_demo=bool(is_demo))
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"replay file {path} has invalid buffer settings: {e}") from e
-        if next_pos < 0:
-            raise ValueError(f"replay file {path} has a negative write position {next_pos}")
-        used = min(next_pos, capacity)  # files hold the written slots only (older ones: all of them)
+        if meta.shape != (7,) or meta.dtype != np.int64 or int(meta[0]) != _FORMAT_VERSION:
+            raise ValueError(f"replay file {path} has an unknown format (meta {meta.ravel()[:8].tolist()})")
+        _, declared, frame_stack, is_demo, next_pos, episode_open, _ = (int(x) for x in meta)
+        obs_shape, obs_dtype = _saved_obs_spec(path, arrays)
+        if capacity is not None and declared != capacity:
+            raise ValueError(f"replay file {path} has a capacity of {declared} slots, its run's config says {capacity}")
+        if not (2 <= declared and 1 <= frame_stack <= MAX_FRAME_STACK and 0 <= next_pos <= MAX_POSITION):
+            raise ValueError(f"replay file {path} declares capacity {declared}, frame_stack {frame_stack}, write "
+                             f"position {next_pos}: not 2.., 1..{MAX_FRAME_STACK}, 0..{MAX_POSITION}")
+        slot_bytes = int(np.prod(obs_shape, dtype=np.int64)) * obs_dtype.itemsize + _STEP_BYTES
+        if declared * slot_bytes > _memory_bytes():
+            raise ValueError(f"replay file {path} declares {declared} slots of {slot_bytes} bytes, more than this "
+                             f"machine's {_memory_bytes()} bytes of memory")
+        used = min(next_pos, declared)  # files hold the written slots only (older ones: all of them)
+        trailing = {"obs": obs_shape}
+        dtypes = {"obs": obs_dtype, "action": np.int32, "reward": np.float32, "behaviour_prob": np.float32,
+                  "terminated": bool, "truncated": bool, "has_step": bool, "episode_start": np.int64}
+        for name, dtype in dtypes.items():  # before allocating: the arrays are the sizes the metadata says
+            got = arrays[name]
+            if got.shape[:1] not in ((used,), (declared,)) or got.shape[1:] != trailing.get(name, ()) \
+                    or got.dtype != np.dtype(dtype):
+                raise ValueError(f"replay file {path}: array {name} has shape {got.shape} dtype {got.dtype}, "
+                                 f"expected ({used} or {declared}, ...) {trailing.get(name, ())} {np.dtype(dtype)}")
+        buf = cls(declared, obs_shape, obs_dtype, frame_stack, is_demo=bool(is_demo))
         for name, arr in buf._arrays().items():
             got = arrays[name]
-            if got.shape[:1] not in ((used,), (capacity,)) or got.shape[1:] != arr.shape[1:] or got.dtype != arr.dtype:
-                raise ValueError(f"replay file {path}: array {name} has shape {got.shape} dtype {got.dtype}, "
-                                 f"expected ({used} or {capacity}, ...) {arr.shape[1:]} {arr.dtype}")
-            if got.shape[0] == capacity:
+            if got.shape[0] == declared:
                 # Adopt the loaded array instead of copying it: no second multi-GB frame array in memory
                 # (the constructor's np.zeros pages were never touched).
                 setattr(buf, f"_{name}", got)
@@ -548,9 +573,67 @@ class ReplayBuffer:
                 arr[:used] = got  # the rest of the lazily allocated zeros stays untouched
         buf._next_pos, buf._episode_open = next_pos, bool(episode_open)
         buf._num_steps = int(buf._has_step.sum())
+        token = arrays.get("pair_token")
+        if token is not None and (token.dtype.kind != "U" or token.shape != () or len(str(token)) > 64):
+            raise ValueError(f"replay file {path}: its pair_token is not a short string")
+        buf.pair_token = None if token is None else str(token)
         return buf
+
+    pair_token: str | None = None  # what save() stored with the buffer (None: a buffer not loaded, or an old file)
 
     def __repr__(self) -> str:
         return (f"ReplayBuffer(capacity={self.capacity}, obs_shape={self.obs_shape}, "
                 f"obs_dtype={self.obs_dtype}, frame_stack={self.frame_stack}, is_demo={self.is_demo}, "
                 f"len={len(self)})")
+
+
+def _memory_bytes() -> int:
+    """This machine's physical memory: a replay buffer declaring more could never be used here."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # no sysconf: bound by the address space instead
+        return 1 << 47
+
+
+class ReplayFileError(ValueError):
+    """A replay file whose declared sizes are refused before numpy reads it; names the file."""
+
+
+def _check_members(path: Path) -> None:
+    """The .npz's arrays as :meth:`ReplayBuffer.save` writes them: stored (not compressed) members, no
+    larger than the file, each .npy header declaring no more bytes than its member holds and no
+    Python objects (checked on the headers, before numpy allocates the arrays they declare)."""
+    size = path.stat().st_size
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            if info.compress_type != zipfile.ZIP_STORED or info.file_size > size:
+                raise ReplayFileError(f"replay file {path}: member {info.filename} is compressed or larger than the file "
+                                 f"({info.file_size} bytes); not written by ReplayBuffer.save")
+            with z.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                if version not in ((1, 0), (2, 0)):
+                    raise ReplayFileError(f"replay file {path}: member {info.filename} has .npy version {version}")
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(f)
+            if dtype.hasobject or len(shape) > MAX_OBS_DIMS + 1:
+                raise ReplayFileError(f"replay file {path}: member {info.filename} holds {dtype} of {len(shape)} dimensions")
+            declared = int(np.prod(shape, dtype=object)) * dtype.itemsize  # Python ints: no overflow
+            if declared > info.file_size:
+                raise ReplayFileError(f"replay file {path}: member {info.filename} declares {declared} bytes of data, "
+                                 f"its member holds {info.file_size}")
+
+
+def _saved_obs_spec(path: Path, arrays: dict) -> tuple[tuple[int, ...], np.dtype]:
+    """The (obs_shape, obs_dtype) a replay file declares, bounded (MAX_OBS_DIMS, MAX_OBS_SIDE, numeric)."""
+    shape, kind = arrays["obs_shape"], arrays["obs_dtype"]
+    if shape.dtype != np.int64 or shape.ndim != 1 or len(shape) > MAX_OBS_DIMS \
+            or not all(1 <= int(d) <= MAX_OBS_SIDE for d in shape):
+        raise ValueError(f"replay file {path}: obs_shape {shape.ravel()[:8].tolist()} is not up to {MAX_OBS_DIMS} "
+                         f"sides of 1..{MAX_OBS_SIDE}")
+    try:
+        dtype = np.dtype(str(kind)) if kind.dtype.kind == "U" and kind.shape == () else None
+    except Exception:  # TypeError, SyntaxError, ...: not a dtype numpy knows
+        dtype = None
+    if dtype is None or dtype.kind not in "biuf" or dtype.itemsize > 8:
+        raise ValueError(f"replay file {path}: obs_dtype {str(kind)[:40]!r} is not a numeric dtype")
+    return tuple(int(d) for d in shape), dtype
