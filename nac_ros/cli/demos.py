@@ -2,6 +2,11 @@
 
     nac-demos --out bags/expert_p30 --corrupt 0.3 --transitions 3000 --style expert --seed 0
     nac-demos --out bags/person --driver person --person-style normal --transitions 1500 --time-limit 400
+    nac-demos --out bags/person --driver person --cockpit http://127.0.0.1:8765/ --transitions 1500
+
+With ``--cockpit URL`` the person-like driver records through a running cockpit (``nac-loop teleop``)
+in a real browser instead, as a person would (nac_ros/experiments/cockpit_person.py); the sim's own
+settings (track, time limit, reward) are then the running sim_node's.
 
 The bag has the schema recorder_node writes (nac_ros/bags/demos.py), so nac-train and any rosbag2
 reader treat it like a recording of sim_node driven by a human.
@@ -39,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reward", choices=("lane", "speed2"), default=d.reward)
     p.add_argument("--time-limit", type=int, default=d.time_limit, help="steps per episode")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default=d.storage)
+    p.add_argument("--cockpit", metavar="URL", default=None,
+                   help="--driver person only: drive this running cockpit (nac-loop teleop) in Chromium and move "
+                        "its recording to --out")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -59,7 +67,19 @@ def main(argv: list[str] | None = None) -> int:
         cfg.validate()
     except ValueError as exc:
         return fail(PROG, str(exc))
-    record_demonstrations(args.out, cfg, progress=not args.no_progress)
+    if args.cockpit is not None:
+        if cfg.driver != "person":
+            return fail(PROG, "--cockpit drives the cockpit with the person-like driver: add --driver person")
+        from nac_ros.experiments.cockpit_person import CockpitDriveError, drive_cockpit
+        try:
+            done = drive_cockpit(args.cockpit, args.out, cfg.transitions, cfg.person_style[0], cfg.seed,
+                                 progress=not args.no_progress)
+        except CockpitDriveError as exc:
+            return fail(PROG, str(exc))
+        print(f"recorded {done['steps']} steps in {done['episodes']} episode(s) through {args.cockpit} "
+              f"in {done['seconds']:.0f} s")
+    else:
+        record_demonstrations(args.out, cfg, progress=not args.no_progress)
     print(read_bags([args.out], obs="state").summary())
     size = sum(f.stat().st_size for f in args.out.rglob("*") if f.is_file())
     print(f"wrote {args.out} ({size / 1e6:.1f} MB)")
