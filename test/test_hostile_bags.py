@@ -223,6 +223,25 @@ def test_metadata_claiming_10_to_the_15_images_is_refused(good_bag, tmp_path, ba
     assert_memory_bounded(peak, baseline_peak, bag, elapsed)
 
 
+def test_a_track_declaring_20_million_obstacles_is_refused_quickly(good_bag, tmp_path, baseline_peak):
+    """Item 8 through nac-train: a small track description declaring 20 million obstacles on a 1e9 m
+    straight (nac-train: 5.9 GB and a hang) is refused in one line (sim/track.py bounds it) within
+    the memory target."""
+    bad = tmp_path / "track"
+    String = TS.types["std_msgs/msg/String"]
+    with AnyReader([good_bag], default_typestore=TS) as reader, Writer(bad, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
+        for c, t, raw in reader.messages():
+            if c.topic == "/track/description":
+                d = json.loads(reader.deserialize(raw, c.msgtype).data)
+                d["config"].update(n_obstacles=20_000_000, straight_length=1e9)
+                raw = TS.serialize_cdr(String(data=json.dumps(d)), c.msgtype)
+            w.write(conns[c.id], t, raw)
+    rc, output, peak, elapsed = nac_train_measured(bad, tmp_path / "out")
+    assert_refused_in_one_line(rc, output, bad, "track description cannot be used")
+    assert_memory_bounded(peak, baseline_peak, bad, elapsed)
+
+
 def test_bags_our_writers_make_pass_every_bound(good_bag):
     """The bounds refuse no legitimate bag: the bundled one and one nac-demos wrote read as before."""
     for bag in (BUNDLED, good_bag):
