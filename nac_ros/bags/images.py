@@ -138,6 +138,9 @@ def fit_square(pixels: np.ndarray, fit: str) -> np.ndarray:
         return pixels[top:top + side, left:left + side]
     if fit == "pad":
         side = max(h, w)
+        if side * side > 4 * MAX_IMAGE_PIXELS:  # a 1x8294400 frame would pad to 69 TB (a cv2.error, not a refusal)
+            raise ImageFormatError(f"image is {w}x{h}: padded to a {side}x{side} square, more than "
+                                   f"{4 * MAX_IMAGE_PIXELS} pixels")
         top, left = (side - h) // 2, (side - w) // 2
         return cv2.copyMakeBorder(pixels, top, side - h - top, left, side - w - left, cv2.BORDER_CONSTANT, value=0)
     raise ImageFormatError(f"image_fit must be one of {', '.join(IMAGE_FITS)}, got {fit!r}")

@@ -174,14 +174,22 @@ def parse_json(text: str | bytes, what: str, max_bytes: int = MAX_RECORD_BYTES):
         raise RecordError(f"{what}: {exc}") from None
 
 
+def _shown_value(value) -> str:
+    """A field's value as a refusal shows it: one short line, whatever the record holds."""
+    try:
+        return _shown(repr(value))
+    except ValueError:  # an int beyond str()'s digit limit
+        return f"an integer of {value.bit_length()} bits"
+
+
 def _integer(record: dict, name: str, low: int, high: int) -> int:
     value = record[name]
     if type(value) is int and low <= value <= high:  # the usual case first (bool is not int here)
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
-        raise RecordError(f"field {name!r} must be an integer, got {value!r}")
+        raise RecordError(f"field {name!r} must be an integer, got {_shown_value(value)}")
     if not low <= int(value) <= high:
-        raise RecordError(f"field {name!r} must be in {low}..{high}, got {value!r}")
+        raise RecordError(f"field {name!r} must be in {low}..{high}, got {_shown_value(value)}")
     return int(value)
 
 
@@ -190,7 +198,7 @@ def _number(record: dict, name: str, bound: float) -> float:
     if type(value) is float and abs(value) <= bound:  # the usual case first (NaN fails the test)
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) <= bound:
-        raise RecordError(f"field {name!r} must be a number within ±{bound:g}, got {value!r}")
+        raise RecordError(f"field {name!r} must be a number within ±{bound:g}, got {_shown_value(value)}")
     return float(value)
 
 
@@ -212,14 +220,14 @@ def check_step_record(record) -> dict:
         raise RecordError(f"a step record lacks field {exc}") from None
     for name in ("terminated", "truncated"):
         if not isinstance(record.get(name, False), bool):
-            raise RecordError(f"field {name!r} must be true or false, got {record[name]!r}")
+            raise RecordError(f"field {name!r} must be true or false, got {_shown_value(record[name])}")
     if "damage" in record:
         _number(record, "damage", 1.0)
     if "behaviour_prob" in record and not (isinstance(record["behaviour_prob"], (int, float))
                                            and 0.0 < record["behaviour_prob"] <= 1.0):
-        raise RecordError(f"field 'behaviour_prob' must be in (0, 1], got {record['behaviour_prob']!r}")
+        raise RecordError(f"field 'behaviour_prob' must be in (0, 1], got {_shown_value(record['behaviour_prob'])}")
     if "mistake" in record and not isinstance(record["mistake"], bool):
-        raise RecordError(f"field 'mistake' must be true or false, got {record['mistake']!r}")
+        raise RecordError(f"field 'mistake' must be true or false, got {_shown_value(record['mistake'])}")
     return record
 
 
