@@ -94,7 +94,7 @@ class BagError(ValueError):
 
 class _BoundedZstd:
     """rosbags' zstd module as its per-message decompression (rosbag2 ``compression_mode: message``)
-    sees it: a message decompresses to at most a chunk's bound (limits.MAX_CHUNK_BYTES)."""
+    sees it: a message decompresses to at most limits.MAX_MESSAGE_BYTES."""
 
     def __init__(self, module) -> None:
         self._module = module
@@ -103,10 +103,10 @@ class _BoundedZstd:
         return getattr(self._module, name)
 
     def decompress(self, data: bytes) -> bytes:
-        raw = limits.decompress_bounded(data, "zstd", limits.MAX_CHUNK_BYTES, "compressed message")
-        if len(raw) > limits.MAX_CHUNK_BYTES:
+        raw = limits.decompress_bounded(data, "zstd", limits.MAX_MESSAGE_BYTES, "compressed message")
+        if len(raw) > limits.MAX_MESSAGE_BYTES:
             raise limits.ChunkError(f"compressed message of {len(data)} bytes expands to more than "
-                                    f"{limits.MAX_CHUNK_BYTES} bytes")
+                                    f"{limits.MAX_MESSAGE_BYTES} bytes")
         return raw
 
 
