@@ -24,6 +24,9 @@ except ImportError:  # pragma: no cover
 # Largest declared uncompressed chunk accepted: a writer's chunk target (1 MiB) plus the largest
 # message the reader decodes (images.MAX_COMPRESSED_BYTES, 64 MiB; a 4K bgra8 Image is 33 MB), twice over.
 MAX_CHUNK_BYTES = 128 * 1024 * 1024
+# Largest message accepted from a bag compressed per message (rosbag2 compression_mode: message): the
+# largest the reader decodes (images.MAX_COMPRESSED_BYTES; a 4K bgra8 Image is 33 MB).
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 # Largest uncompressed/compressed ratio accepted: zstd's format maximum (a 128 KiB block costs at
 # least 4 bytes: a 3-byte header and one RLE byte); lz4 and an uncompressed chunk stay far below it.
 MAX_CHUNK_RATIO = 32768
@@ -87,11 +90,12 @@ def decompress_bounded(data: bytes, compression: str, limit: int, what: str = "d
             out = d.decompress(rest, max_length=limit + 1 - total)
         except Exception as exc:  # zstd.ZstdError, RuntimeError (lz4): corrupt compressed data
             raise ChunkError(f"{what} does not decompress: {exc}") from exc
-        parts.append(out)
+        if out:  # (a skippable frame gives nothing)
+            parts.append(out)
         total += len(out)
         if not d.eof:  # stopped at the bound, or the data ends inside a frame
             if total <= limit:
                 raise ChunkError(f"{what} ends inside a compressed frame after {total} bytes")
             break
         rest = memoryview(d.unused_data or b"")
-    return b"".join(parts)
+    return parts[0] if len(parts) == 1 else b"".join(parts)  # one frame (the usual case): not copied
