@@ -194,6 +194,35 @@ def test_overlapping_chunks_may_not_declare_more_than_a_reader_holds_at_once(goo
     assert_memory_bounded(peak, baseline_peak, bag, elapsed)
 
 
+def test_a_bag_compressed_per_message_is_decompressed_within_bounds(good_bag, tmp_path, baseline_peak):
+    """rosbag2's compression_mode "message": rosbags decompressed each message without a bound (a 64 KB
+    camera message expanding to 2 GiB); now at most limits.MAX_MESSAGE_BYTES, then refused in one line."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode
+
+    bag = tmp_path / "per-message"
+    frame, _ = rle_bomb(65536)
+    w = Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    with AnyReader([good_bag], default_typestore=TS) as reader, w:
+        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
+        images = 0
+        for c, t, raw in reader.messages():
+            images += c.topic == "/camera/image_raw"
+            if c.topic == "/camera/image_raw" and images == 5:  # written as it is: already "compressed"
+                w.compression_mode = CompressionMode.NONE
+                w.write(conns[c.id], t, frame)
+                w.compression_mode = CompressionMode.MESSAGE
+            else:
+                w.write(conns[c.id], t, raw)
+    rc, output, peak, elapsed = nac_train_measured(bag, tmp_path / "out", obs="pixels")
+    assert_refused_in_one_line(rc, output, bag, f"compressed message of 65536 bytes expands to more than "
+                                                f"{limits.MAX_MESSAGE_BYTES} bytes")
+    print(f"{bag.name}: peak {peak / 2**20:.0f} MiB, baseline {baseline_peak / 2**20:.0f} MiB, {elapsed:.1f} s")
+    # the bound itself, twice (zstd's output buffer grows by doubling): measured +126 MiB for 64 MiB
+    assert peak - baseline_peak <= 2 * limits.MAX_MESSAGE_BYTES + SLACK_BYTES, (peak, baseline_peak)
+    assert elapsed < 30
+
+
 def claim_counts(bag: Path, topic: str, count: int) -> None:
     """metadata.yaml of ``bag`` rewritten to declare ``count`` messages on ``topic``."""
     meta = bag / "metadata.yaml"
