@@ -206,6 +206,10 @@ BREAKS = [
      '        spec = _check_spec(doc)\n',
      '        spec = ObservationSpec("state", 1, None, 13)\n',
      'test/test_hostile_runs.py::test_a_spec_with_a_field_missing_or_out_of_range_is_one_line'),
+    ("rosbags' per-message decompression is unbounded", 'nac_ros/bags/reader.py',
+     '        _rosbag2_reader.zstd = _BoundedZstd(_rosbag2_reader.zstd)\n',
+     '        pass\n',
+     'test/test_hostile_bags.py::test_a_bag_compressed_per_message_is_decompressed_within_bounds'),
 ]
 
 
