@@ -7,6 +7,12 @@ file (``os.replace``), so a crash mid-write leaves the previous checkpoint intac
 ``torch.load(weights_only=True)`` — no arbitrary pickled objects.
 
 The replay buffer is saved separately (``ReplayBuffer.save``, an .npz) because it can be gigabytes.
+
+Untrusted files. What a user passes as a checkpoint is sniffed before torch sees it
+(:func:`checkpoint_problem`: a folder, JSON, CSV, a replay .npz, an exported model get one line
+saying what to pass instead), and torch's refusal of a pickled object is never passed on (its text
+advises ``weights_only=False``). A file a checkpoint names (its replay) is confined to the
+checkpoint's folder (:func:`run_file`).
 """
 from __future__ import annotations
 

@@ -12,7 +12,11 @@ Run directory layout (``out_dir``): ``config.json``, ``metrics.csv``, ``tb/`` (T
 with) and ``policy.pt`` (network only).
 Checkpoints are written atomically every ``checkpoint_interval`` updates while pretraining and at the
 first episode end after every ``checkpoint_interval`` env steps while finetuning, and at the end of each
-phase; :meth:`Learner.resume` continues a run from its last checkpoint.
+phase; :meth:`Learner.resume` continues a run from its last checkpoint. A checkpoint and its replay
+file carry one random token (``replay_token``), checked on resume: a replay of another run or of
+another checkpoint is refused whatever its name and slot count (checkpoints from before the token:
+name and slot count alone). The replay file a checkpoint names is confined to its folder
+(:func:`replay_file_of`).
 """
 from __future__ import annotations
 
