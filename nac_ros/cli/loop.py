@@ -92,10 +92,10 @@ def check(args: argparse.Namespace) -> str | None:
     if args.mode == "drive":
         if not args.checkpoint.exists():
             return f"--checkpoint {args.checkpoint}: no such file (train one with nac-train)"
-        if args.checkpoint.suffix != ".onnx" and (problem := checkpoint_problem(args.checkpoint)):
-            return f"--checkpoint: {problem}"  # a folder, results.json, a replay file: what to pass instead
         if args.record is not None and args.record.exists():
             return f"--record {args.record} already exists; refusing to overwrite it"
+        if args.checkpoint.suffix != ".onnx" and (problem := checkpoint_problem(args.checkpoint)):
+            return f"--checkpoint: {problem}"  # a folder, results.json, a replay file: what to pass instead
         if args.learn and not (args.checkpoint.parent / "checkpoint.pt").is_file() and not (
                 args.learn_dir is not None and (args.learn_dir / "checkpoint.pt").is_file()):
             return (f"--learn: no checkpoint.pt beside {args.checkpoint} (learning starts from a nac-train run's "
