@@ -32,8 +32,9 @@ RLE_BLOCK = 128 * 1024  # what one 4-byte zstd RLE block expands to
 # nac-train on a hostile bag may use this much more than on a missing path (its start-up: Python,
 # numpy, torch: ~280 MB) beyond 4x the bag's size: what the reader builds before it meets the bad chunk
 # (rosbags' type store, the chunks read before it, their frames). Measured: +1 to +4 MiB when the
-# refusal comes from the index, +25 MiB for the chunk found out while decompressing (2 MiB bag, pixels);
-# the 2 GiB the bombs expand to would be 30x this.
+# refusal comes from the index, +25 MiB for the chunk found out while decompressing: it is the 26th of
+# 27, and the 25 good ones before it give 27 MB of 84x84 frames (frames compress 17:1 in the bag), the
+# reader's real output; the 2 GiB the bombs expand to would be 30x the slack.
 SLACK_BYTES = 64 << 20
 
 
