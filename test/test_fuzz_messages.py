@@ -348,21 +348,27 @@ def test_the_gate_acts_on_a_fresh_observation_after_any_sequence_of_stamps(event
 
 
 # --- policy_node's real callbacks, in this process ------------------------------------------------------
-@pytest.fixture(scope="module")
-def pixel_checkpoint(tmp_path_factory):
-    """An untrained Nature-CNN policy (policy.pt): what it decides does not matter here, that it decides does."""
+def untrained_pixel_policy(folder):
+    """An untrained Nature-CNN policy (``folder/policy.pt``): what it decides does not matter here, that it
+    decides does."""
     from nac_ros.learning.config import LearnerConfig
     from nac_ros.learning.learner import Learner
     from nac_ros.learning.policy import save_policy
     from sim.env import TrackEnv
 
-    path = tmp_path_factory.mktemp("pixels") / "policy.pt"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "policy.pt"
     env = TrackEnv(obs_mode="pixels")
     cfg = LearnerConfig(method="nac", network="cnn", progress=False, tensorboard=False)
     learner = Learner(cfg, env.observation_space, 9)
     save_policy(path, learner.q_net, learner.net_kwargs, cfg)
     env.close()
     return path
+
+
+@pytest.fixture(scope="module")
+def pixel_checkpoint(tmp_path_factory):
+    return untrained_pixel_policy(tmp_path_factory.mktemp("pixels"))
 
 
 class LiveCallbacks:
