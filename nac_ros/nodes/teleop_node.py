@@ -32,7 +32,7 @@ from rclpy.node import Node
 from std_msgs.msg import String, UInt8
 
 from nac_ros.bags import topics
-from nac_ros.bags.schema import RecordError, parse_step_record
+from nac_ros.bags.schema import RecordError, odometry_pose, parse_step_record
 from nac_ros.nodes.common import NodeConfigError, run_node
 from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.qos import profile
@@ -105,7 +105,11 @@ class TeleopNode(Node):
         sys.stdout.flush()
 
     def _on_odom(self, msg: Odometry) -> None:
-        self.measured_speed = msg.twist.twist.linear.x
+        q, pos, twist = msg.pose.pose.orientation, msg.pose.pose.position, msg.twist.twist
+        try:  # untrusted: a speed of 1e308 or NaN is not shown (the status line keeps the last good one)
+            self.measured_speed = odometry_pose(pos.x, pos.y, q.x, q.y, q.z, q.w, twist.linear.x, twist.angular.z)[3]
+        except RecordError as exc:
+            self.get_logger().warn(f"dropping odometry: {exc}", throttle_duration_sec=10.0)
 
     def _on_episode_step(self, msg: String) -> None:
         try:
