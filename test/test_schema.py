@@ -108,3 +108,11 @@ def test_odometry_within_bounds_gives_the_pose():
     s = math.sin(0.25)
     assert odometry_pose(3.0, -5.4, 0.0, 0.0, s, math.cos(0.25), 1.5, 0.2) == pytest.approx((3.0, -5.4, 0.5, 1.5))
     assert odometry_pose(0, 0, 0, 0, 0, 1.004, 0)[2] == 0.0  # within tf2's normalisation tolerance
+
+
+@pytest.mark.parametrize("field", ["episode", "action", "reward", "terminated", "behaviour_prob", "mistake"])
+def test_a_refused_field_is_shown_short_whatever_it_holds(field):
+    """Found by the fuzzing (test_fuzz_messages.py): a field holding a 60 KB array was echoed whole."""
+    with pytest.raises(RecordError) as err:
+        parse_step_record(json.dumps(GOOD | {field: [1.5] * 12_000}))
+    assert f"'{field}'" in str(err.value) and "(60000 characters)" in str(err.value) and len(str(err.value)) < 200
