@@ -38,7 +38,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 DESCRIPTION_FORMAT = "nac_ros.track/1"
-TEXTURE_VERSION = 1  # bump when ground_texture() changes, so cached PNGs are not reused
+TEXTURE_VERSION = 2  # bump when ground_texture() changes, so cached PNGs are not reused (2: the pixel cap)
 INNER_LANE, OUTER_LANE = 0, 1
 _RAY_CHUNK = 256  # poses per block of Track.ray_distances_batch: its temporaries stay in cache (fastest)
 
