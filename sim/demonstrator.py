@@ -89,7 +89,7 @@ class ScriptedExpert:
         cfg = track.config
         v_max = actions.MAX_SPEED * self.episode_style["speed_scale"]
         v_turn = min(v_max, math.sqrt(self.episode_style["lateral_accel"] * (cfg.radius - offset_target)))
-        dist = np.maximum(_distance_to_turn(track, s) - 0.5, 0.0)
+        dist = np.maximum(track.distance_to_turn(s) - 0.5, 0.0)
         return np.minimum(v_max, np.sqrt(v_turn ** 2 + 2 * PLANNED_BRAKE * dist))
 
     def scores(self, env) -> np.ndarray:
@@ -207,18 +207,6 @@ def target_lane(track: Track, x: float, y: float, speed: float, lookahead_time: 
     if nearest_block[q.lane] < math.inf and nearest_block[other] > nearest_block[q.lane]:
         return other
     return q.lane
-
-
-def _distance_to_turn(track: Track, s: np.ndarray) -> np.ndarray:
-    """Arc length from ``s`` to the start of the next turn (0 inside a turn); vectorised."""
-    cfg = track.config
-    L2, R = cfg.straight_length / 2, cfg.radius
-    s = np.mod(s, track.length)
-    t1, t2 = L2, 3 * L2 + math.pi * R  # the turns start here ...
-    e1, e2 = L2 + math.pi * R, 3 * L2 + 2 * math.pi * R  # ... and end here
-    in_turn = ((s >= t1) & (s < e1)) | ((s >= t2) & (s < e2))
-    ahead = np.where(s < t1, t1 - s, np.where(s < t2, t2 - s, track.length - s + t1))
-    return np.where(in_turn, 0.0, ahead)
 
 
 def _hits_obstacle(track: Track, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from sim import actions
-from sim.track import Track
+from sim.track import INNER_LANE, OUTER_LANE, Track
 
 RAY_ANGLES_DEG = (-90.0, -45.0, -20.0, 0.0, 20.0, 45.0, 90.0)  # relative to the car heading, + = left
 RAY_RANGE = 10.0  # m; a ray that hits nothing reads 1.0
@@ -25,9 +25,17 @@ STATE_FIELDS = (
     "speed_setpoint",  # current Twist linear.x set-point / MAX_SPEED
     "curvature_ahead",  # road curvature × radius, CURVATURE_LOOKAHEAD m ahead (0 straight, 1 turn)
     *(f"ray_{'m' if a < 0 else 'p' if a > 0 else ''}{abs(int(a))}" for a in RAY_ANGLES_DEG),  # range / RAY_RANGE
+    # the road ahead, from the track description as a driver who knows the track sees it (rays see little
+    # of an obstacle beyond a turn or in the other lane; a behaviour-cloned policy crashed in 19 of 20
+    # episodes without these and in 0 of 20 with them: docs/LEARNING.md, "What the state carries")
+    "obstacle_own_lane",  # road distance to the next obstacle in the car's nearest lane / ROAD_AHEAD (1: none)
+    "obstacle_other_lane",  # ... in the other lane
+    "turn_ahead",  # road distance to the start of the next turn / ROAD_AHEAD (0 in a turn, 1: farther)
+    "inner_lane",  # +1 when the nearest lane is the inner one, -1 the outer
 )
-STATE_LOW = np.array([-2, -1, -1, -1, 0, -2] + [0] * len(RAY_ANGLES_DEG), dtype=np.float32)
-STATE_HIGH = np.array([2, 1, 1, 2, 1, 2] + [1] * len(RAY_ANGLES_DEG), dtype=np.float32)
+ROAD_AHEAD = 15.0  # m of road ahead that the last four fields see
+STATE_LOW = np.array([-2, -1, -1, -1, 0, -2] + [0] * len(RAY_ANGLES_DEG) + [0, 0, 0, -1], dtype=np.float32)
+STATE_HIGH = np.array([2, 1, 1, 2, 1, 2] + [1] * len(RAY_ANGLES_DEG) + [1, 1, 1, 1], dtype=np.float32)
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
@@ -59,7 +67,14 @@ def state_observations(track: Track, x, y, yaw, speed, speed_setpoint=0.0) -> np
     v[:, 3] = speed / actions.MAX_SPEED
     v[:, 4] = speed_setpoint / actions.MAX_SPEED
     v[:, 5] = track.curvature_batch(x_ahead) * track.config.radius  # frame(pose_at(s_ahead)).curvature
-    v[:, 6:] = track.ray_distances_batch(x, y, yaw, _RAY_ANGLES, RAY_RANGE) / RAY_RANGE
+    rays = 6 + len(RAY_ANGLES_DEG)
+    v[:, 6:rays] = track.ray_distances_batch(x, y, yaw, _RAY_ANGLES, RAY_RANGE) / RAY_RANGE
+    lane = np.asarray(q.lane)
+    v[:, rays] = track.obstacle_ahead(q.progress_s, lane, ROAD_AHEAD) / ROAD_AHEAD
+    v[:, rays + 1] = track.obstacle_ahead(q.progress_s, np.where(lane == INNER_LANE, OUTER_LANE, INNER_LANE),
+                                          ROAD_AHEAD) / ROAD_AHEAD
+    v[:, rays + 2] = np.minimum(track.distance_to_turn(q.progress_s), ROAD_AHEAD) / ROAD_AHEAD
+    v[:, rays + 3] = np.where(lane == INNER_LANE, 1.0, -1.0)
     return np.clip(v, STATE_LOW, STATE_HIGH, out=v)
 
 

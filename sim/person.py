@@ -120,14 +120,8 @@ class PersonDriver:
             return 0.0
         v = self.style.cruise_speed
         if self.style.turn_lateral_accel is not None:  # slow for the turns: v² = v_turn² + 2·b·distance
-            cfg = track.config
-            s = track.frame(x, y).s % track.length
-            L2, R = cfg.straight_length / 2, cfg.radius
-            starts = (L2, 3 * L2 + math.pi * R)
-            ends = (L2 + math.pi * R, 3 * L2 + 2 * math.pi * R)
-            in_turn = any(a <= s < b for a, b in zip(starts, ends))
-            ahead = 0.0 if in_turn else min((a - s) % track.length for a in starts)
-            v_turn = math.sqrt(self.style.turn_lateral_accel * (R - cfg.lane_width / 2))
+            ahead = float(track.distance_to_turn(track.frame(x, y).s))
+            v_turn = math.sqrt(self.style.turn_lateral_accel * (track.config.radius - track.config.lane_width / 2))
             v = min(v, math.sqrt(v_turn ** 2 + 2 * 1.5 * max(ahead - 1.0, 0.0)))
         return v
 

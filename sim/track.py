@@ -439,6 +439,28 @@ class Track:
     def on_road(self, x: float, y: float) -> bool:
         return self.query(x, y, 0.0).on_road
 
+    def distance_to_turn(self, s) -> np.ndarray:
+        """Arc length from ``s`` to the start of the next turn (0 inside a turn); vectorised."""
+        cfg = self.config
+        L2, R = cfg.straight_length / 2, cfg.radius
+        s = np.mod(np.asarray(s, dtype=float), self.length)
+        t1, t2 = L2, 3 * L2 + math.pi * R  # the turns start here ...
+        e1, e2 = L2 + math.pi * R, 3 * L2 + 2 * math.pi * R  # ... and end here
+        in_turn = ((s >= t1) & (s < e1)) | ((s >= t2) & (s < e2))
+        ahead = np.where(s < t1, t1 - s, np.where(s < t2, t2 - s, self.length - s + t1))
+        return np.where(in_turn, 0.0, ahead)
+
+    def obstacle_ahead(self, s, lane, within: float) -> np.ndarray:
+        """Arc length from ``s`` to the nearest obstacle of ``lane`` ahead (0 while the car is still
+        alongside one), ``within`` if none is closer; vectorised over ``s`` and ``lane``."""
+        s, lane = np.broadcast_arrays(np.asarray(s, dtype=float), np.asarray(lane))
+        out = np.full(s.shape, float(within))
+        for ob in self.obstacles:
+            ds = np.mod(ob.s - s + self.length / 2, self.length) - self.length / 2  # arc_delta(s, ob.s)
+            near = (lane == ob.lane) & (ds >= -(ob.length / 2 + 0.1)) & (ds < out)
+            out = np.where(near, np.maximum(ds, 0.0), out)
+        return out
+
     def arc_delta(self, s_from: float, s_to: float) -> float:
         """Signed arc-length change from ``s_from`` to ``s_to``, wrapped to (−length/2, length/2]."""
         ds = (s_to - s_from) % self.length

@@ -15,6 +15,7 @@ from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_st
 from nac_ros.bags import reader as R
 from nac_ros.bags import topics
 from nac_ros.bags.reader import read_bags
+from sim.observation import STATE_FIELDS
 from nac_ros.nodes.recorder_node import MATCHED_LINE
 
 # What the recorder must hear before its bag can hold a transition in both observation modes.
@@ -54,7 +55,7 @@ def check_trains(bag) -> dict:
     for data in (pixels, state):
         assert set(data.dropped) <= {R.DROP_START, R.DROP_END, R.DROP_LOST}
         assert data.transitions + sum(data.dropped.values()) == records_in(bag)
-    assert pixels.obs_shape == (84, 84) and state.obs_shape == (13,)
+    assert pixels.obs_shape == (84, 84) and state.obs_shape == (len(STATE_FIELDS),)
     assert all(len(ep.observations) == len(ep) + 1 for ep in pixels.episodes)
     return pixels.dropped
 

@@ -21,6 +21,7 @@ from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.experiments.grid import Cell, Experiment, Grid
 from nac_ros.learning.evaluate import mean_ci, t95  # noqa: F401  (t95: part of this module's interface)
 from nac_ros.learning.runlog import read_csv
+from sim.observation import STATE_FIELDS
 
 def fmt_ci(values: list[float]) -> str:
     m, h = mean_ci(values)
@@ -53,7 +54,8 @@ def keep_cell(keep: Path, cell: Cell, cell_dir: Path) -> Path:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=Path(__file__).parent).stdout.strip()
     record = json.loads((cell_dir / "cell.json").read_text()) if (cell_dir / "cell.json").exists() else {}
-    summary = {"cell": json.loads(json.dumps(dataclasses.asdict(cell))), "commit": commit or None,
+    summary = {"cell": json.loads(json.dumps(dataclasses.asdict(cell))), "state_fields": _state_fields(cell),
+               "commit": commit or None,
                "command": record.get("command"), "wall_s": record.get("wall_s"), "finished": record.get("finished"),
                "config": json.loads((cell_dir / "config.json").read_text()),
                "results": json.loads((cell_dir / "results.json").read_text()),
@@ -67,13 +69,19 @@ def keep_cell(keep: Path, cell: Cell, cell_dir: Path) -> Path:
 
 
 def kept_cell(keep: Path, cell: Cell) -> dict | None:
-    """The kept summary of ``cell`` if there is one for exactly this cell (same method, bag, seed, budgets
-    and overrides), else None."""
+    """The kept summary of ``cell`` if there is one for exactly this cell (same method, bag, seed, budgets,
+    overrides and state vector layout), else None."""
     path = keep / "cells" / f"{cell.id}.json"
     if not path.exists():
         return None
     summary = json.loads(path.read_text())
-    return summary if summary.get("cell") == json.loads(json.dumps(dataclasses.asdict(cell))) else None
+    same = (summary.get("cell") == json.loads(json.dumps(dataclasses.asdict(cell)))
+            and summary.get("state_fields") == _state_fields(cell))  # a state of another layout is another cell
+    return summary if same else None
+
+
+def _state_fields(cell: Cell) -> list[str] | None:
+    return list(STATE_FIELDS) if cell.obs == "state" else None
 
 
 def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int, keep: Path | None = None) -> CellResult | None:

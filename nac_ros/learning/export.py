@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from nac_ros.learning.checkpoint import CheckpointError
-from nac_ros.learning.policy import ObservationSpec, Policy, load_policy
+from nac_ros.learning.policy import ObservationSpec, Policy, check_state_dim, load_policy
 from sim import actions
 from sim.observation import STATE_FIELDS
 
@@ -304,5 +304,10 @@ def load_onnx_policy(model_path: str | Path, seed: int = 0, threads: int = 1) ->
     want = ([spec.frame_stack, spec.image_size, spec.image_size] if spec.mode == "pixels" else [spec.state_dim])
     if list(inputs[name].shape[1:]) != want:
         raise ExportError(f"{model_path}: input shape {inputs[name].shape} does not match the spec's {want}")
+    if spec.mode == "state":
+        try:
+            check_state_dim(model_path, spec.state_dim)
+        except CheckpointError as exc:
+            raise ExportError(str(exc)) from None
     net = OnnxQNet(session, name, doc["output"]["name"])
     return Policy(net, float(doc["policy"]["alpha"]), spec, seed), doc

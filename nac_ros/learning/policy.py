@@ -17,6 +17,7 @@ from nac_ros.learning import checkpoint as ckpt
 from nac_ros.learning.config import LearnerConfig, config_from_dict
 from nac_ros.learning.nets import q_network_from_kwargs
 from nac_ros.learning.targets import soft_policy
+from sim.observation import STATE_FIELDS
 
 CHECKPOINT_FORMAT = 1  # of policy.pt and the learner's checkpoint.pt
 
@@ -40,6 +41,15 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Learn
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # RuntimeError: weights of other shapes
         raise ckpt.CheckpointError(f"{path} is not a usable nac_ros policy: {ckpt.one_line(exc)}") from exc
     return net.eval(), cfg
+
+
+def check_state_dim(path, state_dim: int) -> None:
+    """A state policy reads the state vector this version computes (sim.observation.STATE_FIELDS); one
+    trained on another layout (13 fields before the road-ahead ones) is refused in one line."""
+    if state_dim != len(STATE_FIELDS):
+        raise ckpt.CheckpointError(
+            f"{path} was trained on a {state_dim}-field state vector; this nac_ros computes {len(STATE_FIELDS)} "
+            f"fields (sim/observation.py STATE_FIELDS, the road ahead added): retrain it with nac-train")
 
 
 class FrameStacker:
@@ -102,6 +112,7 @@ class Policy:
             spec = ObservationSpec("pixels", int(q_net.n_frames), int(q_net.size), None, cfg.image_fit)
         elif cfg.network == "mlp":
             spec = ObservationSpec("state", 1, None, int(q_net.obs_dim))
+            check_state_dim(path, spec.state_dim)
         else:
             raise ValueError(f"{path}: a {cfg.network!r} policy cannot drive the car (needs 'cnn' or 'mlp')")
         return cls(q_net, cfg.alpha, spec, seed)
