@@ -373,7 +373,7 @@ def pixel_checkpoint(tmp_path_factory):
 
 class LiveCallbacks:
     """A real PolicyNode in this process (own rclpy context, nothing listening): its subscription callbacks
-    are called straight with fuzzed messages; ``acted`` counts the commands it really publishes."""
+    are called straight with fuzzed messages; ``acted`` lists the stamps of the commands it really publishes."""
 
     def __init__(self, checkpoint, **parameters):
         import rclpy
@@ -386,11 +386,11 @@ class LiveCallbacks:
         overrides = [Parameter("checkpoint", value=str(checkpoint)), Parameter("wait_for_subscribers", value=0)]
         overrides += [Parameter(k, value=v) for k, v in parameters.items()]
         self.node = PolicyNode(context=self.context, parameter_overrides=overrides)
-        self.acted = 0
+        self.acted: list[int] = []
         act = self.node._act
 
-        def counted(obs, stamp):  # the real publish, counted
-            self.acted += 1
+        def counted(obs, stamp):  # the real publish, noted
+            self.acted.append(stamp)
             act(obs, stamp)
 
         self.node._act = counted
@@ -404,13 +404,14 @@ class LiveCallbacks:
         return divmod(self.clock, 1_000_000_000)
 
     def probe_acts(self, observe) -> bool:
-        """A well-formed observation after the hostile ones is acted on (released by the gate's timeout)."""
-        before = self.acted
-        observe(self.next_stamp())
-        self.node.gate.timeout_ns = 0  # no record will explain it in this test: act at once
+        """A well-formed observation after the hostile ones is acted on, once (released by the gate's
+        timeout, with any hostile but valid one still waiting before it)."""
+        stamp = self.next_stamp()
+        observe(stamp)
+        self.node.gate.timeout_ns = -1  # no record will explain it in this test: act at once
         self.node._release()
         self.node.gate.timeout_ns = 500_000_000
-        return self.acted == before + 1
+        return self.acted.count(stamp[0] * 1_000_000_000 + stamp[1]) == 1
 
     def close(self):
         import rclpy
