@@ -35,8 +35,8 @@ Twist semantics (set-point 0..MAX_SPEED, yaw rate ±YAW_RATE, sim/actions.py) is
 counted (``DemoDataset.clamped``, a line of the summary), not the bag refused: another sim may record
 the raw command (5000 m/s), and a sim tracks the set-point it clamps, which is what the reader derives
 from ``linear_x`` anyway; the action comes from the record. Non-finite values are refused, naming the
-message, as are odometry beyond ±MAX_ODOM_ABS, rewards beyond the schema's bound, action indices
-beyond 8.
+message, as are odometry outside ``schema.odometry_pose``'s physical bounds, rewards beyond the
+schema's bound and action indices beyond 8.
 
 Memory. Each frame is decoded once, straight into one array preallocated for all the bags of a read
 (one row per camera message, from the bags' metadata; the rows of re-sent frames are never touched,
@@ -71,9 +71,9 @@ from rosbags.typesys import Stores, get_typestore
 from nac_ros.bags import limits, topics
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, ImageFormatError, check_fit, convert_message, image_format
 from nac_ros.bags.schema import (MAX_ABS_REWARD, MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError,
-                                 check_step_record, parse_json, stamp_ns)
+                                 check_step_record, odometry_pose, parse_json, stamp_ns)
 from sim import actions
-from sim.observation import state_observations, yaw_from_quaternion
+from sim.observation import state_observations
 from sim.episode import Episode
 from sim.reward import REWARD_KINDS, compute_reward
 from sim.track import Track
@@ -82,7 +82,6 @@ OBS_MODES = ("pixels", "state")
 REWARD_SOURCES = ("bag", *REWARD_KINDS)
 RESET_JUMP_M = 1.0
 ACTION_MATCH_NS = 50_000_000
-MAX_ODOM_ABS = 1e6  # m, m/s: a thousand km from the origin, where no track lies; beyond, the state's geometry overflows
 # Why a Twist value was clamped (DemoDataset.clamped counts them; module docstring, "Twist")
 CLAMP_LINEAR = f"linear_x out of 0..{actions.MAX_SPEED:g} m/s"
 CLAMP_ANGULAR = f"angular_z out of ±{actions.YAW_RATE:g} rad/s"
@@ -493,13 +492,11 @@ class _Decoded:
     def add_odom(self, path: Path, topic: str, msg, t: int) -> None:
         stamp = stamp_ns(msg.header)
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        for name, v in (("pose.position.x", p.x), ("pose.position.y", p.y), ("orientation.x", q.x),
-                        ("orientation.y", q.y), ("orientation.z", q.z), ("orientation.w", q.w),
-                        ("twist.linear.x", msg.twist.twist.linear.x)):
-            if not abs(v) <= MAX_ODOM_ABS:  # NaN fails too
-                raise BagError(f"{path}: {topic} message at {t} ns: {name} is {v!r}, not a number within "
-                               f"±{MAX_ODOM_ABS:g}")
-        self.odoms.setdefault(stamp, _Odom(p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w), msg.twist.twist.linear.x))
+        try:  # the one rule for untrusted odometry (the nodes apply it too)
+            pose = odometry_pose(p.x, p.y, q.x, q.y, q.z, q.w, msg.twist.twist.linear.x, msg.twist.twist.angular.z)
+        except RecordError as exc:
+            raise BagError(f"{path}: {topic} message at {t} ns: {exc}") from None
+        self.odoms.setdefault(stamp, _Odom(*pose))
         if self.arrivals is not None:
             self.arrivals.append((t, "obs_odom", stamp))
 
