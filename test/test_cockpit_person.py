@@ -25,7 +25,9 @@ def cockpit(tmp_path):
         pytest.skip(str(exc))
     env = ros_env()
     logs = {name: tmp_path / f"{name}.log" for name in ("sim", "cockpit")}
-    procs = {"sim": start_node("sim_node", "mode:=realtime", "seed:=0", env=env, log=logs["sim"]),
+    # episodes of 25 steps: a 60-step recording must drive on through episode ends (the car restarts at
+    # rest, where the real-time sim waits for the driver to accelerate again)
+    procs = {"sim": start_node("sim_node", "mode:=realtime", "seed:=0", "time_limit:=25", env=env, log=logs["sim"]),
              "cockpit": start_node("cockpit_node", "port:=0", f"bag_dir:={tmp_path / 'bags'}", env=env,
                                    log=logs["cockpit"])}
     try:
@@ -50,7 +52,7 @@ def test_the_person_driver_records_through_the_cockpit_and_the_bag_trains(cockpi
     assert not list(cockpit["bags"].glob("teleop-*"))  # moved to --out, not left in the cockpit's folder
     data = read_bags([out], obs="state")
     acts = np.concatenate([ep.actions for ep in data.episodes])
-    assert data.transitions >= 50
+    assert data.transitions >= 50 and len(data.episodes) >= 2  # drove on after an episode ended
     steer = np.array([actions.decompose(int(a))[0] for a in acts])
     throttle = np.array([actions.decompose(int(a))[1] for a in acts])
     assert (throttle == 0).any() and (steer != 1).any()  # it sped up and steered

@@ -72,9 +72,13 @@ def test_refuses_what_it_cannot_start(tmp_path):
 
 
 def test_a_node_that_fails_to_start_stops_the_loop(tmp_path):
-    """A checkpoint that is not a policy: policy_node exits 2, nac-loop says so and stops the sim."""
+    """A checkpoint file that is not a policy (a torch file without a network; nac-loop's own check of the
+    file's kind passes it, so the node is the one to refuse it): policy_node exits 2, nac-loop says so
+    and stops the sim."""
+    import torch
+
     bad = tmp_path / "bad.pt"
-    bad.write_bytes(b"not a checkpoint")
+    torch.save({"format": 1}, bad)
     log = tmp_path / "loop.log"
     loop = start_loop(["drive", "--checkpoint", bad, "--no-cockpit"], log)
     rc = loop.wait(180)

@@ -280,8 +280,8 @@ def test_a_crash_between_the_replay_and_its_checkpoint_resumes_the_old_pair(tmp_
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     paired = ReplayBuffer.load(run / state["replay_file"])
     newer = ReplayBuffer.load(run / state["replay_file"])
-    newer.start_episode(np.zeros(13, np.float32))  # one step more, as the next checkpoint's would be
-    newer.add(0, 0.0, np.zeros(13, np.float32), False, False)
+    newer.start_episode(np.zeros(newer.obs_shape, np.float32))  # one step more, as the next checkpoint's would be
+    newer.add(0, 0.0, np.zeros(newer.obs_shape, np.float32), False, False)
     newer.save(run / "replay-9999999999.npz")  # ... killed here, before checkpoint.pt was replaced
     from nac_ros.learning.learner import Learner
     from sim.env import TrackEnv

@@ -35,7 +35,7 @@ PERIOD_S = 0.2  # the real-time sim's control period (5 Hz)
 STILL_SPEED = 0.05  # m/s: below it the real-time sim waits unless told to accelerate
 READY = "window.cockpit && cockpit.connected && cockpit.track !== null && cockpit.state && cockpit.state.odom"
 STEP = "cockpit.state && [cockpit.state.episode.episode, cockpit.state.episode.steps, cockpit.state.odom, " \
-       "cockpit.state.recording]"
+       "cockpit.state.recording, cockpit.state.episode.episodes_ended]"
 
 
 class CockpitDriveError(RuntimeError):
@@ -106,10 +106,16 @@ def _record(page, driver: PersonDriver, track: Track, out: Path, transitions: in
     seen, setpoint, episodes, steps, t0, recording = None, 0.0, set(), 0, time.monotonic(), None
     last_step_at = decided_at = time.monotonic()
     driver.reset(None)
+    ended = None  # episodes the page has seen end (a crash, the time limit, a reset)
     try:
         while steps < transitions:
-            episode, n, odom, recording = page.evaluate(STEP)
+            episode, n, odom, recording, ends = page.evaluate(STEP)
             now = time.monotonic()
+            if ends != ended:  # an episode ended: the sim starts the next one at rest, set-point 0
+                if ended is not None:
+                    driver.reset(None)
+                    setpoint = 0.0
+                ended = ends
             if (episode, n) == seen or episode is None:
                 # the real-time sim does not step while the car stands still and nobody accelerates: a
                 # person waiting there still acts as time goes by, once a period
@@ -119,9 +125,6 @@ def _record(page, driver: PersonDriver, track: Track, out: Path, transitions: in
                     time.sleep(POLL_S)
                     continue
             else:
-                if seen is not None and episode != seen[0]:  # a new episode: the car at rest, set-point 0
-                    driver.reset(None)
-                    setpoint = 0.0
                 episodes.add(episode)
                 seen, last_step_at = (episode, n), now
                 steps = recording["steps"] if recording else steps
