@@ -310,7 +310,9 @@ def driving_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
         keep = (v not in ("default", "bc") and base is not None and s["complete"] and base["complete"]
                 and s["final"] - base["final"] >= KEEP_GAIN and s["after_demos"] >= base["after_demos"] - KEEP_DEMOS_LOSS)
         kept += [v] if keep else []
-        lines.append(f"| {v} | {s['after_demos']:.3f} | {s['final']:.3f} | {s['crash_share']:.0%} | {s['length']:.0f} "
+        shown = {k: "–" if math.isnan(s[k]) else fmt.format(s[k]) for k, fmt in
+                 (("after_demos", "{:.3f}"), ("final", "{:.3f}"), ("crash_share", "{:.0%}"), ("length", "{:.0f}"))}
+        lines.append(f"| {v} | {shown['after_demos']} | {shown['final']} | {shown['crash_share']} | {shown['length']} "
                      f"| {s['done']}/{s['total']} | {'yes' if keep else ''} |")
     if not all(s["complete"] for s in scores.values()):
         missing = sum(s["total"] - s["done"] for s in scores.values())
