@@ -649,7 +649,7 @@ def _setpoint_before(record: dict) -> float:
     starts mid-episode, where the command before it is not in the bag): exact except at the clamps."""
     _, throttle = actions.decompose(int(record["action"]))
     before = float(record["linear_x"]) - (1 - throttle) * actions.SPEED_STEP  # throttle 0 = +1 step, 2 = -1
-    return min(max(before, 0.0), actions.MAX_SPEED)
+    return actions.clamp_speed_setpoint(before)
 
 
 # Why a step record was dropped (DemoDataset.dropped counts them): its observation before or after the
@@ -726,7 +726,7 @@ def _lossless_episode(ctx: _Context, steps: list[dict]) -> Episode:
             a = int(r["action"])
             if not 0 <= a < actions.NUM_ACTIONS:
                 raise BagError(f"{ctx.path}: episode {r['episode']} step {r['step']}: action {a} is not 0..8")
-            setpoint = min(max(float(r["linear_x"]), 0.0), actions.MAX_SPEED)
+            setpoint = actions.clamp_speed_setpoint(r["linear_x"])
             obs.append(ctx.observation(int(r["next_obs_stamp_ns"]), setpoint))
             acts.append(a)
             rews.append(float(r["reward"]) if ctx.reward == "bag" else
@@ -764,7 +764,7 @@ def _by_arrival(ctx: _Context, arrivals: list[tuple[int, str, object]]) -> list[
             ep.open(ctx.observation(arrivals[latest][2], 0.0), arrivals[latest][2])
         action, linear_x = _command_action(twist, action, ep.prev_linear)
         ep.prev_linear = linear_x
-        next_obs = ctx.observation(arrivals[nxt][2], min(max(float(linear_x), 0.0), actions.MAX_SPEED))
+        next_obs = ctx.observation(arrivals[nxt][2], actions.clamp_speed_setpoint(linear_x))
         ep.add(nxt, next_obs, action, _arrival_reward(ctx, index, pos, hi, nxt), arrivals[nxt][2])
     ep.close()
     return ep.episodes

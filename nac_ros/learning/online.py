@@ -296,7 +296,7 @@ class OnlineLearner:
             self._send(rec, before, after, step0)
 
     def _send(self, rec: dict, before: int, after: int, step0: bool) -> None:
-        setpoint = min(max(float(rec["linear_x"]), 0.0), actions.MAX_SPEED)  # the bag reader's rule
+        setpoint = actions.clamp_speed_setpoint(rec["linear_x"])  # the bag reader's rule
         next_obs = self._observation(after, setpoint)
         terminated, truncated = bool(rec.get("terminated", False)), bool(rec.get("truncated", False))
         action = int(rec["action"])
