@@ -14,7 +14,7 @@ import argparse
 import time
 
 import numpy as np
-import pybullet as p
+from sim.bullet import p
 
 from sim import actions
 from sim.env import CONTROL_HZ, TrackEnv

@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
+from sim.bullet import p
 
 from sim.observation import rgb_to_mono8
 

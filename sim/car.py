@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import pybullet as p
+from sim.bullet import p
 import pybullet_data
 
 from sim.observation import yaw_from_quaternion

@@ -163,6 +163,11 @@ def run_measured(cmd: list[str], *, timeout: float, env: dict[str, str] | None =
         return proc.returncode, out.read().decode(errors="replace"), usage.ru_maxrss * 1024
 
 
+def tmux(*args: str) -> str:
+    """Run one tmux command (the tests' real terminal: keys typed into a program as a person does)."""
+    return subprocess.run(["tmux", *args], check=True, capture_output=True, text=True).stdout
+
+
 def log_has(path: Path, text: str) -> bool:
     """Whether a node's log file exists and contains ``text`` yet."""
     return path.exists() and text.encode() in path.read_bytes()

@@ -243,6 +243,13 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
     assert train.returncode == 0, train.stderr[-3000:]
     results = json.loads((run / "results.json").read_text())
     assert results["demonstrations"]["transitions"] >= 1
+    # The page and nac-train count the same bag: equal, or each says why they differ (issue 29 item 4).
+    assert "nac-train leaves out a step whose observation the bag lacks" in " ".join(page.text_content("#bags-note").split())
+    dropped = re.search(r"dropped (\d+) step records? without", train.stdout)
+    fewer = int(dropped.group(1)) if dropped else 0
+    assert listed["steps"] == results["demonstrations"]["transitions"] + fewer, train.stdout
+    if fewer:
+        assert f"so it shows {fewer} more" in train.stdout, train.stdout
     page.close()
 
 

@@ -164,6 +164,8 @@ def test_learns_against_the_lockstep_sim_checkpoints_on_ctrl_c_and_resumes(tmp_p
         # a periodic checkpoint (every 60 steps, at an episode end) with updates made
         wait_for(lambda: any(u > 0 for _, u in checkpoints(logs["learn1"])), 240, "a checkpoint with updates")
         assert stop(node, timeout=60) == 0, logs["learn1"].read_text()
+        # the line of the last checkpoint comes after /rosout is gone: said plainly, not rclpy's complaint
+        assert "Failed to publish log message to rosout" not in logs["learn1"].read_text()
         steps, updates = checkpoints(logs["learn1"])[-1]  # the one written on Ctrl-C
         assert steps > 40 and updates == steps - 40 + 1, logs["learn1"].read_text()
         state = load_checkpoint(learn_dir / "checkpoint.pt")

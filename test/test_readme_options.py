@@ -16,7 +16,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, Writer
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, tmux, wait_for
 
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
 from sim import actions
@@ -186,10 +186,6 @@ def test_policy_node_sample_true_samples_pi_q(tmp_path, state_policy):
     assert n >= 30 and off == 0, (off, n)
     off, n = disagreements(drive_and_record(tmp_path, state_policy, "true"))
     assert n >= 30 and off >= n // 5, (off, n)
-
-
-def tmux(*args: str) -> str:
-    return subprocess.run(["tmux", *args], check=True, capture_output=True, text=True).stdout
 
 
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux not installed (.ci/run installs it)")

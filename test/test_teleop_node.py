@@ -10,14 +10,10 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from rosgraph import ROOT, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, ros_env, start_node, stop, tmux, wait_for
 from sim import actions
 
 pytestmark = pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux not installed (.ci/run installs it)")
-
-
-def tmux(*args: str) -> str:
-    return subprocess.run(["tmux", *args], check=True, capture_output=True, text=True).stdout
 
 
 def test_keys_drive_actions_and_timeout_returns_to_hold(tmp_path):

@@ -205,7 +205,8 @@ class DemoDataset:
             f"dataset: {len(self.sources)} bag(s), {len(self.returns)} episodes, {self.transitions} transitions, "
             f"obs={self.obs_mode} {self.obs_shape}, reward={self.reward}",
             f"  episode ends: {self.episode_ends}",
-            *([f"  {_dropped_text(self.dropped)}"] if self.dropped else []),
+            *([f"  {_dropped_text(self.dropped)}; the cockpit's bag list counts every step record, so it shows "
+               f"{sum(self.dropped.values())} more"] if self.dropped else []),
             *([f"  {_clamped_text(self.clamped)}"] if self.clamped else []),
             f"  return: mean {ret.mean():.2f}  std {ret.std():.2f}  min {ret.min():.2f}  max {ret.max():.2f}",
             f"  episode length: mean {self.episode_lengths.mean():.1f}",

@@ -20,9 +20,7 @@ from nac_ros.bags.reader import BagError, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.d3rlpy_peer import INSTALL_HINT, PEER_METHODS, have_d3rlpy
 from nac_ros.learning.config import TRAIN_PRESETS, train_preset
-from nac_ros.learning.evaluate import evaluate
 from nac_ros.learning.runlog import RunLogger
-from sim.env import TrackEnv
 
 PROG = "nac-d3rlpy"
 
@@ -54,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail(PROG, str(exc))
     if data.track_description is None:
         return fail(PROG, f"{args.bag[0]}: no track description: the track to evaluate on is unknown")
+    from sim.env import TrackEnv  # PyBullet after the argument and bag checks
+
     try:
         reward_kind = data.track_description.get("reward", {}).get("kind", "lane")
         eval_env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     demo_returns = list(data.returns)
     n_transitions = data.transitions
     from nac_ros.experiments.d3rlpy_peer import fit_peer  # torch and d3rlpy after the checks
+    from nac_ros.learning.evaluate import evaluate
 
     run = fit_peer(args.algo, cfg, data.episodes, eval_env.action_space.n, progress=cfg.progress)
     logger = RunLogger(args.out, tensorboard=False)

@@ -28,7 +28,7 @@ PROG = "nac-inspect"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from nac_ros.experiments.inspect import FLAG_BELOW, WORST_N
+    from nac_ros.experiments.inspect_files import FLAG_BELOW, WORST_N
 
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -16,18 +16,24 @@ recorders first, so their bags are closed. The nodes' own output is shown prefix
 from __future__ import annotations
 
 import argparse
+import shutil
+import signal
 import time
 from pathlib import Path
 
 from nac_ros.bags import topics
 from nac_ros.cli.common import fail
 from nac_ros.learning.checkpoint import checkpoint_problem
-from nac_ros.nodes.launch import Launcher, NodeSpec, run_until_interrupted
+from nac_ros.nodes.launch import (STOP_SIGNALS, Launcher, NodeSpec, interrupt_on_stop_signals,
+                                  run_until_interrupted)
 
 PROG = "nac-loop"
 READY = {"sim_node": "sim_node ready", "policy_node": "policy_node ready", "cockpit_node": "cockpit at",
          "recorder_node": "recording"}
 START_TIMEOUT_S = 120.0  # a cold start imports torch and PyBullet on a busy machine
+# Chromium-family browsers (the cockpit is tested in Debian's chromium) and Firefox, by their commands.
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "microsoft-edge",
+            "brave-browser", "firefox")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,6 +129,16 @@ def recorder_matched_the_sim(launcher: Launcher, timeout: float) -> str | None:
     return None
 
 
+def browser_hint(port: int) -> str | None:
+    """What to do when this machine has no browser to open the cockpit in (a server, a fresh container);
+    None when one is on PATH."""
+    if any(shutil.which(name) for name in BROWSERS):
+        return None
+    return (f"{PROG}: no web browser on this machine ({', '.join(BROWSERS[:3])}, firefox): install one "
+            f"(Debian/Ubuntu: sudo apt install chromium), or open the page from your own computer through "
+            f"ssh -L {port}:127.0.0.1:{port} <this machine> and http://127.0.0.1:{port}/ there")
+
+
 def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
     """Start the nodes one by one (each must say it is ready), then run until Ctrl-C or a node dies."""
     try:
@@ -143,6 +159,8 @@ def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
         return 130
     if args.mode == "teleop" or not args.no_cockpit:
         launcher.say(f"{PROG} {args.mode}: open http://{args.host}:{args.port}/ in a browser; Ctrl-C stops every node")
+        if (hint := browser_hint(args.port)) is not None:
+            launcher.say(hint)
     else:
         launcher.say(f"{PROG} {args.mode}: the policy drives; Ctrl-C stops every node")
     return run_until_interrupted(launcher)
@@ -154,12 +172,16 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         return fail(PROG, problem)
     launcher = Launcher()
+    interrupt_on_stop_signals()
     try:
         rc = start_and_run(args, launcher)
     finally:
         launcher.say(f"{PROG}: stopping")
+        for sig in STOP_SIGNALS:  # a second Ctrl-C cannot cut a recorder's close short
+            signal.signal(sig, signal.SIG_IGN)
         for name, code in launcher.stop_all():
-            launcher.say(f"{PROG}: {name} stopped (exit {code})")
+            how = "while starting" if code == -signal.SIGTERM else f"(exit {code})"
+            launcher.say(f"{PROG}: {name} stopped {how}")
     return rc
 
 

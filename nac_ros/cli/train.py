@@ -28,13 +28,13 @@ from nac_ros.experiments.figures import plot_learning_curve
 from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.learning.config import (METHODS, TRAIN_PRESETS, LearnerConfig, load_config_json, parse_overrides,
                                      train_preset)
-from nac_ros.learning.evaluate import EvalResult, evaluate
 from nac_ros.learning.runlog import read_csv
-from sim.env import TrackEnv
 
-if TYPE_CHECKING:  # imported in start_learner, after the argument and bag checks
+if TYPE_CHECKING:  # torch and PyBullet load after the argument and bag checks: a typo is refused at once
+    from nac_ros.learning.evaluate import EvalResult
     from nac_ros.learning.learner import Learner
     from nac_ros.learning.replay import ReplayBuffer
+    from sim.env import TrackEnv
 
 PROG = "nac-train"
 ALGO_ALIASES = {"softq": "soft_q", "bc_q": "bc", "pclr": "pcl_r"}
@@ -136,6 +136,8 @@ def bag_topics(args: argparse.Namespace) -> BagTopics:
 def track_envs(args: argparse.Namespace, data: DemoDataset) -> tuple[str, TrackEnv, TrackEnv]:
     """The reward kind and the training and evaluation envs on the track the bags were recorded on;
     KeyError, TypeError or ValueError if their track description cannot be used."""
+    from sim.env import TrackEnv
+
     reward_kind = args.reward if args.reward != "bag" else data.track_description.get("reward", {}).get("kind", "lane")
     env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
     eval_env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
@@ -147,6 +149,7 @@ def vector_envs(data: DemoDataset, obs: str, reward_kind: str, num_envs: int):
     from functools import partial
 
     from nac_ros.learning.vector import make_vector_env
+    from sim.env import TrackEnv
 
     env_fn = partial(TrackEnv.from_description, data.track_description, obs, reward_kind)
     return make_vector_env(env_fn, num_envs), make_vector_env(env_fn, num_envs)
@@ -232,6 +235,8 @@ def print_interrupted(learner: Learner, out: Path) -> None:
 
 def final_evaluation(learner: Learner, eval_env: TrackEnv) -> EvalResult:
     """Greedy episodes on seeds apart from those of the evaluations during training; closes the learner."""
+    from nac_ros.learning.evaluate import evaluate
+
     cfg = learner.cfg
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
                      frame_stack=learner.frame_stack, device=learner.device)

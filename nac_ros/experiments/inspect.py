@@ -35,6 +35,7 @@ from tqdm import tqdm
 from nac_ros.bags.images import ImageFormatError, convert_image
 from nac_ros.bags.reader import DemoDataset
 from nac_ros.bags.schema import stamp_ns
+from nac_ros.experiments.inspect_files import FLAG_BELOW, WORST_N
 from nac_ros.learning.config import LearnerConfig
 from nac_ros.learning.learner import Learner
 from nac_ros.learning.policy import load_policy
@@ -43,9 +44,7 @@ from nac_ros.learning.targets import soft_log_policy
 from sim import actions
 from sim.episode import Episode
 
-FLAG_BELOW = -3.0  # A(s, a) under which a demonstrated step is flagged (return units)
 TOP_FRACTION = 0.10  # precision is measured on this most-suspect share of the steps
-WORST_N = 8
 FRAME_PX = 168  # camera frames in the report are shown at most this wide (nearest-neighbour scaling)
 _BATCH = 2048
 

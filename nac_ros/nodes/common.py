@@ -1,6 +1,7 @@
 """Small helpers every nac_ros node shares: start-up, ``--help``, clean shutdown, clear parameter errors."""
 from __future__ import annotations
 
+import ctypes
 import faulthandler
 import inspect
 import os
@@ -18,6 +19,7 @@ from rclpy.signals import uninstall_signal_handlers
 from rclpy.utilities import remove_ros_args
 
 from nac_ros.nodes.dds import apply_dds_defaults, wants_network
+from nac_ros.nodes.launch import LAUNCHER_PID
 
 HELP_FLAGS = ("-h", "--help")
 
@@ -99,6 +101,33 @@ def spin_until_stopped(node: Node, stop_signals: list[int]) -> None:
         executor.remove_node(node)
 
 
+def info_log(node: Node) -> Callable[[str], None]:
+    """``node``'s info log while its context runs, then a plain line with the node's name: after Ctrl-C
+    rclpy can no longer publish to /rosout and would print "Failed to publish log message to rosout" for
+    each line a closing node says (policy_node's last checkpoint)."""
+    def log(text: str) -> None:
+        if node.context.ok():
+            node.get_logger().info(text)
+        else:
+            print(f"{node.get_name()}: {text}", flush=True)
+
+    return log
+
+
+def stop_with_launcher() -> None:
+    """A node started by nac-loop gets SIGTERM (a clean stop) when the launcher goes, however it goes
+    (Linux prctl PR_SET_PDEATHSIG); if it went already, now. Elsewhere (``ros2 run``): nothing."""
+    launcher = os.environ.get(LAUNCHER_PID, "")
+    if not launcher.isdigit():
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the launcher's own stop is the only one
+        return
+    if os.getppid() != int(launcher):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def run_node(
     make_node: Callable[[], Node],
     args: Sequence[str] | None = None,
@@ -128,6 +157,7 @@ def run_node(
     stop_signals: list[int] = []
     previous = {sig: signal.signal(sig, lambda signum, _frame: stop_signals.append(signum))
                 for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop_with_launcher()
     try:
         rclpy.init(args=ros_args_with_defaults(argv, param_defaults or {}))
     except (RCLError, UnknownROSArgsError) as exc:  # e.g. a malformed `--ros-args -p name:=value`

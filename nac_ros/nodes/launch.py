@@ -5,7 +5,10 @@ one of them dies.
 Each node runs as ``python -m nac_ros.nodes.<name> --ros-args -p k:=v ...`` in a session of its own,
 so a Ctrl-C in the terminal reaches only the launcher, which then stops the nodes in reverse start
 order (a recorder started first records to the end; a cockpit started after the sim closes its
-recording before the sim goes away): SIGINT, then SIGTERM after ``grace_s``, then SIGKILL. DDS stays on this machine: the nodes get the loopback-only Fast DDS profile
+recording before the sim goes away): SIGTERM (run_node's clean stop, and a silent exit for a node still
+importing), then SIGKILL after ``grace_s``. A closed terminal (SIGHUP) stops them the same way, and a
+launcher killed outright takes its nodes along (``LAUNCHER_PID``: each node asks the kernel for a
+SIGTERM when the launcher goes), so no node is left holding the cockpit's port. DDS stays on this machine: the nodes get the loopback-only Fast DDS profile
 (nac_ros/nodes/dds) unless the caller's environment names a profile or sets ``NAC_ROS_DDS=network``
 (then ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to ``LOCALHOST``, as before).
 """
@@ -21,6 +24,10 @@ from dataclasses import dataclass, field
 from typing import IO
 
 from nac_ros.nodes.dds import apply_dds_defaults
+
+# Set in the nodes' environment: the launcher's pid, so that run_node stops the node when it goes.
+LAUNCHER_PID = "NAC_ROS_LAUNCHER_PID"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C, kill, a closed terminal
 
 
 @dataclass
@@ -53,6 +60,7 @@ class Launcher:
         self.out = out
         self.grace_s = grace_s
         self.env = loop_environment(env)
+        self.env[LAUNCHER_PID] = str(os.getpid())
         self.procs: list[tuple[NodeSpec, subprocess.Popen]] = []
         self._lock = threading.Lock()
         self._watchers: list[threading.Thread] = []
@@ -106,7 +114,9 @@ class Launcher:
         return codes
 
     def _stop(self, proc: subprocess.Popen) -> int:
-        for sig, wait_s in ((signal.SIGINT, self.grace_s), (signal.SIGTERM, self.grace_s), (signal.SIGKILL, 5.0)):
+        # SIGTERM, not SIGINT: a node stopped while still importing then exits quietly instead of printing a
+        # KeyboardInterrupt traceback; once run_node runs, both signals are the same clean stop.
+        for sig, wait_s in ((signal.SIGTERM, self.grace_s), (signal.SIGKILL, 5.0)):
             if proc.poll() is not None:
                 break
             try:
@@ -121,12 +131,11 @@ class Launcher:
 
 
 def run_until_interrupted(launcher: Launcher, poll_s: float = 0.2) -> int:
-    """Block until Ctrl-C / SIGTERM (exit 0 after a clean stop) or until a node dies (exit 1)."""
+    """Block until Ctrl-C / SIGTERM / SIGHUP (exit 0 after a clean stop) or until a node dies (exit 1)."""
     stop = threading.Event()
-    # Both signals get a handler of ours: a process started in the background of a non-interactive shell
-    # inherits SIGINT ignored, and Python then never raises KeyboardInterrupt (seen in CI-like runs).
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    previous_int = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    # Every stop signal gets a handler of ours: a process started in the background of a non-interactive
+    # shell inherits SIGINT ignored, and Python then never raises KeyboardInterrupt (seen in CI-like runs).
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in STOP_SIGNALS}
     try:
         while not stop.is_set():
             dead = launcher.exited()
@@ -138,6 +147,16 @@ def run_until_interrupted(launcher: Launcher, poll_s: float = 0.2) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
+
+
+def interrupt_on_stop_signals() -> None:
+    """While the nodes start: SIGTERM and SIGHUP end the start like Ctrl-C (KeyboardInterrupt), so the
+    launcher stops what it started instead of dying and leaving it running."""
+    def interrupt(_signum, _frame):
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, interrupt)

@@ -69,7 +69,7 @@ from std_msgs.msg import String, UInt8
 from nac_ros.bags import topics
 from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, MAX_IMAGE_PIXELS, ImageFormatError, check_fit, convert_message
-from nac_ros.nodes.common import NodeConfigError, run_node
+from nac_ros.nodes.common import NodeConfigError, info_log, run_node
 from nac_ros.nodes.qos import profile
 from nac_ros.learning.policy import Policy
 from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, RecordError, odometry_pose, parse_json, parse_step_record,
@@ -299,7 +299,7 @@ class PolicyNode(Node):
         if lag < 1:
             raise NodeConfigError(f"policy_node: parameter 'max_update_lag' must be >= 1, got {lag}")
         try:
-            return open_online_learner(path, learn_dir, steps, log=self.get_logger().info, max_lag=lag)
+            return open_online_learner(path, learn_dir, steps, log=info_log(self), max_lag=lag)
         except (CheckpointError, ValueError, OSError) as exc:
             raise NodeConfigError(f"policy_node: cannot learn: {exc}") from exc
 
