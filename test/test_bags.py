@@ -4,6 +4,7 @@ import pytest
 
 from nac_ros.bags.reader import BagError, read_bags
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
+from nac_ros.bags.summary import summarize_bag
 from nac_ros.learning.replay import ReplayBuffer
 
 
@@ -238,6 +239,8 @@ def test_steps_without_their_observation_are_dropped_and_counted(demo_bag, tmp_p
     assert data.dropped == {R.DROP_START: 1, R.DROP_LOST: 2, R.DROP_END: 1}
     assert data.transitions == sum(len(e) for e in rollout.state_episodes) - 4
     assert "dropped 4 step records without their observations" in data.summary()
+    assert summarize_bag(cut).steps == data.transitions + 4  # the cockpit's count, and the summary says so:
+    assert "the cockpit's bag list counts every step record, so it shows 4 more" in data.summary()
     assert len(data.episodes) == len(rollout.state_episodes) + 1  # the long episode split in two
     first, last = data.episodes[0], data.episodes[-1]
     assert len(first) == len(eps[0]) - 1 and first.actions.tolist() == eps[0].actions[1:].tolist()  # from step 1

@@ -125,10 +125,33 @@ def test_a_closed_terminal_stops_every_node_and_a_browserless_machine_is_told_wh
         assert len(nodes) == 2, nodes
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)  # the terminal closes
+    assert_gone(nodes, "after their terminal closed")
+    wait_for(lambda: "sim_node stopped" in log.read_text(), 30, "nac-loop's stop")
+    text = log.read_text()  # stopped in order, as on Ctrl-C: the cockpit (its recording) before the sim
+    assert "cockpit_node stopped (exit 0)" in text and "sim_node stopped (exit 0)" in text, text
+
+
+def test_nodes_stop_when_their_launcher_is_killed(tmp_path):
+    """kill -9 of nac-loop (no handler can run): each node still gets SIGTERM from the kernel and stops."""
+    log, port = tmp_path / "loop.log", 20765 + os.getpid() % 1000
+    with open(log, "w") as out:
+        loop = subprocess.Popen([str(BIN / "nac-loop"), "teleop", "--port", str(port), "--bag-dir",
+                                 str(tmp_path / "bags")], cwd=ROOT, env=ros_env(), stdout=out, stderr=out)
+    try:
+        wait_for(lambda: "Ctrl-C stops every node" in log.read_text(), 180, "nac-loop teleop ready")
+        nodes = own_nodes(loop.pid)
+        assert len(nodes) == 2, nodes
+    finally:
+        loop.kill()
+        loop.wait()
+    assert_gone(nodes, "after nac-loop was killed")
+
+
+def assert_gone(nodes: list[int], when: str) -> None:
     deadline = time.monotonic() + 30
     while any(alive(pid) for pid in nodes) and time.monotonic() < deadline:
         time.sleep(0.2)
     left = [pid for pid in nodes if alive(pid)]
     for pid in left:
         os.kill(pid, signal.SIGKILL)
-    assert not left, f"nodes still running after their terminal closed: {left}"
+    assert not left, f"nodes still running {when}: {left}"
