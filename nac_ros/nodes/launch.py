@@ -158,5 +158,6 @@ def interrupt_on_stop_signals() -> None:
     def interrupt(_signum, _frame):
         raise KeyboardInterrupt
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, interrupt)
+    for sig in STOP_SIGNALS:
+        if sig != signal.SIGINT:  # Python's own handler raises it already
+            signal.signal(sig, interrupt)
