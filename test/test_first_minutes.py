@@ -155,3 +155,18 @@ def assert_gone(nodes: list[int], when: str) -> None:
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"nodes still running {when}: {left}"
+
+
+def test_every_evaluation_prints_a_line_when_it_happens(tmp_path):
+    """nac-train as the README runs it (progress bars on): each greedy evaluation is a line of its own with
+    its interval, crash share and episode length, not only the bar's ``eval_return=``."""
+    proc = subprocess.run([str(BIN / "nac-train"), "--bag", "bags/demo_mixed", "--obs", "state", "--pretrain-steps",
+                           "20", "--online-steps", "20", "--eval-interval", "10", "--eval-episodes", "2",
+                           "--out", str(tmp_path / "run")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("evaluation (")]
+    assert [line.split(":")[0] for line in lines] == [
+        "evaluation (pretrain, update 10, env step 0)", "evaluation (pretrain, update 20, env step 0)",
+        "evaluation (online, update 20, env step 10)", "evaluation (online, update 20, env step 20)"], proc.stdout
+    for line in lines:
+        assert " ± " in line and "crashed" in line and "of 2, mean length" in line, line
