@@ -399,7 +399,7 @@ def test_the_newcomer_flow_teleop_record_train_drive(browser, tmp_path):
 
 # --- without a browser ----------------------------------------------------------------------------------
 def test_driver_commands_follow_the_sims_set_point():
-    from nac_ros.nodes.cockpit_node import Driver
+    from nac_ros.nodes.cockpit.driver import Driver
 
     d = Driver()
     assert d.command() == (NEUTRAL, actions.Twist2D(0.0, 0.0))
@@ -480,7 +480,8 @@ def test_summary_reads_a_demo_bag_and_reports_unreadable_ones(tmp_path):
 
 
 def test_small_pieces():
-    from nac_ros.nodes.cockpit_node import is_loopback, parse_input, same_origin
+    from nac_ros.nodes.cockpit.driver import parse_input
+    from nac_ros.nodes.cockpit.hosts import is_loopback, same_origin
 
     assert parse_input({"steer": 0, "throttle": 2}) == (0, 2)
     for bad in ({"steer": 3, "throttle": 0}, {"steer": True, "throttle": 1}, {"throttle": 1}, {"steer": "0", "throttle": 1}):
@@ -492,7 +493,7 @@ def test_small_pieces():
 
 
 def test_bag_names_never_collide(tmp_path):
-    from nac_ros.nodes.cockpit_node import bag_path
+    from nac_ros.nodes.cockpit.page_data import bag_path
 
     when = time.strptime("2026-01-02 03:04:05", "%Y-%m-%d %H:%M:%S")
     first = bag_path(tmp_path, when)
@@ -621,6 +622,6 @@ def test_dns_rebinding_a_foreign_host_is_refused_on_every_request(tmp_path):
     (None, "127.0.0.1", 8765, False),
 ])
 def test_served_host_names(header, bound, port, served):
-    from nac_ros.nodes.cockpit_node import served_host
+    from nac_ros.nodes.cockpit.hosts import served_host
 
     assert served_host(header, bound, port) is served

@@ -321,7 +321,7 @@ def test_fuzzed_messages_never_kill_or_silence_cockpit_node(tmp_path, monkeypatc
     from test_cockpit import cockpit_url
     from test_fuzz_messages import odometry
 
-    from nac_ros.nodes.cockpit_node import IMAGE_HEADER
+    from nac_ros.nodes.cockpit.page_data import IMAGE_HEADER
     from sim.track import Track, TrackConfig
 
     env = ros_env()

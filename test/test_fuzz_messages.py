@@ -140,7 +140,7 @@ def test_parse_json_refuses_with_a_record_error_or_returns_bounded_numbers(text)
 def test_step_records_feed_every_node_or_are_refused(text):
     """What policy_node (its observation gate), cockpit_node (its driver, the page's episode figures) and
     teleop_node do with a record never raises once parse_step_record accepted it."""
-    from nac_ros.nodes.cockpit_node import Driver
+    from nac_ros.nodes.cockpit.driver import Driver
     from nac_ros.nodes.episode_stats import EpisodeStats
     from nac_ros.nodes.policy_node import ObservationGate
 
@@ -162,7 +162,7 @@ def test_step_records_feed_every_node_or_are_refused(text):
 def test_track_descriptions_give_a_bounded_track_or_one_line(text):
     """policy_node's and cockpit_node's parse of track/description: a Track whose texture and geometry
     stay small and finite, or one ValueError line; never OverflowError, TypeError, KeyError..."""
-    from nac_ros.nodes.cockpit_node import parse_description
+    from nac_ros.nodes.cockpit.page_data import parse_description
     from nac_ros.nodes.policy_node import track_from_message
     from sim.observation import state_observation
 
@@ -188,7 +188,7 @@ def test_track_descriptions_give_a_bounded_track_or_one_line(text):
                                                                           "on": json_values, "t": json_values}))))
 def test_cockpit_page_messages_are_refused_as_value_errors(text):
     """A page's websocket message: parse_json then parse_input; the cockpit replies with the ValueError."""
-    from nac_ros.nodes.cockpit_node import parse_input
+    from nac_ros.nodes.cockpit.driver import parse_input
 
     try:
         msg = parse_json(text, "page message")
@@ -221,7 +221,7 @@ odometries = st.builds(odometry, floats, floats, st.tuples(unitish, unitish, uni
 @FUZZ
 @given(odometries)
 def test_odometry_is_acted_on_only_within_physical_bounds(msg):
-    from nac_ros.nodes.cockpit_node import odom_dict
+    from nac_ros.nodes.cockpit.page_data import odom_dict
     from nac_ros.nodes.policy_node import odometry_on_track
     from sim.observation import state_observation
 
@@ -286,7 +286,7 @@ compressed_images = st.builds(
 def test_camera_messages_give_the_policys_frame_or_one_line(msg, fit):
     """policy_node's frame of any Image / CompressedImage (every image_fit), and cockpit_node's page
     packet of any Image: the frame, or ImageFormatError; never a cv2.error or MemoryError."""
-    from nac_ros.nodes.cockpit_node import image_packet
+    from nac_ros.nodes.cockpit.page_data import image_packet
     from nac_ros.nodes.policy_node import frame_from_message
 
     try:
@@ -486,7 +486,8 @@ def test_cockpit_page_state_stays_strict_json_and_follows_the_next_good_input(me
     """cockpit_node's ROS callbacks parse (in the executor thread), then its web state takes what passed:
     whatever came, the page's track and state messages are strict JSON (a NaN would break JSON.parse in
     the browser: a silent stop of the page) and the next good odometry is what the page shows."""
-    from nac_ros.nodes.cockpit_node import CockpitWeb, odom_dict, parse_description
+    from nac_ros.nodes.cockpit.page_data import odom_dict, parse_description
+    from nac_ros.nodes.cockpit.web import CockpitWeb
 
     web = CockpitWeb(None, rate_hz=5.0, drive=False)
     web.loop = asyncio.new_event_loop()

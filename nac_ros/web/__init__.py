@@ -2,5 +2,5 @@
 
 Plain files, no build step and nothing fetched from elsewhere: the page works on a machine without
 network access. This package holds no code; it exists so that setup.py's package_data installs the
-files next to the nodes (cockpit_node finds them by path, see ``cockpit_node.static_dir``).
+files next to the nodes (cockpit_node finds them by path, see ``nac_ros/nodes/cockpit/files.py static_dir``).
 """
