@@ -63,7 +63,7 @@ class CockpitWeb:
         self.track_version = 0
         self.bags: list[dict] = []
         self.bags_version = 0
-        self.bag_list = BagList(node.bag_dir)
+        self._bag_list: BagList | None = None  # made on first use: the node's bag_dir
         self.recording: dict | None = None
         self.paused = False
         self.last_command: dict | None = None
@@ -72,6 +72,12 @@ class CockpitWeb:
         self._tasks: list[asyncio.Task] = []
         self._runner: web.AppRunner | None = None
         self.bound_host, self.port = "127.0.0.1", 0  # set once bound; port 0 admits no request before
+
+    @property
+    def bag_list(self) -> BagList:
+        if self._bag_list is None:
+            self._bag_list = BagList(self.node.bag_dir)
+        return self._bag_list
 
     # --- lifecycle (called from the ROS thread) ------------------------------------------------
     def start(self, host: str, port: int) -> tuple[str, int]:
