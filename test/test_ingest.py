@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
-from nac_ros.bags.reader import _gather_in_place, read_bags
+from nac_ros.bags.frames import gather_in_place
+from nac_ros.bags.reader import read_bags
 from nac_ros.learning.replay import ReplayBuffer
 from test_bags import _copy_without, filtered_copy
 
@@ -96,11 +97,11 @@ def test_gather_in_place_moves_rows_without_a_second_array():
     for order in (np.arange(5000), keep, np.repeat(np.arange(2500, 5000), 2)):  # in place, gaps, repeats
         want = frames[order].copy()
         work = frames.copy()
-        got = _gather_in_place(work, order)
+        got = gather_in_place(work, order)
         np.testing.assert_array_equal(got, want)
         assert np.shares_memory(got, work)
     backwards = np.arange(5000)[::-1]  # a slot before its frame: gathered into a new array, still right
-    got = _gather_in_place(frames.copy(), backwards)
+    got = gather_in_place(frames.copy(), backwards)
     np.testing.assert_array_equal(got, frames[backwards])
 
 

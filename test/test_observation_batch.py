@@ -12,7 +12,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 import sim.track
-from nac_ros.bags.reader import _setpoint_before, read_bags
+from nac_ros.bags.align_lossless import setpoint_before
+from nac_ros.bags.reader import read_bags
 from sim import actions
 from sim.observation import RAY_ANGLES_DEG, RAY_RANGE, STATE_FIELDS, state_observation, state_observations, \
     yaw_from_quaternion
@@ -123,7 +124,7 @@ def test_bundled_bag_states_equal_per_step_from_its_odometry():
     n = 0
     for ep in data.episodes:
         steps = [records[tuple(k)] for k in ep.record_ids.tolist()]
-        setpoints = [0.0 if steps[0]["step"] == 0 else _setpoint_before(steps[0])]
+        setpoints = [0.0 if steps[0]["step"] == 0 else setpoint_before(steps[0])]
         setpoints += [min(max(float(r["linear_x"]), 0.0), actions.MAX_SPEED) for r in steps]
         want = np.stack([state_observation(track, *odom[int(t)], sp) for t, sp in zip(ep.obs_stamps_ns, setpoints)])
         assert want.tobytes() == np.ascontiguousarray(ep.observations).tobytes()
