@@ -52,11 +52,11 @@ def main(argv: list[str] | None = None) -> int:
         return fail(PROG, str(exc))
     if data.track_description is None:
         return fail(PROG, f"{args.bag[0]}: no track description: the track to evaluate on is unknown")
-    from sim.env import TrackEnv  # PyBullet after the argument and bag checks
+    from nac_ros.experiments import training  # torch and PyBullet after the argument and bag checks
 
     try:
-        reward_kind = data.track_description.get("reward", {}).get("kind", "lane")
-        eval_env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
+        reward_kind = training.reward_kind(data)
+        eval_env = training.track_env(data, args.obs, reward_kind)
     except (KeyError, TypeError, ValueError) as exc:
         return fail(PROG, f"{args.bag[0]}: track description cannot be used: {exc}")
     cfg = train_preset(args.preset, args.obs, "nac")
@@ -83,15 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     logger.close()
     final = evaluate(run.policy, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed)
     eval_env.close()
-    results = {
-        "method": args.algo, "obs": args.obs, "reward": reward_kind, "seed": cfg.seed, "from_scratch": False,
-        "pretrain_updates": cfg.pretrain_updates, "online_steps": 0,
-        "demonstrations": {"episodes": len(demo_returns), "transitions": n_transitions,
-                           "mean_return": float(np.mean(demo_returns)), "std_return": float(np.std(demo_returns))},
-        "final_eval": {"episodes": cfg.eval_episodes, "mean_return": final.mean_return,
-                       "ci95_return": final.ci95_return, "std_return": final.std_return,
-                       "mean_length": final.mean_length, "returns": final.returns},
-    }
+    results = training.results_record(args.algo, cfg, data, args.obs, reward_kind, final, online_steps=0)
     (args.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     print(f"{args.algo}: greedy return after {cfg.pretrain_updates} updates: {final.mean_return:.2f} ± "
           f"{final.ci95_return:.2f} over {cfg.eval_episodes} episodes (demonstrations {np.mean(demo_returns):.2f})")

@@ -154,8 +154,7 @@ def train_config(args: argparse.Namespace, obs: str, method: str):
 def scorer(args: argparse.Namespace, data, obs: str, out: Path):
     """(Q network, its α, how it came about, notes): ``--policy`` loaded, else NAC trained on the bag (in
     ``out/nac``), fine-tuned in the bag's track when the bag describes it."""
-    from nac_ros.experiments import inspect
-    from sim.env import TrackEnv
+    from nac_ros.experiments import inspect, training
 
     if args.policy is not None:
         q_net, cfg = inspect.load_scorer(args.policy, data)
@@ -163,9 +162,8 @@ def scorer(args: argparse.Namespace, data, obs: str, out: Path):
     cfg = train_config(args, obs, "nac")
     notes, env = [], None
     if data.track_description is not None and cfg.online_steps:
-        kind = data.track_description.get("reward", {}).get("kind", "lane")
         try:
-            env = TrackEnv.from_description(data.track_description, obs, kind)
+            env = training.track_env(data, obs, training.reward_kind(data))
         except (KeyError, TypeError, ValueError) as exc:
             raise inspect.InspectError(f"{args.bag[0]}: track description cannot be used: {exc}") from exc
     elif cfg.online_steps:

@@ -12,7 +12,6 @@ TensorBoard logs, ``learning_curve.png`` and ``results.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -24,16 +23,13 @@ from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
 from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.advice import Recording, policy_advice, recording_advice
-from nac_ros.experiments.figures import plot_learning_curve
 from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.learning.config import (METHODS, TRAIN_PRESETS, LearnerConfig, load_config_json, parse_overrides,
                                      train_preset)
-from nac_ros.learning.runlog import read_csv
 
 if TYPE_CHECKING:  # torch and PyBullet load after the argument and bag checks: a typo is refused at once
     from nac_ros.learning.evaluate import EvalResult
     from nac_ros.learning.learner import Learner
-    from nac_ros.learning.replay import ReplayBuffer
     from sim.env import TrackEnv
 
 PROG = "nac-train"
@@ -133,28 +129,6 @@ def bag_topics(args: argparse.Namespace) -> BagTopics:
     return BagTopics(**{f: getattr(args, f"topic_{f}") for f in BagTopics.__dataclass_fields__})
 
 
-def track_envs(args: argparse.Namespace, data: DemoDataset) -> tuple[str, TrackEnv, TrackEnv]:
-    """The reward kind and the training and evaluation envs on the track the bags were recorded on;
-    KeyError, TypeError or ValueError if their track description cannot be used."""
-    from sim.env import TrackEnv
-
-    reward_kind = args.reward if args.reward != "bag" else data.track_description.get("reward", {}).get("kind", "lane")
-    env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
-    eval_env = TrackEnv.from_description(data.track_description, args.obs, reward_kind)
-    return reward_kind, env, eval_env
-
-
-def vector_envs(data: DemoDataset, obs: str, reward_kind: str, num_envs: int):
-    """The training and evaluation envs as ``num_envs`` processes each (``LearnerConfig.num_envs``)."""
-    from functools import partial
-
-    from nac_ros.learning.vector import make_vector_env
-    from sim.env import TrackEnv
-
-    env_fn = partial(TrackEnv.from_description, data.track_description, obs, reward_kind)
-    return make_vector_env(env_fn, num_envs), make_vector_env(env_fn, num_envs)
-
-
 def new_config(args: argparse.Namespace, method: str) -> LearnerConfig:
     """The --preset's config with the command line's overrides; ValueError names a bad one."""
     cfg = train_preset(args.preset, args.obs, method)
@@ -193,78 +167,10 @@ def drop_flagged(args: argparse.Namespace, data: DemoDataset, env: TrackEnv) -> 
     return cleaned
 
 
-def start_learner(args: argparse.Namespace, cfg: LearnerConfig | None, data: DemoDataset, env: TrackEnv,
-                  argv: list[str] | None) -> tuple[Learner, ReplayBuffer | None]:
-    """The learner resumed from --out's checkpoint (``cfg`` None) or new on ``cfg`` (``command.json``
-    written), and the demonstrations in a replay buffer (None with --from-scratch)."""
-    from nac_ros.learning.learner import Learner  # torch import after argument and bag checks
-    from nac_ros.learning.replay import ReplayBuffer
-
-    out: Path = args.out
-    if cfg is None:
-        learner = Learner.resume(out, env.observation_space, env.action_space.n)  # CheckpointError: see main
-        print(f"resuming {out} at update {learner.updates}, env step {learner.env_steps}")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "command.json").write_text(json.dumps({"argv": sys.argv if argv is None else ["nac-train", *argv],
-                                                      "bags": [str(b) for b in args.bag]}, indent=2) + "\n")
-        learner = Learner(cfg, env.observation_space, env.action_space.n, out_dir=out)
-    demos = None if args.from_scratch else ReplayBuffer.from_episodes(
-        data.episodes, data.obs_shape, data.obs_dtype, learner.frame_stack, is_demo=True, release=True)
-    return learner, demos
-
-
-def train(learner: Learner, demos: ReplayBuffer | None, env: TrackEnv, eval_env: TrackEnv) -> bool:
-    """Pretrain on the demonstrations (if any), then fine-tune online (Alg. 1); False if Ctrl-C stopped it
-    (the learner is closed then, its last checkpoint kept)."""
-    try:
-        if demos is not None:  # the bag is not held twice (release=True)
-            learner.fit(demos, eval_env=eval_env)
-        learner.fit_online(env, eval_env=eval_env, demos=demos)
-    except KeyboardInterrupt:
-        learner.close()
-        return False
-    return True
-
-
 def print_interrupted(learner: Learner, out: Path) -> None:
     print(f"\nnac-train: interrupted at update {learner.updates}, env step {learner.env_steps}; the last "
           f"checkpoint in {out} (every {learner.cfg.checkpoint_interval or 'end of phase'}) continues with: "
           f"nac-train --bag ... --out {out} --resume", file=sys.stderr)
-
-
-def final_evaluation(learner: Learner, eval_env: TrackEnv) -> EvalResult:
-    """Greedy episodes on seeds apart from those of the evaluations during training; closes the learner."""
-    from nac_ros.learning.evaluate import evaluate
-
-    cfg = learner.cfg
-    final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=20_000 + cfg.seed,
-                     frame_stack=learner.frame_stack, device=learner.device)
-    learner.close()
-    return final
-
-
-def write_results(args: argparse.Namespace, cfg: LearnerConfig, data: DemoDataset, reward_kind: str,
-                  final: EvalResult) -> list[dict]:
-    """``learning_curve.png`` and ``results.json`` in --out; the rows of ``metrics.csv``."""
-    out: Path = args.out
-    demo_return = float(np.mean(data.returns))
-    metrics = read_csv(out / "metrics.csv")
-    plot_learning_curve(metrics, cfg.pretrain_updates, demo_return,
-                        f"{cfg.method} on {len(data.sources)} bag(s), {args.obs} observations", out / "learning_curve.png")
-    results = {
-        "method": cfg.method, "obs": args.obs, "reward": reward_kind, "seed": cfg.seed,
-        "from_scratch": bool(args.from_scratch),
-        "pretrain_updates": cfg.pretrain_updates, "online_steps": cfg.online_steps,
-        "demonstrations": {"episodes": len(data.returns), "transitions": data.transitions,
-                           "mean_return": demo_return, "std_return": float(np.std(data.returns))},
-        "final_eval": {"episodes": cfg.eval_episodes, "mean_return": final.mean_return,
-                       "ci95_return": final.ci95_return, "std_return": final.std_return,
-                       "mean_length": final.mean_length, "crash_share": final.crash_share, "returns": final.returns,
-                       "lengths": final.lengths},
-    }
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    return metrics
 
 
 def print_summary(out: Path, cfg: LearnerConfig, metrics: list[dict], demo_return: float, final: EvalResult,
@@ -312,8 +218,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"advice: {line}")
     if data.track_description is None:
         return fail(PROG, f"{args.bag[0]}: no {topics.track} message: the track to fine-tune on is unknown")
+    from nac_ros.experiments import training  # torch and PyBullet, now that the arguments and bags are good
+
+    kind = training.reward_kind(data, args.reward)
     try:
-        reward_kind, env, eval_env = track_envs(args, data)
+        env, eval_env = training.track_envs(data, args.obs, kind)
     except (KeyError, TypeError, ValueError) as exc:
         return fail(PROG, f"{args.bag[0]}: track description cannot be used: {exc}")
     try:
@@ -325,15 +234,17 @@ def main(argv: list[str] | None = None) -> int:
             data = drop_flagged(args, data, env)
         except ValueError as exc:  # inspect.InspectError: a --flagged-by policy that cannot score the bag
             return fail(PROG, str(exc))
+    command = {"argv": sys.argv if argv is None else [PROG, *argv], "bags": [str(b) for b in args.bag]}
     try:
-        learner, demos = start_learner(args, cfg, data, env, argv)
+        learner, demos = training.start_learner(args.out, cfg, data, env, from_scratch=args.from_scratch,
+                                                command=command)
     except CheckpointError as exc:
         return fail(PROG, f"--resume: {exc}")
     if learner.cfg.num_envs > 1:  # the sims in processes of their own (the ones above named the track)
         env.close()
         eval_env.close()
-        env, eval_env = vector_envs(data, args.obs, reward_kind, learner.cfg.num_envs)
-    if not train(learner, demos, env, eval_env):
+        env, eval_env = training.vector_envs(data, args.obs, kind, learner.cfg.num_envs)
+    if not training.train(learner, demos, env, eval_env):
         print_interrupted(learner, args.out)
         for e in (env, eval_env):
             try:
@@ -341,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
             except Exception:  # a vector env's workers got the same Ctrl-C and are gone already
                 pass
         return 130
-    final = final_evaluation(learner, eval_env)
-    metrics = write_results(args, learner.cfg, data, reward_kind, final)
+    final = training.final_evaluation(learner, eval_env)
+    metrics = training.write_results(args.out, learner.cfg, data, args.obs, kind, final, from_scratch=args.from_scratch)
     print_summary(args.out, learner.cfg, metrics, float(np.mean(data.returns)), final, recording)
     env.close()
     eval_env.close()

@@ -29,7 +29,7 @@ import numpy as np
 
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
 from nac_ros.bags.reader import DemoDataset, read_bags
-from nac_ros.experiments import inspect
+from nac_ros.experiments import inspect, training
 from nac_ros.experiments.figures import pyplot, save
 from nac_ros.learning.config import train_preset
 from nac_ros.learning.evaluate import evaluate, mean_ci
@@ -90,9 +90,7 @@ def _save(run_dir: Path, result: dict) -> None:
 def run_one(root: Path, bag: Path, seed: int, progress: bool) -> None:
     """The four runs of one bag and seed, with the scorers' AUROC / precision in NAC raw's result."""
     data = read_bags([bag], obs="state")
-    kind = data.track_description.get("reward", {}).get("kind", "lane")
-    env = TrackEnv.from_description(data.track_description, "state", kind)
-    eval_env = TrackEnv.from_description(data.track_description, "state", kind)
+    env, eval_env = training.track_envs(data, "state", training.reward_kind(data))
     base = root / "runs" / bag.name
     nac_dir, bc_dir = base / f"nac-raw-s{seed}", base / f"bc-raw-s{seed}"
     nac_res, nac_net = _run(nac_dir, data, "nac", seed, env, eval_env, progress)
