@@ -9,15 +9,15 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge results inspect-results clean
+.PHONY: venv demo test lint bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge results inspect-results clean
 
 # The dev/test environment includes the optional Ray, ONNX and d3rlpy extras (requirements-ray.txt,
 # requirements-onnx.txt, requirements-d3rlpy.txt), so the tests cover nac-repro's parallel path,
 # nac-export / policy_node's onnxruntime backend and the d3rlpy peers too; the package runs without them.
-$(BIN)/.installed: requirements.txt requirements-ray.txt requirements-onnx.txt requirements-d3rlpy.txt setup.py
+$(BIN)/.installed: requirements.txt requirements-ray.txt requirements-onnx.txt requirements-d3rlpy.txt requirements-dev.txt setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -r requirements.txt -r requirements-ray.txt -r requirements-onnx.txt
+	$(BIN)/python -m pip install -r requirements.txt -r requirements-ray.txt -r requirements-onnx.txt -r requirements-dev.txt
 	$(BIN)/python -m pip install --no-deps -r requirements-d3rlpy.txt  # d3rlpy peers: see the file
 	$(BIN)/python -m pip install --no-deps --no-build-isolation -e .
 	touch $@
@@ -92,8 +92,12 @@ INSPECT_SEEDS ?= 5
 inspect-results: venv
 	nice -n 10 $(BIN)/nac-inspect --measure docs/results/inspect --seeds $(INSPECT_SEEDS) --work runs/inspect-results
 
-test: venv
+# The whole suite, lint first (ruff.toml): what CI runs.
+test: venv lint
 	$(BIN)/python -m pytest -q test
+
+lint: venv
+	$(BIN)/ruff check .
 
 bench: venv
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -29,7 +29,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args()
-    print(f"| command | median s | worst s | lines | first line |\n|---|---|---|---|---|")
+    print("| command | median s | worst s | lines | first line |\n|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as cwd:
         for command, argv in COMMANDS.items():
             exe, *sub = command.split()

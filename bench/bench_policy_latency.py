@@ -238,10 +238,9 @@ def main() -> None:
     parser.add_argument("-n", type=int, default=300, help="images per row (default 300)")
     args = parser.parse_args()
     sys.path.insert(0, str(ROOT / "test"))
-    from rosgraph import lease_domain  # a domain no test or other run holds (a lock per id, kept till exit)
-
     from nac_ros.learning.export import load_onnx_policy
     from nac_ros.learning.policy import Policy
+    from rosgraph import lease_domain  # a domain no test or other run holds (a lock per id, kept till exit)
 
     lease = lease_domain()
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(lease.domain_id))

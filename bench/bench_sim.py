@@ -14,9 +14,9 @@ import argparse
 import time
 
 import numpy as np
-from sim.bullet import p
 
 from sim import actions
+from sim.bullet import p
 from sim.env import CONTROL_HZ, TrackEnv
 
 

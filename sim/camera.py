@@ -10,8 +10,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from sim.bullet import p
 
+from sim.bullet import p
 from sim.observation import rgb_to_mono8
 
 ENCODINGS = ("mono8", "rgb8")

@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from sim.bullet import p
 import pybullet_data
 
+from sim.bullet import p
 from sim.observation import yaw_from_quaternion
 from sim.track import Track
 

@@ -22,7 +22,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.bags import crashsafe, repair
+from nac_ros.bags import crashsafe
 from nac_ros.bags.reader import BagError, read_bags
 from rosgraph import ROOT, log_has, ros_env, run_measured, start_node, stop, wait_for
 from test_recorder_crash import published, recorded_steps, start_publisher

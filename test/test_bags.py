@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from nac_ros.bags.reader import BagError, read_bags
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
+from nac_ros.bags.reader import BagError, read_bags
 from nac_ros.bags.summary import summarize_bag
 from nac_ros.learning.replay import ReplayBuffer
 

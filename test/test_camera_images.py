@@ -32,10 +32,9 @@ def record_camera_bag(path: Path) -> np.ndarray:
     """An expert's drive with a 640x480 rgb8 camera: /camera/image_raw (rgb8) and, for the same frames,
     /camera/image_raw/compressed (JPEG, as image_transport's compressed transport sends it). Returns
     the (N, 480, 640, 3) RGB frames in order."""
-    from nac_ros.bags import schema
+    from nac_ros.bags import schema, topics
     from nac_ros.bags.images import encode_compressed
     from nac_ros.bags.writer import DemoBagWriter, spec_qos
-    from nac_ros.bags import topics
     from sim import actions
     from sim.camera import Camera, CameraConfig
     from sim.demonstrator import ScriptedExpert
@@ -214,12 +213,11 @@ def test_the_crop_rule_training_used_travels_with_the_policy(jpeg_policy, tmp_pa
     default and warns when told another, and nac-export's spec declares it."""
     import shutil
 
-    from rosgraph import log_has, ros_env, start_node, stop, wait_for
-
     from nac_ros.cli.train import build_parser, new_config
     from nac_ros.learning.checkpoint import load_checkpoint, save_checkpoint
     from nac_ros.learning.export import load_spec
     from nac_ros.learning.policy import Policy
+    from rosgraph import log_has, ros_env, start_node, stop, wait_for
 
     assert load_checkpoint(jpeg_policy)["config"]["image_fit"] == "center_crop"  # nac-train's default, written
     args = build_parser().parse_args(["--bag", "b", "--obs", "pixels", "--image-fit", "pad", "--out", "o"])

@@ -8,7 +8,6 @@ import pytest
 import torch
 from torch import nn
 
-import nac_ros.learning.checkpoint as ckpt
 from nac_ros.learning.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from nac_ros.learning.replay import ReplayBuffer
 

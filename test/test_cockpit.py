@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 import pytest
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
 
 from nac_ros.bags.summary import list_bags, summarize_bag, summarize_records
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
 from sim import actions
 
 CHROMIUM_ARGS = ["--no-sandbox", "--headless=new", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -270,7 +270,6 @@ def test_reset_pause_and_sigterm_while_recording(browser, graph):
     assert paused["ok"], paused
     match = re.fullmatch(r"paused in episode (\d+) after (\d+) steps", paused["message"])
     assert match, paused
-    t_paused = time.time()
     time.sleep(1.5)  # the window in which no new step may come (an absence has no event to wait for)
     # a record still in flight may arrive in the window; none may be later than the step the reply names
     late = [e for e in watcher.events("step") if (e["episode"], e["step"] + 1) > (int(match[1]), int(match[2]))]

@@ -15,6 +15,7 @@ import subprocess
 import sys
 
 import pytest
+
 from rosgraph import ROOT, log_has, ros_env, start_node, wait_for
 
 STOPS = 10

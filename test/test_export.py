@@ -203,9 +203,10 @@ def test_policy_node_imports_onnxruntime_only_for_an_onnx_checkpoint():
 
 def test_the_spec_knows_every_crop_rule_the_camera_pipeline_has():
     """learning/ may not import bags/: the spec's rule texts are kept beside images.IMAGE_FITS, checked here."""
+    import inspect
+
     from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
     from nac_ros.learning.export import FIT_RULES, export_policy
-    import inspect
 
     assert set(FIT_RULES) == set(IMAGE_FITS)
     from nac_ros.learning.config import LearnerConfig

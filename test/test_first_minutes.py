@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from rosgraph import ROOT, ros_env, tmux, wait_for
 
 BIN = Path(sys.executable).parent

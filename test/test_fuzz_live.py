@@ -14,7 +14,6 @@ import time
 
 import numpy as np
 import pytest
-
 import rclpy
 from geometry_msgs.msg import Twist
 from hypothesis import HealthCheck, Phase, given, settings
@@ -318,11 +317,10 @@ def test_fuzzed_messages_never_kill_or_silence_cockpit_node(tmp_path, monkeypatc
     camera images never kill it, the page is only sent strict JSON, and after each batch the page shows
     the next well-formed odometry, record, track and camera frame."""
     import test_fuzz_messages as fm
-    from test_cockpit import cockpit_url
-    from test_fuzz_messages import odometry
-
     from nac_ros.nodes.cockpit.page_data import IMAGE_HEADER
     from sim.track import Track, TrackConfig
+    from test_cockpit import cockpit_url
+    from test_fuzz_messages import odometry
 
     env = ros_env()
     for name in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):

@@ -6,11 +6,11 @@ the entry points a user runs: nac-train --resume, nac-loop, nac-export, policy_n
 import io
 import json
 import os
-import subprocess
-import zipfile
-import sys
-from pathlib import Path
 import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest

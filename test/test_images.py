@@ -5,8 +5,16 @@ import cv2
 import numpy as np
 import pytest
 
-from nac_ros.bags.images import (IMAGE_FITS, MAX_IMAGE_PIXELS, ImageFormatError, compressed_kind_and_size,
-                                 convert_compressed, convert_image, decode_image, encode_compressed)
+from nac_ros.bags.images import (
+    IMAGE_FITS,
+    MAX_IMAGE_PIXELS,
+    ImageFormatError,
+    compressed_kind_and_size,
+    convert_compressed,
+    convert_image,
+    decode_image,
+    encode_compressed,
+)
 from sim.observation import rgb_to_mono8
 
 RNG = np.random.default_rng(0)

@@ -8,10 +8,10 @@ import sys
 
 import numpy as np
 import pytest
-from rosgraph import ros_env, start_node, stop, wait_for
 
 from nac_ros.bags import schema
 from nac_ros.learning.checkpoint import load_checkpoint
+from rosgraph import ros_env, start_node, stop, wait_for
 
 
 def make_run(out, online_steps=400, learning_starts=40, checkpoint_interval=0, **overrides):
@@ -196,9 +196,8 @@ def test_nac_loop_drive_learn_records_a_bag_that_nac_train_reads(tmp_path):
     whose episodes nac-train's reader takes (its experience, as transitions)."""
     import signal
 
-    from rosgraph import ROOT, wait_steps
-
     from nac_ros.bags.reader import read_bags
+    from rosgraph import ROOT, wait_steps
 
     src = make_run(tmp_path / "run", online_steps=5000, learning_starts=20)
     bag, log, learn_dir = tmp_path / "bag", tmp_path / "loop.log", tmp_path / "learn"

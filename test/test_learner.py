@@ -8,8 +8,8 @@ import torch
 
 from nac_ros.learning import config as C
 from nac_ros.learning.learner import Learner
-from nac_ros.learning.policy import load_policy
 from nac_ros.learning.losses import method_spec
+from nac_ros.learning.policy import load_policy
 from nac_ros.learning.replay import ReplayBuffer
 from nac_ros.learning.runlog import read_csv
 from sim import gridworld as G

@@ -10,13 +10,13 @@ import sys
 import time
 
 import numpy as np
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_steps
 
 from nac_ros.bags import reader as R
 from nac_ros.bags import topics
 from nac_ros.bags.reader import read_bags
-from sim.observation import STATE_FIELDS
 from nac_ros.nodes.recorder_node import MATCHED_LINE
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_steps
+from sim.observation import STATE_FIELDS
 
 # What the recorder must hear before its bag can hold a transition in both observation modes.
 HEARD = (topics.IMAGE.absolute, topics.EPISODE_STEP.absolute)

@@ -4,9 +4,8 @@ import signal
 import subprocess
 import sys
 
-from rosgraph import ROOT, ros_env, wait_for, wait_steps
-
 from nac_ros.bags.reader import read_bags
+from rosgraph import ROOT, ros_env, wait_for, wait_steps
 
 
 def start_loop(args, log, env=None):

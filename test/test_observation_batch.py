@@ -15,8 +15,14 @@ import sim.track
 from nac_ros.bags.align_lossless import setpoint_before
 from nac_ros.bags.reader import read_bags
 from sim import actions
-from sim.observation import RAY_ANGLES_DEG, RAY_RANGE, STATE_FIELDS, state_observation, state_observations, \
-    yaw_from_quaternion
+from sim.observation import (
+    RAY_ANGLES_DEG,
+    RAY_RANGE,
+    STATE_FIELDS,
+    state_observation,
+    state_observations,
+    yaw_from_quaternion,
+)
 from sim.track import Track, TrackConfig
 
 BUNDLED = Path(__file__).resolve().parents[1] / "bags" / "demo_mixed"

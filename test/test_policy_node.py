@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import log_has, ros_env, start_node, stop, wait_for, wait_sim_idle
 
 from nac_ros.bags.schema import stamp_ns
+from rosgraph import log_has, ros_env, start_node, stop, wait_for, wait_sim_idle
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 

@@ -16,9 +16,9 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, Writer
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, tmux, wait_for
 
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, tmux, wait_for
 from sim import actions
 
 TS = get_typestore(Stores.ROS2_JAZZY)

@@ -6,8 +6,8 @@ import subprocess
 import sys
 
 import pytest
-from rosgraph import log_has, ros_env, start_node, stop, wait_for
 
+from rosgraph import log_has, ros_env, start_node, stop, wait_for
 from sim.reward import speed2_reward
 
 # Drives the sim (lock-step: one cmd_vel, then waits for that step's record; real-time: commands at

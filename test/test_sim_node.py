@@ -12,9 +12,9 @@ import time
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_sim_idle
 
 from nac_ros.bags.schema import stamp_ns
+from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for, wait_sim_idle
 from sim import actions
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

@@ -23,8 +23,11 @@ from pathlib import Path
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.bags import limits, topics
-from nac_ros.bags import rosbags_decompression  # noqa: F401  (bounds rosbags' decompressors on import)
+from nac_ros.bags import (
+    limits,
+    rosbags_decompression,  # noqa: F401  (bounds rosbags' decompressors on import)
+    topics,
+)
 
 
 class BagError(ValueError):

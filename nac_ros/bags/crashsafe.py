@@ -46,8 +46,17 @@ from io import BytesIO
 from pathlib import Path
 
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_channel, write_record, write_schema, \
-    write_string, write_uint16, write_uint32, write_uint64
+from rosbags.rosbag2.storage_mcap import (
+    McapWriter,
+    PendingChunk,
+    write_channel,
+    write_record,
+    write_schema,
+    write_string,
+    write_uint16,
+    write_uint32,
+    write_uint64,
+)
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 
 CHUNK_SECONDS = 0.5  # a chunk (or sqlite3 transaction) is on disk at most this long after its first message

@@ -26,8 +26,16 @@ from rosbags.highlevel import AnyReader
 from nac_ros.bags.bagfile import EXPECTED_TYPES, BagError, BagTopics
 from nac_ros.bags.frames import ObservationStore
 from nac_ros.bags.images import ImageFormatError, convert_message, image_format
-from nac_ros.bags.schema import (MAX_ABS_REWARD, MAX_DESCRIPTION_BYTES, MAX_RECORD_BYTES, RecordError,
-                                 check_step_record, odometry_pose, parse_json, stamp_ns)
+from nac_ros.bags.schema import (
+    MAX_ABS_REWARD,
+    MAX_DESCRIPTION_BYTES,
+    MAX_RECORD_BYTES,
+    RecordError,
+    check_step_record,
+    odometry_pose,
+    parse_json,
+    stamp_ns,
+)
 from sim import actions
 from sim.track import Track
 

@@ -23,9 +23,10 @@ from nac_ros.bags import schema
 from nac_ros.bags.writer import DemoBagWriter
 from sim import actions
 from sim.demonstrator import ScriptedExpert
-from sim.person import STYLES as PERSON_STYLES, PersonDriver
 from sim.env import TrackEnv
 from sim.episode import Episode
+from sim.person import STYLES as PERSON_STYLES
+from sim.person import PersonDriver
 from sim.track import TrackConfig
 
 STYLES = ("expert", "human-like")

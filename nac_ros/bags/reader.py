@@ -71,8 +71,17 @@ from rosbags.highlevel import AnyReader
 from nac_ros.bags import limits
 from nac_ros.bags.align_arrival import ACTION_MATCH_NS, RESET_JUMP_M, arrival_episodes
 from nac_ros.bags.align_lossless import DROP_END, DROP_LOST, DROP_START, lossless_episodes
-from nac_ros.bags.bagfile import (ACCEPTED_TYPES, EXPECTED_TYPES, READ_TOPICS, BagError, BagTopics, bag_topic_names,
-                                  check_declared, check_topics, open_bag)
+from nac_ros.bags.bagfile import (
+    ACCEPTED_TYPES,
+    EXPECTED_TYPES,
+    READ_TOPICS,
+    BagError,
+    BagTopics,
+    bag_topic_names,
+    check_declared,
+    check_topics,
+    open_bag,
+)
 from nac_ros.bags.decode import CLAMP_ANGULAR, CLAMP_LINEAR, decode_messages, track_of
 from nac_ros.bags.episodes import BagEpisode, ReadContext
 from nac_ros.bags.frames import ObservationStore

@@ -49,7 +49,8 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer as McapFileWriter
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapFileWriter
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.typesys import Stores, get_typestore

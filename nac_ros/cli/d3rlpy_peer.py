@@ -72,7 +72,6 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "config.json").write_text(json.dumps({"method": args.algo, "d3rlpy": PEER_METHODS[args.algo],
                                                       "matched": cfg.to_dict()}, indent=2, sort_keys=True) + "\n")
     demo_returns = list(data.returns)
-    n_transitions = data.transitions
     from nac_ros.experiments.d3rlpy_peer import fit_peer  # torch and d3rlpy after the checks
     from nac_ros.learning.evaluate import evaluate
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from nac_ros.bags.reader import read_bags
 from nac_ros.bags.demos import DRIVERS, PERSON_STYLES, STYLES, DemoConfig, record_demonstrations
+from nac_ros.bags.reader import read_bags
 from nac_ros.cli.common import fail
 
 PROG = "nac-demos"

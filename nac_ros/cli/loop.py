@@ -24,8 +24,7 @@ from pathlib import Path
 from nac_ros.bags import topics
 from nac_ros.cli.common import fail
 from nac_ros.learning.checkpoint import checkpoint_problem
-from nac_ros.nodes.launch import (STOP_SIGNALS, Launcher, NodeSpec, interrupt_on_stop_signals,
-                                  run_until_interrupted)
+from nac_ros.nodes.launch import STOP_SIGNALS, Launcher, NodeSpec, interrupt_on_stop_signals, run_until_interrupted
 
 PROG = "nac-loop"
 READY = {"sim_node": "sim_node ready", "policy_node": "policy_node ready", "cockpit_node": "cockpit at",

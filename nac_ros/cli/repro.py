@@ -31,8 +31,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from nac_ros.cli.common import fail
-from nac_ros.experiments.grid import (EXPERIMENTS, PRESETS, BagSpec, Cell, Grid, GridworldCell, ReproPreset,
-                                       build_grid)
+from nac_ros.experiments.grid import EXPERIMENTS, PRESETS, BagSpec, Cell, Grid, GridworldCell, ReproPreset, build_grid
 from nac_ros.experiments.report import keep_cell, kept_cell
 
 PROG = "nac-repro"

@@ -24,8 +24,14 @@ from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
 from nac_ros.cli.common import fail
 from nac_ros.experiments.advice import Recording, policy_advice, recording_advice
 from nac_ros.learning.checkpoint import CheckpointError
-from nac_ros.learning.config import (METHODS, TRAIN_PRESETS, LearnerConfig, load_config_json, parse_overrides,
-                                     train_preset)
+from nac_ros.learning.config import (
+    METHODS,
+    TRAIN_PRESETS,
+    LearnerConfig,
+    load_config_json,
+    parse_overrides,
+    train_preset,
+)
 
 if TYPE_CHECKING:  # torch and PyBullet load after the argument and bag checks: a typo is refused at once
     from nac_ros.learning.evaluate import EvalResult

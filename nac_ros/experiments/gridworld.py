@@ -27,11 +27,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from nac_ros.experiments.figures import pyplot, save
 from nac_ros.learning.config import gridworld_alpha, gridworld_config
 from nac_ros.learning.evaluate import evaluate
 from nac_ros.learning.learner import Learner
 from nac_ros.learning.replay import ReplayBuffer
-from nac_ros.experiments.figures import pyplot, save
 from sim import gridworld as G
 
 GOAL_REWARD = 1.0  # the paper's reward: 1 at the goal, 0 otherwise

@@ -17,11 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from nac_ros.experiments.figures import pyplot
-from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.experiments.grid import Cell, Experiment, Grid
+from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.learning.evaluate import mean_ci, t95  # noqa: F401  (t95: part of this module's interface)
 from nac_ros.learning.runlog import read_csv
 from sim.observation import STATE_FIELDS
+
 
 def fmt_ci(values: list[float]) -> str:
     m, h = mean_ci(values)

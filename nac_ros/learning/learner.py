@@ -43,6 +43,7 @@ from nac_ros.learning.replay import ReplayBuffer
 from nac_ros.learning.runlog import RunLogger, truncate_csv
 from sim.env import episode_seed
 
+
 def obs_spec(space: gym.Space) -> tuple[tuple, np.dtype, int | None]:
     """(obs_shape, obs_dtype, n_states) of one observation as the env returns it."""
     if isinstance(space, gym.spaces.Discrete):

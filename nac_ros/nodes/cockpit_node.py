@@ -62,10 +62,10 @@ from std_srvs.srv import SetBool, Trigger
 from nac_ros.bags import topics
 from nac_ros.bags.images import ImageFormatError
 from nac_ros.bags.schema import RecordError, parse_step_record
+from nac_ros.nodes.cockpit.files import STATIC_FILES, static_dir
 from nac_ros.nodes.cockpit.hosts import is_loopback, url_of
 from nac_ros.nodes.cockpit.page_data import bag_path, image_packet, odom_dict, parse_description
 from nac_ros.nodes.cockpit.ros_thread import RosThread, resolve
-from nac_ros.nodes.cockpit.files import STATIC_FILES, static_dir
 from nac_ros.nodes.cockpit.web import CockpitWeb
 from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
 from nac_ros.nodes.qos import profile

@@ -57,7 +57,6 @@ from collections import deque
 from pathlib import Path
 
 import torch
-
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy._rclpy_pybind11 import RCLError
@@ -67,13 +66,19 @@ from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String, UInt8
 
 from nac_ros.bags import topics
-from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, MAX_IMAGE_PIXELS, ImageFormatError, check_fit, convert_message
+from nac_ros.bags.schema import (
+    MAX_DESCRIPTION_BYTES,
+    RecordError,
+    odometry_pose,
+    parse_json,
+    parse_step_record,
+    stamp_ns,
+)
+from nac_ros.learning.checkpoint import CheckpointError
+from nac_ros.learning.policy import Policy
 from nac_ros.nodes.common import NodeConfigError, info_log, run_node
 from nac_ros.nodes.qos import profile
-from nac_ros.learning.policy import Policy
-from nac_ros.bags.schema import (MAX_DESCRIPTION_BYTES, RecordError, odometry_pose, parse_json, parse_step_record,
-                                  stamp_ns)
 from sim import actions
 from sim.observation import state_observation
 from sim.track import Track

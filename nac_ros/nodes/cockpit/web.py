@@ -16,8 +16,8 @@ from std_srvs.srv import SetBool, Trigger
 
 from nac_ros.bags import topics
 from nac_ros.bags.schema import parse_json
-from nac_ros.nodes.cockpit.files import STATIC_FILES, BagList, file_handler, static_dir
 from nac_ros.nodes.cockpit.driver import NEUTRAL, Driver, parse_input
+from nac_ros.nodes.cockpit.files import STATIC_FILES, BagList, file_handler, static_dir
 from nac_ros.nodes.cockpit.hosts import MalformedRequestLog, same_origin, served_host
 from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.recorder_node import RecorderError
