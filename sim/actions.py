@@ -93,17 +93,11 @@ def action_to_twist(action: int, speed_setpoint: float) -> Twist2D:
 
 def twist_to_action(linear_x: float, angular_z: float, previous_linear_x: float = 0.0) -> int:
     """Inverse of :func:`action_to_twist` (rule in the module docstring)."""
-    if angular_z > YAW_RATE / 2:
-        steer = 0
-    elif angular_z < -YAW_RATE / 2:
-        steer = 2
-    else:
-        steer = 1
-    dv = linear_x - previous_linear_x
-    if dv > SPEED_STEP / 2:
-        throttle = 0
-    elif dv < -SPEED_STEP / 2:
-        throttle = 2
-    else:
-        throttle = 1
+    steer = _up_none_down(angular_z, YAW_RATE / 2)  # left / straight / right
+    throttle = _up_none_down(linear_x - previous_linear_x, SPEED_STEP / 2)  # accelerate / hold / brake
     return action_index(steer, throttle)
+
+
+def _up_none_down(value: float, threshold: float) -> int:
+    """0 above ``threshold``, 2 below ``-threshold``, 1 between: the index order of both action parts."""
+    return 0 if value > threshold else 2 if value < -threshold else 1

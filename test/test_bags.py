@@ -261,23 +261,11 @@ def test_a_bag_whose_every_step_lacks_its_observation_says_why(demo_bag, tmp_pat
 @pytest.mark.parametrize("field, value, why", [("action", 3.7, "'action' must be an integer"),
                                                ("reward", 1e30, "'reward' must be a number within")])
 def test_a_bag_with_an_out_of_range_record_is_refused_naming_it(demo_bag, tmp_path, field, value, why):
-    import json as _json
-
-    from rosbags.highlevel import AnyReader
-    from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
+    from bag_edit import rewrite_json
 
     path, _ = demo_bag
-    ts = get_typestore(Stores.ROS2_JAZZY)
     bad = tmp_path / "bad"
-    String = ts.types["std_msgs/msg/String"]
-    with AnyReader([path], default_typestore=ts) as reader, Writer(bad, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
-        for c, t, raw in reader.messages():
-            if c.topic == "/episode/step":
-                r = _json.loads(reader.deserialize(raw, c.msgtype).data)
-                if (r["episode"], r["step"]) == (0, 3):
-                    raw = ts.serialize_cdr(String(data=_json.dumps(r | {field: value})), c.msgtype)
-            w.write(conns[c.id], t, raw)
+    rewrite_json(path, bad, "/episode/step",
+                 lambda r: r | {field: value} if (r["episode"], r["step"]) == (0, 3) else r)
     with pytest.raises(BagError, match=rf"/episode/step message at \d+ ns: .*{why}"):
         read_bags([bad], obs="state")

@@ -21,6 +21,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.typesys import Stores, get_typestore
 
+from bag_edit import rewrite_json
 from nac_ros.bags import limits
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
 from nac_ros.bags.reader import BagError, read_bags
@@ -258,15 +259,12 @@ def test_a_track_declaring_20_million_obstacles_is_refused_quickly(good_bag, tmp
     straight (nac-train: 5.9 GB and a hang) is refused in one line (sim/track.py bounds it) within
     the memory target."""
     bad = tmp_path / "track"
-    String = TS.types["std_msgs/msg/String"]
-    with AnyReader([good_bag], default_typestore=TS) as reader, Writer(bad, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
-        for c, t, raw in reader.messages():
-            if c.topic == "/track/description":
-                d = json.loads(reader.deserialize(raw, c.msgtype).data)
-                d["config"].update(n_obstacles=20_000_000, straight_length=1e9)
-                raw = TS.serialize_cdr(String(data=json.dumps(d)), c.msgtype)
-            w.write(conns[c.id], t, raw)
+
+    def huge(d: dict) -> dict:
+        d["config"].update(n_obstacles=20_000_000, straight_length=1e9)
+        return d
+
+    rewrite_json(good_bag, bad, "/track/description", huge)
     rc, output, peak, elapsed = nac_train_measured(bad, tmp_path / "out")
     assert_refused_in_one_line(rc, output, bad, "track description cannot be used")
     assert_memory_bounded(peak, baseline_peak, bad, elapsed)
