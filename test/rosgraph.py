@@ -163,6 +163,21 @@ def run_measured(cmd: list[str], *, timeout: float, env: dict[str, str] | None =
         return proc.returncode, out.read().decode(errors="replace"), usage.ru_maxrss * 1024
 
 
+def start_loop(args, log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``nac-loop ARGS`` (as ``python -m nac_ros.cli.loop``) with its output to ``log``."""
+    out = open(log, "w")
+    return subprocess.Popen([sys.executable, "-m", "nac_ros.cli.loop", *map(str, args)], cwd=ROOT,
+                            env=env or ros_env(), stdout=out, stderr=subprocess.STDOUT, text=True)
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident memory of a process (this one by default) in MiB, from /proc."""
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"/proc/{pid}/status: no VmRSS")
+
+
 def tmux(*args: str) -> str:
     """Run one tmux command (the tests' real terminal: keys typed into a program as a person does)."""
     return subprocess.run(["tmux", *args], check=True, capture_output=True, text=True).stdout

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from nac_ros.bags.summary import list_bags, summarize_bag, summarize_records
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, start_loop, start_node, stop, wait_for
 from sim import actions
 
 CHROMIUM_ARGS = ["--no-sandbox", "--headless=new", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -328,11 +328,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def start_loop(args, log: Path, env: dict) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "nac_ros.cli.loop", *map(str, args)], cwd=ROOT, env=env,
-                            stdout=open(log, "w"), stderr=subprocess.STDOUT, text=True)
 
 
 def loop_url(log: Path) -> str:

@@ -23,7 +23,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from nac_ros.bags import topics
 from nac_ros.nodes.qos import profile
-from rosgraph import log_has, ros_env, start_node, stop, wait_for
+from rosgraph import log_has, ros_env, rss_mb, start_node, stop, wait_for
 
 RSS_CEILING_MB = 60.0  # growth allowed over the soak (the old per-reset leak alone was 0.3 MB a reset)
 EXAMPLES = 150
@@ -36,13 +36,6 @@ events = st.lists(st.one_of(
     st.tuples(st.just("reset"), st.none()),
     st.tuples(st.just("pause"), st.booleans()),
 ), min_size=1, max_size=12)
-
-
-def _rss_mb(pid: int) -> float:
-    for line in open(f"/proc/{pid}/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS")
 
 
 class Fuzzer:
@@ -95,7 +88,7 @@ def test_fuzzed_commands_and_services_never_kill_or_stall_sim_node(tmp_path, mon
                 and time.monotonic() < deadline:
             fuzzer.executor.spin_once(timeout_sec=0.05)  # matched both ways
         fuzzer.call(fuzzer.reset, Trigger.Request())
-        start_rss = _rss_mb(sim.pid)
+        start_rss = rss_mb(sim.pid)
 
         @settings(max_examples=EXAMPLES, deadline=None, derandomize=True,
                   suppress_health_check=[HealthCheck.too_slow])
@@ -121,7 +114,7 @@ def test_fuzzed_commands_and_services_never_kill_or_stall_sim_node(tmp_path, mon
             assert sim.poll() is None, log.read_text()[-2000:]
 
         run()
-        grown = _rss_mb(sim.pid) - start_rss
+        grown = rss_mb(sim.pid) - start_rss
     finally:
         fuzzer.close()
         rc = stop(sim, signal.SIGINT)

@@ -5,13 +5,7 @@ import subprocess
 import sys
 
 from nac_ros.bags.reader import read_bags
-from rosgraph import ROOT, ros_env, wait_for, wait_steps
-
-
-def start_loop(args, log, env=None):
-    out = open(log, "w")
-    return subprocess.Popen([sys.executable, "-m", "nac_ros.cli.loop", *map(str, args)], cwd=ROOT,
-                            env=env or ros_env(), stdout=out, stderr=subprocess.STDOUT, text=True)
+from rosgraph import ROOT, ros_env, start_loop, wait_for, wait_steps
 
 
 def test_drive_runs_the_policy_and_ctrl_c_leaves_a_closed_bag(tmp_path, state_policy):

@@ -4,14 +4,13 @@ change the episode a seed gives (a reused world drives exactly like a fresh one)
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 
 import numpy as np
 
-from rosgraph import ROOT, log_has, ros_env, start_node, stop, wait_for
+from rosgraph import ROOT, log_has, ros_env, rss_mb, start_node, stop, wait_for
 from sim import car
 from sim.env import TrackEnv
 
@@ -170,20 +169,15 @@ def test_lockstep_burst_steps_once_per_twist(tmp_path):
     assert result == {"steps": 50, "actions": [4]}, result
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
 def test_rss_stays_flat_over_1000_resets():
     env = TrackEnv(obs_mode="pixels")
     try:
         for i in range(100):
             env.reset(seed=i)  # warm up: the world, the renderer's buffers, the allocator's pools
-        start = _rss_mb()
+        start = rss_mb()
         for i in range(100, 1100):
             env.reset(seed=i)
-        grown = _rss_mb() - start
+        grown = rss_mb() - start
     finally:
         env.close()
     # rebuilding the world on every reset grew 0.30 MB per reset (300 MB here); now a few MB in all
