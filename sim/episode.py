@@ -1,9 +1,20 @@
-"""One recorded episode, in the shape ``nac_ros.learning.replay.ReplayBuffer.add_episode`` takes."""
+"""One recorded episode, in the shape ``nac_ros.learning.replay.ReplayBuffer.add_episode`` takes, and the
+one array that several episodes' observations may share (``SlotRows``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+
+@dataclass(eq=False)
+class SlotRows:
+    """The observations of a list of episodes as one array in replay slot order: each episode's rows
+    follow the one before's (``Episode.slot_rows`` and ``first_row`` say where). The bag reader lays its
+    episodes out so, and ``ReplayBuffer.from_episodes(..., release=True)`` then adopts the array as its
+    observation store instead of copying it: the contract between the two, written as a type."""
+
+    array: np.ndarray  # (N, *obs_shape)
 
 
 @dataclass
@@ -15,6 +26,8 @@ class Episode:
     truncated: bool  # the episode stopped at a time limit or the end of the data (bootstrap from s_T)
     behaviour_probs: np.ndarray  # (T,) float32 μ(a_t|s_t), NaN where unknown
     source: str = ""  # where it came from (a bag path, a generator)
+    slot_rows: SlotRows | None = None  # set when observations is slot_rows.array[first_row:first_row + T + 1]
+    first_row: int = 0
 
     def __len__(self) -> int:
         return int(len(self.actions))

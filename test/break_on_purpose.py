@@ -19,6 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 BREAKS = [
+    ("the replay buffer copies a bag's frames instead of adopting the read's array", "nac_ros/learning/replay.py",
+     '    shared = getattr(first, "slot_rows", None)', "    shared = None", "test/test_ingest.py"),
     ("PyBullet's build-time banner reaches a command's output", "sim/bullet.py",
      "            os.dup2(devnull.fileno(), 2)\n", "",
      "test/test_first_minutes.py::test_no_pybullet_banner_in_a_command_that_simulates"),

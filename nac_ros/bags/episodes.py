@@ -23,6 +23,8 @@ class BagEpisode(Episode):
     obs_stamps_ns: np.ndarray | None = None  # (T+1,) int64 header stamps of s_0 .. s_T
     mistakes: np.ndarray | None = None  # (T,) bool: the step record's optional ``mistake`` flag; None if absent
     record_ids: np.ndarray | None = None  # (T, 2) int64 (episode, step) of each step record; None by arrival
+    store_rows: np.ndarray | None = None  # (T+1,) int64 rows in the read's ObservationStore, until read_bags
+    # gathers them into one SlotRows (observations is empty until then)
 
 
 @dataclass
@@ -72,7 +74,8 @@ def bag_episode(ctx: ReadContext, obs: list, acts: list, rews: list, mus: list, 
         record_ids = np.array([(int(r["episode"]), int(r["step"])) for r in steps], dtype=np.int64)
         if any("mistake" in r for r in steps):
             mistakes = np.array([bool(r.get("mistake", False)) for r in steps], dtype=bool)
-    # observations: rows in ctx.store until read_bags puts them in slot order (reader.py's docstring, "Memory")
-    return BagEpisode(np.asarray(obs, dtype=np.int64), np.asarray(acts, dtype=np.int64),
-                      np.asarray(rews, dtype=np.float32), terminated, truncated, np.asarray(mus, dtype=np.float32), str(ctx.path),
-                      np.asarray(stamps, dtype=np.int64), mistakes, record_ids)
+    # observations: rows in ctx.store until read_bags gathers them (reader.py's docstring, "Memory")
+    return BagEpisode(np.empty((0,), dtype=np.uint8), np.asarray(acts, dtype=np.int64),
+                      np.asarray(rews, dtype=np.float32), terminated, truncated, np.asarray(mus, dtype=np.float32),
+                      str(ctx.path), obs_stamps_ns=np.asarray(stamps, dtype=np.int64), mistakes=mistakes,
+                      record_ids=record_ids, store_rows=np.asarray(obs, dtype=np.int64))

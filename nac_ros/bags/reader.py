@@ -41,8 +41,9 @@ schema's bound and action indices beyond 8.
 Memory. Each frame is decoded once, straight into one array preallocated for all the bags of a read
 (one row per camera message, from the bags' metadata; the rows of re-sent frames are never touched,
 so the OS never backs them), and that array is then put in replay slot order in place: the episodes'
-``observations`` are consecutive views of it, which ``ReplayBuffer.from_episodes(..., release=True)``
-adopts as its frame store instead of copying. Topics a read does not use are not decoded (no images
+``observations`` are consecutive views of it, named by one ``sim.episode.SlotRows`` (each episode's
+``slot_rows`` and ``first_row``), which ``ReplayBuffer.from_episodes(..., release=True)`` adopts as its
+frame store instead of copying. Topics a read does not use are not decoded (no images
 for ``obs="state"``, no odometry for lossless ``pixels`` with the bag's reward). What a bag declares is
 checked before it sizes anything (nac_ros/bags/limits.py): message counts against what its files can
 hold (at least limits.MIN_MESSAGE_BYTES a message: a metadata.yaml claiming 10^15 images is refused),
@@ -87,7 +88,7 @@ from nac_ros.bags.episodes import BagEpisode, ReadContext
 from nac_ros.bags.frames import ObservationStore
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, check_fit
 from sim import actions
-from sim.episode import Episode
+from sim.episode import Episode, SlotRows
 from sim.reward import REWARD_KINDS
 
 __all__ = ["ACCEPTED_TYPES", "ACTION_MATCH_NS", "CLAMP_ANGULAR", "CLAMP_LINEAR", "DROP_END", "DROP_LOST", "DROP_START",
@@ -102,8 +103,8 @@ REWARD_SOURCES = ("bag", *REWARD_KINDS)
 class DemoDataset:
     """The episodes of one or more bags, with statistics taken when it was read: they stay valid when
     the episodes are moved into a replay buffer (``ReplayBuffer.from_episodes(..., release=True)``).
-    ``read_bags`` gives the episodes' observations as consecutive rows of one array (module docstring,
-    "Memory")."""
+    ``read_bags`` gives the episodes' observations as consecutive rows of one array, a
+    ``sim.episode.SlotRows`` (module docstring, "Memory")."""
 
     episodes: list[Episode]
     obs_mode: str
@@ -234,11 +235,12 @@ def read_bags(paths, *, obs: str = "pixels", reward: str = "bag", topics: BagTop
     finally:
         for reader in readers:
             reader.close()
-    slots = store.in_slot_order(obs, np.concatenate([ep.observations for ep in episodes]))
+    slots = store.in_slot_order(obs, np.concatenate([ep.store_rows for ep in episodes]))
     del store  # its state list, or the frame array if the slots were gathered into a new one
-    start = 0
+    shared, start = SlotRows(slots), 0
     for ep in episodes:  # consecutive views: from_episodes(release=True) adopts the array, no copy
-        ep.observations = slots[start:start + len(ep.observations)]
-        start += len(ep.observations)
+        n, ep.store_rows = len(ep.store_rows), None
+        ep.observations, ep.slot_rows, ep.first_row = slots[start:start + n], shared, start
+        start += n
     return DemoDataset(episodes, obs, tuple(slots.shape[1:]), slots.dtype, reward, description,
                        [str(p) for p in paths], dict(dropped), dict(clamped))

@@ -54,21 +54,22 @@ _MIN_PROB = float(np.finfo(np.float32).tiny)
 
 
 def _rows_of_one_array(episodes, capacity: int, obs_shape: tuple, obs_dtype: np.dtype) -> np.ndarray | None:
-    """The episodes' observations as one (capacity, *obs_shape) array when they are consecutive rows of
-    one C-contiguous, writable array with the buffer's shape and dtype (a view of it, no copy); else None."""
-    first = episodes[0].observations
-    base = first.base if isinstance(first, np.ndarray) else None
-    if (not isinstance(base, np.ndarray) or not base.flags.c_contiguous or not base.flags.writeable
-            or base.dtype != obs_dtype or base.shape[1:] != obs_shape):
+    """The episodes' observations as one (capacity, *obs_shape) array when they share one
+    ``sim.episode.SlotRows`` in order (each episode's rows right after the one before's) of the buffer's
+    shape and dtype, C-contiguous and writable: a view of it, no copy; else None."""
+    first = episodes[0]
+    shared = getattr(first, "slot_rows", None)
+    if shared is None:
         return None
-    row_bytes, address = base.strides[0], first.ctypes.data
+    rows = shared.array
+    if not rows.flags.c_contiguous or not rows.flags.writeable or rows.dtype != obs_dtype or rows.shape[1:] != obs_shape:
+        return None
+    row = first.first_row
     for ep in episodes:
-        o = ep.observations
-        if not isinstance(o, np.ndarray) or o.base is not base or not o.flags.c_contiguous or o.ctypes.data != address:
+        if getattr(ep, "slot_rows", None) is not shared or ep.first_row != row:
             return None
-        address += len(o) * row_bytes
-    first_row = (first.ctypes.data - base.ctypes.data) // row_bytes
-    rows = base[first_row:first_row + capacity]
+        row += len(ep.observations)
+    rows = rows[first.first_row:first.first_row + capacity]
     return rows if len(rows) == capacity else None
 
 
@@ -130,7 +131,7 @@ class ReplayBuffer:
         Each episode needs ``observations, actions, rewards, terminated, truncated`` and optionally
         ``behaviour_probs`` attributes (e.g. ``sim.episode.Episode``). Default: a demo buffer.
         ``release=True`` empties the list ``episodes`` while it fills the buffer, so a large bag is not
-        held twice in memory; and if the episodes' observations are consecutive rows of one array (as
+        held twice in memory; and if the episodes share one ``sim.episode.SlotRows`` in order (as
         ``nac_ros.bags.reader.read_bags`` gives them) the buffer adopts that array as its observation
         store instead of copying it (the caller gave the episodes up, so the buffer may own their rows).
         """
