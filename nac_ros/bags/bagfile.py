@@ -64,7 +64,7 @@ class BagTopics:
 
 
 def open_bag(path: Path) -> AnyReader:
-    from nac_ros.bags.crashsafe import recording_in_progress  # a bag still being recorded is not a crashed one
+    from nac_ros.bags.recording_state import recording_in_progress  # a bag still being recorded is not a crashed one
 
     if not path.exists():
         raise BagError(f"{path}: no such file or folder")

@@ -1,4 +1,4 @@
-"""Crash-safe rosbag2 writing (MCAP or sqlite3), and how to tell that a bag is still being recorded.
+"""Crash-safe rosbag2 writing (MCAP or sqlite3).
 
 ``rosbags``' own MCAP writer keeps up to 1 MiB of messages in memory, writes chunks without a CRC and
 only makes the file readable when it is closed: a SIGKILL or a full disk lost the whole recording.
@@ -12,38 +12,117 @@ storages that
 * make every MCAP chunk self-describing: it holds the Schema and Channel records of every channel
   with messages in it, so any chunk that survives damage can be read on its own (``nac-bag reindex``,
   :mod:`nac_ros.bags.repair`, recovers each chunk that checks);
-* keep the room to close the bag reserved, so that a disk filled by *any* process (not only by this
-  writer) still takes the summary and metadata.yaml: the blocks past the MCAP file's end that its
-  summary needs (``fallocate`` with ``FALLOC_FL_KEEP_SIZE``: allocated, the file's size unchanged,
-  released when it closes) and those of metadata.yaml (written at close into a file reserved when
-  the bag opened, then renamed). A chunk that would not leave :data:`HEADROOM_BYTES` plus the summary
-  reserved (or would pass the process's file-size limit, ``RLIMIT_FSIZE``) is not written:
-  :class:`DiskFullError` instead, and the writer can still be closed into a readable bag. On a file
-  system without ``fallocate`` the free space is checked before each chunk instead (a disk that
-  another process fills there may still leave a bag to repair). A sqlite3 bag's disk-full errors are
-  :class:`DiskFullError` too: the last transaction is rolled back, the database keeps every commit;
-* hold an advisory lock (``flock``) on the storage file while recording: :func:`recording_in_progress`
-  names the living process that holds a bag's storage file open for writing (ours, by that lock and
-  ``/proc``, or anyone's ``ros2 bag record``, by ``/proc/*/fd``), so a repair or a reader refuses a
-  recording that is still going on instead of calling it crashed.
+* keep the room to close the bag reserved (:mod:`nac_ros.bags.closing_room`), so that a disk filled by
+  *any* process still takes the summary and metadata.yaml: a chunk that would not leave it is not
+  written, :class:`DiskFullError` instead, and the writer can still be closed into a readable bag. A
+  sqlite3 bag's disk-full errors are :class:`DiskFullError` too: the last transaction is rolled back,
+  the database keeps every commit;
+* hold an advisory lock (``flock``) on the storage file while recording, by which
+  :func:`~nac_ros.bags.recording_state.recording_in_progress` tells a recording still going on.
 
 What a crash leaves (no metadata.yaml, an MCAP file without its summary) is repaired by ``nac-bag
 reindex`` (:mod:`nac_ros.bags.repair`). Data flushed is not fsync'ed: a killed process loses nothing
 the kernel has, a power cut may lose more.
+
+The storages subclass rosbags' writers and use its private MCAP helpers; rosbags is pinned
+(requirements.txt), and importing this module checks that what they rely on is there
+(:func:`check_rosbags`: one ImportError line naming both versions, not a recording that breaks later).
 """
 from __future__ import annotations
 
-import ctypes
 import errno
 import fcntl
+import importlib
+import importlib.metadata
 import os
-import resource
 import sqlite3
 import time
+import types
 from binascii import crc32
 from collections import defaultdict
 from io import BytesIO
 from pathlib import Path
+
+from nac_ros.bags.closing_room import (
+    METADATA_RESERVE_NAME,
+    AppendFile,
+    DiskFullError,
+    ReservedMetadata,
+    release_reserve,
+    room_problem,
+)
+from nac_ros.bags.recording_state import recording_in_progress
+
+__all__ = ["CHUNK_BYTES", "CHUNK_SECONDS", "MCAP_MAGIC", "METADATA_RESERVE_NAME", "CrashSafeMcapWriter",
+           "CrashSafeSqlite3Writer", "CrashSafeWriter", "DiskFullError", "check_rosbags", "recording_in_progress"]
+
+# what the storages below override, call or read in rosbags: (module, class or None) -> its attributes;
+# ".name": a name the class's methods' code uses (an attribute of its instances, or one it calls on them)
+ROSBAGS_USED = {
+    ("rosbags.rosbag2.storage_mcap", None): ("write_channel", "write_record", "write_schema", "write_string",
+                                             "write_uint16", "write_uint32", "write_uint64"),
+    ("rosbags.rosbag2", "StoragePlugin"): ("MCAP", "SQLITE3"),
+    ("rosbags.rosbag2", "Writer"): ("STORAGE_PLUGINS", "open", "close", "abort", ".metapath", ".storage", ".counts",
+                                    ".min_timestamp", ".max_timestamp", ".with_suffix", ".write_text", ".replace"),
+    ("rosbags.rosbag2.storage_mcap", "McapWriter"): ("add_msgtype", "add_connection", "write", "close_chunk",
+                                                     "close", ".bio", ".path", ".chunk", ".channels", ".schemas",
+                                                     ".chunks", ".compressor", ".compression", ".channel_stats",
+                                                     ".message_start_time", ".message_end_time", ".close_chunk"),
+    ("rosbags.rosbag2.storage_mcap", "PendingChunk"): ("message_start_time", "message_end_time", "bio", "msgs"),
+    ("rosbags.rosbag2.storage_sqlite3", "Sqlite3Writer"): ("write", "close", ".conn", ".path"),
+}
+
+
+def _names(obj) -> set[str]:
+    """The attributes of ``obj``; of a class also its dataclass fields and, as ".name", the names its
+    methods' code uses."""
+    names = set(dir(obj))
+    if isinstance(obj, type):
+        for klass in obj.__mro__:
+            names.update(vars(klass).get("__dataclass_fields__", {}))
+            codes = [f.__code__ for f in vars(klass).values() if isinstance(f, types.FunctionType)]
+            while codes:
+                code = codes.pop()
+                names.update(f".{name}" for name in code.co_names)
+                codes += [c for c in code.co_consts if isinstance(c, types.CodeType)]
+    return names
+
+
+def rosbags_problem() -> str | None:
+    """What of :data:`ROSBAGS_USED` the installed rosbags lacks, or None."""
+    for (module, cls), wanted in ROSBAGS_USED.items():
+        where = f"{module}.{cls}" if cls else module
+        try:
+            obj = importlib.import_module(module)
+            obj = getattr(obj, cls) if cls else obj
+        except (ImportError, AttributeError):
+            return f"there is no {where}"
+        if missing := [name for name in wanted if name not in _names(obj)]:
+            return f"{where} has no {', '.join(missing)}"
+    return None
+
+
+def _pinned_rosbags() -> str:
+    """The rosbags version requirements.txt pins ("?" without the checkout's requirements.txt)."""
+    try:
+        lines = (Path(__file__).resolve().parents[2] / "requirements.txt").read_text().splitlines()
+    except OSError:
+        return "?"
+    return next((line.split("==", 1)[1].split()[0] for line in lines if line.startswith("rosbags==")), "?")
+
+
+def check_rosbags() -> None:
+    """ImportError (one line) where the installed rosbags lacks what these storages rely on."""
+    if problem := rosbags_problem():
+        try:
+            found = importlib.metadata.version("rosbags")
+        except importlib.metadata.PackageNotFoundError:
+            found = "?"
+        raise ImportError(f"rosbags {found} is installed, requirements.txt pins {_pinned_rosbags()}, and "
+                          f"nac_ros/bags/crashsafe.py's writers subclass its internals: {problem}")
+
+
+check_rosbags()  # before the imports below: a helper that moved is named here, in one line
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import (
@@ -61,254 +140,8 @@ from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 
 CHUNK_SECONDS = 0.5  # a chunk (or sqlite3 transaction) is on disk at most this long after its first message
 CHUNK_BYTES = 1 << 20
-HEADROOM_BYTES = 2 << 20  # kept free for closing the bag (summary, metadata.yaml) when the disk fills
-METADATA_RESERVE_BYTES = 256 << 10  # reserved for metadata.yaml (~1 KiB a topic)
-METADATA_RESERVE_NAME = ".metadata.yaml.reserved"  # in the bag folder while it is recorded; empty
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_CHUNK, _OP_MESSAGE_INDEX = 1, 6, 7
-_FALLOC_FL_KEEP_SIZE = 1
-STORAGE_SUFFIXES = (".mcap", ".db3")
-
-
-class DiskFullError(OSError):
-    """Writing on would fill the disk (or pass the file-size limit); the bag can still be closed."""
-
-
-# ------------------------------------------------------------------------------------------------
-# who is recording a bag
-
-
-def storage_files(bag: Path) -> list[Path]:
-    """The storage files of a bag folder (``*.mcap``, ``*.db3`` and a sqlite3 journal), or the file itself."""
-    if not bag.is_dir():
-        return [bag]
-    return sorted(p for p in bag.iterdir() if p.suffix in STORAGE_SUFFIXES
-                  or p.name.endswith((".db3-journal", ".db3-wal")))
-
-
-def _writers_of(files: list[Path]) -> list[tuple[int, str]]:
-    """(pid, command line) of each living process with one of ``files`` open for writing (/proc/*/fd)."""
-    wanted = set()
-    for f in files:
-        try:
-            st = f.stat()
-        except OSError:
-            continue
-        wanted.add((st.st_dev, st.st_ino))
-    found = []
-    if not wanted:
-        return found
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            fds = list((proc / "fd").iterdir())
-        except OSError:  # exited meanwhile, or not ours to read
-            continue
-        for fd in fds:
-            try:
-                st = os.stat(fd)
-                if (st.st_dev, st.st_ino) not in wanted:
-                    continue
-                flags = next(int(line.split()[1], 8) for line in (proc / "fdinfo" / fd.name).read_text().splitlines()
-                             if line.startswith("flags:"))
-            except (OSError, StopIteration, ValueError):
-                continue
-            if flags & os.O_ACCMODE in (os.O_WRONLY, os.O_RDWR):
-                try:
-                    cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-                except OSError:
-                    cmd = ""
-                cmd = " ".join("".join(ch if ch.isprintable() else " " for ch in cmd).split())  # one line
-                found.append((int(proc.name), cmd or "?"))
-                break
-    return found
-
-
-def _locked(files: list[Path]) -> bool:
-    """Whether a writer of ours holds its lock on one of ``files`` (seen across pid namespaces too)."""
-    for f in files:
-        try:
-            fd = os.open(f, os.O_RDONLY)
-        except OSError:
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except OSError:
-            return True
-        finally:
-            os.close(fd)  # also drops our shared lock
-    return False
-
-
-def recording_in_progress(bag: str | Path) -> str | None:
-    """Why the bag folder (or storage file) ``bag`` is still being recorded, as a phrase naming the
-    process ("still being recorded by PID 123 (python -m nac_ros.nodes.recorder_node ...)"), or None
-    when no living process holds its storage file open for writing."""
-    files = storage_files(Path(bag))
-    holders = _writers_of(files)
-    if holders:
-        pid, cmd = holders[0]
-        more = f" and {len(holders) - 1} other process(es)" if len(holders) > 1 else ""
-        return f"still being recorded by PID {pid} ({cmd[:160]}){more}"
-    if _locked(files):
-        return "still being recorded by another process (it holds the recording lock; its PID is not visible here)"
-    return None
-
-
-# ------------------------------------------------------------------------------------------------
-# room kept for closing
-
-
-def _load_fallocate():
-    try:
-        fn = ctypes.CDLL(None, use_errno=True).fallocate
-    except (OSError, AttributeError):  # not Linux / glibc: the free-space check alone
-        return None
-    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_longlong, ctypes.c_longlong]
-    fn.restype = ctypes.c_int
-    return fn
-
-
-_fallocate = _load_fallocate()
-
-
-def reserve_blocks(fd: int, offset: int, length: int) -> bool:
-    """Allocate the blocks of bytes ``[offset, offset + length)`` of the open file ``fd`` without
-    changing its size (``FALLOC_FL_KEEP_SIZE``): later writes there cannot meet a full disk. False where
-    the file system cannot; OSError (ENOSPC) where the disk lacks the room."""
-    if _fallocate is None or length <= 0:
-        return False
-    if _fallocate(fd, _FALLOC_FL_KEEP_SIZE, offset, length) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL, errno.ENODEV):
-        return False
-    raise OSError(err, os.strerror(err))
-
-
-def release_reserve(path: Path) -> None:
-    """Free the blocks reserved past the end of the closed file ``path`` (a truncation to its own size)."""
-    os.truncate(path, path.stat().st_size)
-
-
-def _free_bytes(fd: int) -> int:
-    st = os.fstatvfs(fd)
-    return st.f_bavail * st.f_frsize
-
-
-def _room_problem(fd: int, offset: int, size: int, closing: int, can_reserve: bool) -> tuple[str | None, bool]:
-    """Why ``size`` more bytes at ``offset`` of ``fd``, with ``closing`` + HEADROOM_BYTES kept for
-    closing after them, cannot be written (or None), and whether the file system reserves blocks."""
-    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-    if limit != resource.RLIM_INFINITY and offset + size + closing + HEADROOM_BYTES > limit:
-        return f"the file-size limit (RLIMIT_FSIZE {limit} bytes) is reached", can_reserve
-    keep = closing + HEADROOM_BYTES
-    if can_reserve:
-        try:
-            if reserve_blocks(fd, offset, size + keep):
-                return None, True
-        except OSError as exc:
-            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
-                raise
-            return (f"the disk is full ({_free_bytes(fd) / 2**20:.1f} MiB free; the room to close the bag "
-                    f"was reserved before)"), True
-    free = _free_bytes(fd)
-    if free - size < keep:
-        return f"the disk is full ({free / 2**20:.1f} MiB free, {keep / 2**20:.0f} MiB kept for closing the bag)", False
-    return None, False
-
-
-class _AppendFile:
-    """The storage file as the MCAP writer sees it: ``write`` stages bytes, ``tell`` is the file offset
-    they will have, :meth:`commit` appends everything staged with one ``write`` (retried if partial) or,
-    on any error, cuts the file back to what was committed before, so it never ends in half a record.
-    The file is locked (``flock``) while open; the blocks reserved past its end for closing stay
-    allocated after it closes, until :func:`release_reserve` (once metadata.yaml is written too)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # new file: nobody else holds it
-        self.committed = 0
-        self.pending = bytearray()
-        self.can_reserve = True  # until fallocate says this file system cannot
-
-    def write(self, data) -> int:
-        self.pending += data
-        return len(data)
-
-    def tell(self) -> int:
-        return self.committed + len(self.pending)
-
-    def commit(self, *, keep_headroom: bool = True, closing: int = 0) -> None:
-        """Append what is staged; with ``keep_headroom``, only if ``closing`` bytes (the summary) plus
-        HEADROOM_BYTES stay reserved after it (else :class:`DiskFullError`, nothing written)."""
-        if not self.pending:
-            return
-        if keep_headroom:
-            problem, self.can_reserve = _room_problem(self.fd, self.committed, len(self.pending), closing,
-                                                      self.can_reserve)
-            if problem:
-                self.pending.clear()
-                raise DiskFullError(errno.ENOSPC, f"{self.path}: {problem}")
-        view, written = memoryview(self.pending), 0
-        try:
-            while written < len(view):
-                written += os.write(self.fd, view[written:])
-        except OSError:
-            os.ftruncate(self.fd, self.committed)
-            raise
-        finally:
-            view.release()
-            self.pending.clear()
-        self.committed += written
-
-    def close(self) -> None:
-        if self.fd >= 0:
-            try:
-                self.commit(keep_headroom=False)
-            finally:
-                os.close(self.fd)
-                self.fd = -1
-
-
-class _ReservedMetadata:
-    """Where rosbags' ``Writer.close`` writes metadata.yaml (it is the writer's ``metapath``; close
-    calls ``with_suffix``, ``write_text``, ``replace``): a file in the bag folder whose blocks were
-    reserved when the bag opened, renamed to metadata.yaml once written, so a disk that another process
-    has filled meanwhile still takes it."""
-
-    def __init__(self, final: Path) -> None:
-        self.final = final
-        self.staging = final.with_name(METADATA_RESERVE_NAME)
-        self.fd = os.open(self.staging, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            reserve_blocks(self.fd, 0, METADATA_RESERVE_BYTES)
-        except OSError:  # no room even now: the writer's own checks stop the recording soon
-            pass
-
-    def with_suffix(self, _suffix: str) -> _ReservedMetadata:
-        return self
-
-    def write_text(self, text: str, encoding: str = "utf8") -> int:
-        data, written = text.encode(encoding), 0
-        while written < len(data):
-            written += os.pwrite(self.fd, data[written:], written)
-        os.ftruncate(self.fd, len(data))  # and releases the rest of the reservation
-        return len(text)
-
-    def replace(self, _target) -> Path:
-        self.discard(unlink=False)
-        os.replace(self.staging, self.final)
-        return self.final
-
-    def discard(self, unlink: bool = True) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-            if unlink:
-                self.staging.unlink(missing_ok=True)
 
 
 class CrashSafeMcapWriter(McapWriter):
@@ -322,7 +155,7 @@ class CrashSafeMcapWriter(McapWriter):
         header = BytesIO()
         write_string(header, "ros2")
         write_string(header, "nac_ros (rosbags)")
-        self.bio = _AppendFile(self.path)
+        self.bio = AppendFile(self.path)
         self.bio.write(MCAP_MAGIC)
         write_record(self.bio, _OP_HEADER, header)
         self.bio.commit()
@@ -490,7 +323,7 @@ class CrashSafeSqlite3Writer(Sqlite3Writer):
         self.pending_counts.clear()
 
     def flush(self) -> None:
-        problem, _ = _room_problem(self._dir_fd(), self.path.stat().st_size, 0, 0, False)
+        problem, _ = room_problem(self._dir_fd(), self.path.stat().st_size, 0, 0, False)
         if problem:
             self._give_up_transaction()
             raise DiskFullError(errno.ENOSPC, f"{self.path}: {problem}")
@@ -534,7 +367,7 @@ class CrashSafeWriter(Writer):
 
     def open(self) -> None:
         super().open()
-        self.metapath = _ReservedMetadata(Path(self.metapath))
+        self.metapath = ReservedMetadata(Path(self.metapath))
 
     def flush(self) -> None:
         if self.storage is not None:
@@ -557,5 +390,5 @@ class CrashSafeWriter(Writer):
 
     def abort(self) -> None:
         super().abort()
-        if isinstance(self.metapath, _ReservedMetadata):
+        if isinstance(self.metapath, ReservedMetadata):
             self.metapath.discard()

@@ -3,7 +3,7 @@ writer never closed it (SIGKILL, power loss, a disk that filled while closing) o
 were damaged. It never destroys a recording:
 
 * **a live recording is refused**: a bag whose storage file a living process holds open for writing
-  (our recorder, the cockpit's, anyone's ``ros2 bag record``; :func:`crashsafe.recording_in_progress`
+  (our recorder, the cockpit's, anyone's ``ros2 bag record``; :func:`recording_state.recording_in_progress`
   names it) is left alone, one line naming the process (rewriting a file that is still being written
   loses the recording);
 * **the input is never changed until its replacement verifies**: the repaired storage file and
@@ -56,8 +56,10 @@ from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
 
-from nac_ros.bags.crashsafe import MCAP_MAGIC, METADATA_RESERVE_NAME, recording_in_progress
+from nac_ros.bags.closing_room import METADATA_RESERVE_NAME
+from nac_ros.bags.crashsafe import MCAP_MAGIC
 from nac_ros.bags.limits import ChunkError, chunk_problem, decompress_chunk
+from nac_ros.bags.recording_state import recording_in_progress
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
 _OP_DATA_END = 0x0F
