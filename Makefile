@@ -9,7 +9,7 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test lint bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge results inspect-results clean
+.PHONY: venv demo test test-fast lint bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge results inspect-results clean
 
 # The dev/test environment includes the optional Ray, ONNX and d3rlpy extras (requirements-ray.txt,
 # requirements-onnx.txt, requirements-d3rlpy.txt), so the tests cover nac-repro's parallel path,
@@ -98,6 +98,11 @@ test: venv lint
 
 lint: venv
 	$(BIN)/ruff check .
+
+# The edit-test loop: lint, then every test that needs no live ROS graph, browser or long training
+# (markers in setup.cfg, found by test/conftest.py), on every core. make test stays the whole suite.
+test-fast: venv lint
+	$(BIN)/python -m pytest -q -n auto -m "not graph and not browser and not slow" test
 
 bench: venv
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -40,3 +40,48 @@ def ros_domain():
         lease.release()
         if left:
             warnings.warn(f"the test left {len(left)} process(es) on ROS domain {lease.domain_id}, killed: {left}")
+
+
+# --- tiers: `make test-fast` leaves out the tests marked graph, browser or slow -----------------------
+# graph and browser are found from the code a test runs (its body, its fixtures and the module's helpers
+# it calls), so a new test that starts node processes is in the right tier without anyone marking it;
+# slow is marked by hand (@pytest.mark.slow) on tests that train or run experiments for many seconds.
+GRAPH_CALLS = ("start_node(", "start_loop(", "nac_ros.cli.loop", '"nac-loop"', "'nac-loop'", 'BIN / "nac-loop"',
+               '"-m", "nac_ros.nodes', "tmux(", "start_in_terminal(", "wait_steps(", "wait_sim_idle(", "Launcher(")
+BROWSER_CALLS = ("chromium", "playwright", "open_page(")
+
+
+def _code_of(item) -> str:
+    """The source a test runs: its function, its fixtures (transitively) and the module functions it calls."""
+    import inspect
+    import re
+
+    def source(obj) -> str:
+        try:
+            text = inspect.getsource(obj)
+        except (OSError, TypeError):
+            return ""
+        doc = inspect.getdoc(obj) or ""
+        return text.replace(doc, "") if doc else text
+
+    text = source(item.function)
+    for defs in getattr(item, "_fixtureinfo", None).name2fixturedefs.values() if hasattr(item, "_fixtureinfo") else ():
+        for fixturedef in defs:
+            text += source(fixturedef.func)
+    module = item.module
+    for _ in range(2):  # module helpers the test calls, and the ones they call
+        for name, obj in vars(module).items():
+            if inspect.isfunction(obj) and obj.__module__ == module.__name__ and re.search(rf"\b{name}\(", text):
+                body = source(obj)
+                if body not in text:
+                    text += body
+    return text
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        code = _code_of(item)
+        if any(call in code for call in BROWSER_CALLS) or "browser" in item.fixturenames:
+            item.add_marker(pytest.mark.browser)
+        if any(call in code for call in GRAPH_CALLS):
+            item.add_marker(pytest.mark.graph)

@@ -33,6 +33,7 @@ def test_episodes_keep_their_terminals_and_timeouts():
     np.testing.assert_array_equal(eps[0].actions.ravel(), [0, 1, 2, 3])
 
 
+@pytest.mark.slow
 def test_cql_trains_on_a_bag_and_is_scored_like_nac_train(tmp_path):
     bag = tmp_path / "bag"
     subprocess.run([sys.executable, "-m", "nac_ros.cli.demos", "--out", str(bag), "--transitions", "300",

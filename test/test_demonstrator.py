@@ -23,6 +23,7 @@ def test_expert_drives_a_lap_without_damage():
         assert st["damage"] == 0 and st["termination_reason"] == "time_limit", st
 
 
+@pytest.mark.slow
 def test_mean_return_falls_strictly_with_p():
     # imperfect experts crash within ~20 steps, so more of their (short) episodes are cheap and
     # keep the standard errors (~2) below the gaps between the means (measured: 111, 18, 7, −1;

@@ -101,6 +101,7 @@ print(json.dumps({"actions": [a["name"] for a in spec["actions"]]}))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 def test_exported_network_runs_without_nac_ros_and_equals_torch(policy_and_inputs, fmt, tmp_path):
     mode, checkpoint, _, inputs = policy_and_inputs
@@ -151,6 +152,7 @@ def test_onnx_policy_acts_as_the_torch_policy(policy_and_inputs):
         assert [a.act(o, sample) for o in observations] == [b.act(o, sample) for o in observations]
 
 
+@pytest.mark.slow
 def test_policy_node_drives_with_the_onnx_file(policy_and_inputs, tmp_path):
     """policy_node, a real process, given policy.onnx: its commands for the bag's recorded frames are
     the torch policy's greedy actions."""

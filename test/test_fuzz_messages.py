@@ -124,6 +124,7 @@ def _one_short_line(exc: BaseException) -> None:
 
 
 # --- the JSON topics -----------------------------------------------------------------------------------
+@pytest.mark.slow
 @FUZZ
 @given(st.one_of(json_like_text, records(), descriptions(), st.binary(max_size=100)))
 def test_parse_json_refuses_with_a_record_error_or_returns_bounded_numbers(text):
@@ -135,6 +136,7 @@ def test_parse_json_refuses_with_a_record_error_or_returns_bounded_numbers(text)
     assert _bounded(value)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.one_of(records(), json_like_text))
 def test_step_records_feed_every_node_or_are_refused(text):
@@ -466,6 +468,7 @@ def test_state_policy_node_callbacks_survive_and_act_on_the_next_good_odometry(s
 @FEW
 @given(st.lists(st.one_of(st.tuples(st.just("record"), st.one_of(records(), json_like_text)),
                           st.tuples(st.just("image"), st.one_of(images, compressed_images))), min_size=1, max_size=4))
+@pytest.mark.slow
 def test_pixel_policy_node_callbacks_survive_and_act_on_the_next_good_frame(pixel_node, messages):
     for kind, msg in messages:
         if kind == "record":

@@ -26,6 +26,7 @@ def short_pretraining(monkeypatch):
     monkeypatch.setattr(X, "gridworld_config", config)
 
 
+@pytest.mark.slow
 def test_nac_finds_the_short_path_dqfd_keeps_the_long_one():
     torch.set_num_threads(1)
     results = X.run_experiment(G.default_map(), SEEDS, None, jobs=2)

@@ -292,6 +292,7 @@ def test_a_replay_of_another_run_with_the_same_slot_count_is_refused(run, small_
         in line, line
 
 
+@pytest.mark.slow
 def test_a_run_from_before_the_tokens_still_resumes(run, small_bag):
     """The documented fallback: a checkpoint without replay_token (written before the change) is
     matched with its replay by name and slot count, as then."""

@@ -138,6 +138,7 @@ def test_drop_flagged_splits_episodes_and_keeps_the_terminal_only_at_the_end():
 # ------------------------------------------------------------------ nac-inspect end to end
 
 
+@pytest.mark.slow
 def test_report_beside_the_bag_is_self_contained_and_says_what_was_flagged(inspected, marked_bag):
     path, res = inspected
     _, rollout = marked_bag
@@ -165,6 +166,7 @@ def test_report_beside_the_bag_is_self_contained_and_says_what_was_flagged(inspe
     assert "AUROC" in res.stdout and f"report: {report_of(path)}" in res.stdout
 
 
+@pytest.mark.slow
 def test_camera_only_foreign_bag_scores_by_arrival(marked_bag, tmp_path):
     path, _ = marked_bag
     bare = copy_bag(path, tmp_path / "camera_only", {"/camera/image_raw", "/cmd_vel", "/reward"})
@@ -180,6 +182,7 @@ def test_camera_only_foreign_bag_scores_by_arrival(marked_bag, tmp_path):
     assert "does not mark the demonstrator's mistakes" in (out / "report.html").read_text()
 
 
+@pytest.mark.slow
 def test_a_trained_policy_scores_without_training(inspected, tmp_path):
     path, _ = inspected
     policy = report_dir_for(path) / "nac" / "policy.pt"
@@ -199,6 +202,7 @@ def test_a_trained_policy_scores_without_training(inspected, tmp_path):
     (["--bag", "{bag}", "--policy", "{tmp}/junk.pt"], "--policy {tmp}/junk.pt:"),
     (["--bag", "{bag}", "--obs", "pixels", "--policy", "{policy}"], "a 'mlp' network cannot score pixels"),
 ])
+@pytest.mark.slow
 def test_bad_input_is_one_line(inspected, tmp_path, args, why):
     path, _ = inspected
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
@@ -219,6 +223,7 @@ def test_bad_arguments_are_usage_errors():
 # ------------------------------------------------------------------ nac-train --drop-flagged
 
 
+@pytest.mark.slow
 def test_nac_train_drops_the_flagged_steps(inspected, tmp_path):
     path, _ = inspected
     policy = report_dir_for(path) / "nac" / "policy.pt"

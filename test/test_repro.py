@@ -87,6 +87,7 @@ def tiny_run(tmp_path_factory):
     return out, args, res
 
 
+@pytest.mark.slow
 def test_tiny_grid_runs_every_cell_and_writes_the_report(tiny_run):
     out, _, res = tiny_run
     assert "one at a time" in res.stdout and "3 done" in res.stdout  # the bag and two cells
@@ -110,6 +111,7 @@ def test_tiny_grid_runs_every_cell_and_writes_the_report(tiny_run):
     assert nac["final"] == [final["mean_return"]] and len(nac["after_demos"]) == 1
 
 
+@pytest.mark.slow
 def test_rerun_keeps_finished_cells_and_resumes_an_interrupted_one(tiny_run):
     out, args, _ = tiny_run
     cell_dir = out / "cells" / "expert_120-nac-s0"
@@ -126,6 +128,7 @@ def test_rerun_keeps_finished_cells_and_resumes_an_interrupted_one(tiny_run):
     assert json.loads((cell_dir / "results.json").read_text())["final_eval"] == before
 
 
+@pytest.mark.slow
 def test_bad_input_is_one_clear_line(tiny_run, tmp_path):
     out, args, _ = tiny_run
     res = nac_repro(*[a if a != "150" else "151" for a in args])  # a different budget in the same folder
@@ -136,6 +139,7 @@ def test_bad_input_is_one_clear_line(tiny_run, tmp_path):
     assert res.returncode == 2 and "no cells left" in res.stderr
 
 
+@pytest.mark.slow
 def test_ray_runs_cells_in_parallel_with_the_same_results(tiny_run, tmp_path):
     pytest.importorskip("ray")
     serial_out, args, _ = tiny_run
@@ -151,6 +155,7 @@ def test_ray_runs_cells_in_parallel_with_the_same_results(tiny_run, tmp_path):
         assert np.allclose(a["returns"], b["returns"]), cid  # seeded cells do not depend on where they ran
 
 
+@pytest.mark.slow
 def test_address_connects_to_a_running_ray_cluster(tiny_run, tmp_path):
     """--address: the cells go to an existing Ray cluster (here a head on the loopback interface)."""
     pytest.importorskip("ray")
@@ -178,6 +183,7 @@ def test_address_connects_to_a_running_ray_cluster(tiny_run, tmp_path):
         head.wait(timeout=60)
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_running_cells_at_a_checkpoint_and_the_rerun_resumes_them(tmp_path):
     """Ctrl-C (SIGINT to the terminal's process group) under Ray: the cell stops with a checkpoint
     (Ray workers block SIGINT; nac-repro passes it on), the run exits 130, the same command resumes."""
@@ -292,6 +298,7 @@ def test_more_seeds_after_fewer_run_only_the_new_seeds(tiny_run, tmp_path):
     assert len(summary["experiments"]["baselines"]["expert demonstrations"]["nac"]["final"]) == 2
 
 
+@pytest.mark.slow
 def test_kept_cells_make_a_study_continue_on_a_fresh_machine(tmp_path):
     """--keep: each finished cell leaves a small summary there; a fresh run folder (another machine) with the
     same keep folder runs nothing again and still reports every cell, with crash share and episode length."""

@@ -4,6 +4,7 @@ better than DQN trained on the same demos, and better than random. Figures with 
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -16,6 +17,7 @@ from sim.demonstrator import ScriptedExpert  # noqa: E402
 from sim.env import TrackEnv  # noqa: E402
 
 
+@pytest.mark.slow
 def test_nac_beats_dqn_and_random_on_imperfect_demos():
     torch.set_num_threads(1)
     env = TrackEnv(obs_mode="state", time_limit=B.TIME_LIMIT)

@@ -170,6 +170,7 @@ print(json.dumps(got))
 """
 
 
+@pytest.mark.slow
 def test_train_on_pixels_writes_a_cnn_policy(tmp_path, small_bag):
     from nac_ros.learning.policy import Policy
 
@@ -237,6 +238,7 @@ def _break(run, how):
 @pytest.mark.parametrize("how", ["truncated checkpoint", "pickle in the checkpoint", "missing keys",
                                  "weights of another network", "bad replay file", "replay of another checkpoint",
                                  "replay file missing"])
+@pytest.mark.slow
 def test_every_resume_failure_is_one_clear_line(tmp_path, small_bag, finetuned_run, how):
     run = tmp_path / "run"
     shutil.copytree(finetuned_run, run)
