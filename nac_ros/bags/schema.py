@@ -231,6 +231,12 @@ def check_step_record(record) -> dict:
     return record
 
 
+def end_reason(record: dict) -> str:
+    """Why the episode of a record that ended it ended: its ``termination_reason``, else ``time_limit`` for
+    a truncation and ``terminated`` for a terminal (records of other recorders may not name one)."""
+    return str(record.get("termination_reason") or ("time_limit" if record.get("truncated") else "terminated"))
+
+
 def parse_step_record(text: str | bytes) -> dict:
     """One ``episode/step`` message, parsed with limits and checked (:class:`RecordError` otherwise)."""
     return check_step_record(parse_json(text, "episode/step record"))

@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags import topics
+from nac_ros.bags.schema import end_reason
 
 _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -75,7 +76,7 @@ def summarize_records(records: list[dict]) -> dict:
         last = steps[-1]
         if last.get("terminated") or last.get("truncated"):
             finished += 1
-            reasons[str(last.get("termination_reason") or ("time_limit" if last.get("truncated") else "terminated"))] += 1
+            reasons[end_reason(last)] += 1
     return {
         "episodes": len(returns), "steps": len(records), "finished": finished, "returns": returns,
         "mean_return": (sum(returns) / len(returns)) if returns else None, "end_reasons": dict(reasons),

@@ -53,7 +53,6 @@ from pathlib import Path
 
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
-from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String, UInt8
@@ -67,7 +66,7 @@ from nac_ros.nodes.cockpit.hosts import is_loopback, url_of
 from nac_ros.nodes.cockpit.page_data import bag_path, image_packet, odom_dict, parse_description
 from nac_ros.nodes.cockpit.ros_thread import RosThread, resolve
 from nac_ros.nodes.cockpit.web import CockpitWeb
-from nac_ros.nodes.common import NodeConfigError, reject_fixed_parameters, run_node
+from nac_ros.nodes.common import NodeConfigError, RCLError, reject_fixed_parameters, run_node
 from nac_ros.nodes.qos import profile
 from nac_ros.nodes.recorder_node import STORAGES, BagRecorder, RecorderError
 from sim import actions

@@ -11,15 +11,20 @@ from collections.abc import Callable, Iterable, Sequence
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
-from rclpy._rclpy_pybind11 import RCLError, UnknownROSArgsError
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.signals import uninstall_signal_handlers
 from rclpy.utilities import remove_ros_args
 
 from nac_ros.nodes.dds import apply_dds_defaults, wants_network
 from nac_ros.nodes.launch import LAUNCHER_PID
+
+# rclpy's C errors, reached the way rclpy's own modules reach them (its implementation singleton), not by the
+# private extension module's name; the other nodes take them from here.
+RCLError = rclpy_implementation.RCLError
+UnknownROSArgsError = rclpy_implementation.UnknownROSArgsError
 
 HELP_FLAGS = ("-h", "--help")
 

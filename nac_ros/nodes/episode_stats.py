@@ -2,6 +2,8 @@
 Shared by the drivers that show it (cockpit_node's page, teleop_node's status line); no rclpy."""
 from __future__ import annotations
 
+from nac_ros.bags.schema import end_reason
+
 
 class EpisodeStats:
     """The running episode and the last one that ended, from ``episode/step`` records."""
@@ -27,8 +29,7 @@ class EpisodeStats:
         self.reward = float(record["reward"])
         self.episode_return += self.reward
         if record.get("terminated") or record.get("truncated"):
-            reason = record.get("termination_reason") or ("time_limit" if record.get("truncated") else "terminated")
-            self._end(reason)
+            self._end(end_reason(record))
             return True
         return restarted
 

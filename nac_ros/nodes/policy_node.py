@@ -59,7 +59,6 @@ from pathlib import Path
 import torch
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
-from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
@@ -77,7 +76,7 @@ from nac_ros.bags.schema import (
 )
 from nac_ros.learning.checkpoint import CheckpointError
 from nac_ros.learning.policy import Policy
-from nac_ros.nodes.common import NodeConfigError, info_log, run_node
+from nac_ros.nodes.common import NodeConfigError, RCLError, info_log, run_node
 from nac_ros.nodes.qos import profile
 from sim import actions
 from sim.observation import state_observation
