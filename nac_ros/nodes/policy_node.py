@@ -1,55 +1,44 @@
 """policy_node: drive with a trained checkpoint.
 
-Pixel policies act on every new ``camera/image_raw`` (frames stacked as in training); state
-policies act on every new ``odom``, rebuilding the state vector from it and the latched
-``track/description`` exactly as training does (``sim.env.state_observation``). Each action goes
-out as ``cmd_action`` (UInt8) and then ``cmd_vel`` (Twist), see sim/actions.py.
+Usage: policy_node --ros-args -p checkpoint:=runs/mine/policy.pt [-p sample:=true ...]
 
-Cameras: ``sensor_msgs/Image`` (mono8, rgb8, bgr8, rgba8, bgra8) of any size on ``camera/image_raw``,
-or with ``image_transport:=compressed`` ``sensor_msgs/CompressedImage`` (JPEG/PNG) on
-``camera/image_raw/compressed`` (remap either to a real camera's topic). Every frame becomes the
-policy's square mono8 frame by nac_ros/bags/images.py's rule — the bag reader's, so training and
-acting see the same pixels: made square by ``image_fit``, area-resized, then grey. An image that
-cannot be decoded is dropped with a rate-limited warning. Which observations it acts on is
-:class:`ObservationGate`'s rule: one command per lock-step observation, none for the observation
-after an episode's last step (the sim publishes it for recorders, then resets), none twice for a
-repeated stamp. The frame stack and speed set-point restart with each new episode.
+Acting
+    Pixel policies act on every new ``camera/image_raw`` (frames stacked as in training), state policies
+    on every new ``odom`` (the state rebuilt with the latched ``track/description`` as training does).
+    Each action goes out as ``cmd_action`` (UInt8), then ``cmd_vel`` (Twist; sim/actions.py). One
+    command per lock-step observation, none for the observation after an episode's last step, none
+    twice for a stamp (:class:`ObservationGate`); the frame stack and set-point restart each episode.
 
-Every message is untrusted: step records and the track description are parsed with limits
-(nac_ros/bags/schema.py: sizes, nesting, finite numbers, integers of at most 20 digits) and a
-description must pass sim/track.py's bounds on every field (a state policy keeps waiting for a usable
-one, and takes a later good one); odometry must lie within physical bounds (schema.odometry_pose: a
-position within 10 km, speeds within 100, a unit quaternion) and, for a state policy, on the track's
-ground; frames above 4K are refused, stamps are checked by the gate. What is dropped is said in a
-rate-limited warning, the node keeps running and acts on the next well-formed observation.
+Cameras
+    ``sensor_msgs/Image`` (mono8, rgb8, bgr8, rgba8, bgra8; any size) on ``camera/image_raw``, or with
+    ``image_transport:=compressed`` JPEG/PNG on ``camera/image_raw/compressed`` (remap to a real camera).
+    Each frame becomes the policy's by the bag reader's rule (nac_ros/bags/images.py): made square by
+    ``image_fit``, area-resized, grey, so training and acting see the same pixels.
 
-Parameters: checkpoint (string, required; a ``policy.pt`` written by nac-train), sample (bool,
-false: greedy argmax Q; true: sample π_Q = softmax(Q/α)), seed (int, 0), wait_for_subscribers
-(int, 1): commands start once ``cmd_vel`` has that many subscribers (a robot base listens to
-``cmd_vel`` alone), so none is lost; while it waits, only the newest observation is kept;
-torch_threads (int, 1; 0 = torch's default): the network answers one image at a time, for which one
-thread is fastest (also onnxruntime's intra-op threads). The checkpoint may be an ONNX file from
-nac-export (``policy.onnx``, its ``policy.onnx.json`` spec beside it): then onnxruntime runs it (the
-optional extra requirements-onnx.txt). image_fit (string; center_crop, stretch or pad; default: the
-rule the policy was trained with, nac-train --image-fit, which the policy file records): how a
-non-square camera frame is made square, as nac-train's bag reader did; another one is warned about.
-image_transport (string, raw; or compressed). publish_input (bool, false): also publish each frame
-the network is given (the newest of its stack, mono8) on ``policy/input_image``, to see what
-the policy sees.
+Untrusted input
+    Step records and the track description are parsed with limits (nac_ros/bags/schema.py) and the
+    description must pass sim/track.py's bounds; odometry must be physical (schema.odometry_pose) and on
+    the track's ground; frames above 4K are refused. What is dropped gets a rate-limited warning; the
+    node acts on the next well-formed observation.
 
-Fine-tuning (``learn:=true``): the node keeps learning from what it does, with nac_ros/learning/online.py
-(the node only hands it the messages): ``checkpoint`` is the ``policy.pt`` of a nac-train run, whose
-``checkpoint.pt`` beside it (network, target network, optimiser, counters, replay) the run in
-``learn_dir`` starts from; a ``learn_dir`` that holds a checkpoint is resumed instead. It acts by the
-method's exploration policy (π_Q samples for NAC; ``sample`` is ignored), stores each step from
-``episode/step``, ``reward`` and the observations before and after it in the run's replay, and updates
-with nac-train's loss and schedule in a thread of its own while the environment steps. Checkpoints
-(nac-train's format: ``nac-train --resume`` continues them) are written every ``checkpoint_interval``
-steps of the run's config, when the budget is spent, and on Ctrl-C. Parameters: learn (bool, false),
-learn_dir (string, default ``<run>/ros_finetune``), learn_steps (int, 0: the run's own ``online_steps``
-budget; N: N environment steps more than the checkpoint's, a resumed run's included),
-max_update_lag (int, 2: acting waits when the updates are more than this many steps behind). Record the experience to a bag for nac-train with
-recorder_node beside it (``nac-loop drive --learn --record BAG``).
+Fine-tuning (``learn:=true``)
+    Learns from what it does (nac_ros/learning/online.py) starting from the ``checkpoint.pt`` beside
+    ``checkpoint`` (or resuming ``learn_dir``): acts by the method's exploration policy, stores each
+    step in the run's replay, updates in a thread of its own, and writes nac-train checkpoints every
+    ``checkpoint_interval`` steps, when the budget is spent and on Ctrl-C (``nac-train --resume``
+    continues them). ``nac-loop drive --learn --record BAG`` keeps the experience as a bag.
+
+Parameters
+    checkpoint (string, required)   a nac-train ``policy.pt``, or a nac-export ``policy.onnx`` (onnxruntime)
+    sample (bool, false)            false: greedy argmax Q; true: sample π_Q = softmax(Q/α)
+    seed (int, 0)
+    wait_for_subscribers (int, 1)   commands start once ``cmd_vel`` has this many subscribers
+    torch_threads (int, 1)          0 = torch's default; also onnxruntime's intra-op threads
+    image_fit (string)              center_crop | stretch | pad; default: the rule the policy trained with
+    image_transport (string, raw)   raw | compressed
+    publish_input (bool, false)     also publish the frame the network gets on ``policy/input_image``
+    learn (bool, false), learn_dir (string, ``<run>/ros_finetune``), learn_steps (int, 0: the run's
+    budget; N: N steps more), max_update_lag (int, 2: acting waits when updates fall further behind)
 """
 from __future__ import annotations
 

@@ -2,62 +2,37 @@
 
 Usage: sim_node [--ros-args -p mode:=realtime|lockstep -p seed:=N ...]
 
-Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
-``track/description`` (nac_ros/bags/topics.py has names, types and QoS); subscribes ``cmd_vel`` (and
-``cmd_action``: an index received with a Twist that it matches is recorded in ``episode/step``
-as the step's action; otherwise the action is decoded from the Twist by sim/actions.py's rule.
-A Twist outside the Twist semantics (linear.x 0..4 m/s, angular.z ±1.2 rad/s) is clamped to them
-by sim/actions.py's ``clamp_twist`` (with a rate-limited warning) and acted on and recorded as
-clamped: a step record's ``linear_x`` / ``angular_z`` is the set-point the car was given; a
-non-finite one is ignored. In
-lock-step mode, when some node publishes ``cmd_action``, a Twist that arrives first waits up to
-20 ms for its index). Services: ``reset`` (std_srvs/Trigger) starts a new episode; ``pause``
-(std_srvs/SetBool, data=true pauses, false resumes) stops stepping until resumed. Service requests
-are served one at a time, in arrival order, each answered (``episode N started``); up to
-``SERVICE_QUEUE`` (256) may wait at once (the services' QoS depth), beyond that DDS itself drops the
-oldest waiting request, whose client then waits in vain. (On the client's side, every client of a
-service receives every answer: many clients in one process that take their answers late need a
-response QoS depth of at least their number, or each keeps only the newest 10 answers.)
+Topics (names, types, QoS: nac_ros/bags/topics.py)
+    Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
+    ``track/description``; subscribes ``cmd_vel`` and ``cmd_action`` (an index that matches the Twist
+    it came with is the step's action, else the Twist is decoded by sim/actions.py's rule). A Twist
+    outside the Twist semantics (0..4 m/s, ±1.2 rad/s) is acted on and recorded clamped
+    (``clamp_twist``, a rate-limited warning); a non-finite one is ignored.
+    After each step, in this order: ``/clock``, ``reward``, ``episode/step``, then ``camera/image_raw``
+    and ``odom`` stamped with the new sim time (also after an episode's last step). A reset takes one
+    control period of sim time, so every observation has a stamp of its own. The camera renders only
+    while it has a subscriber. Each episode end logs one line: episode, steps, return, reason.
 
-Modes (parameter ``mode``):
-  * ``realtime`` — one control step every 1/rate_hz wall seconds (5 Hz, for human teleop) with the
-    latest command, **but only while a driver is active**: the sim *waits* (does not step, sim time
-    stands still, nothing is recorded) while
-      - no ``cmd_vel`` arrived within the last ``command_timeout`` s (no driver: the world freezes
-        where it is and continues from there when commands resume), or
-      - the car stands still (speed < 0.05 m/s), its speed set-point is 0 and the command keeps it 0
-        (a connected driver who does not accelerate), or
-      - it is paused.
-    So standing idle produces no steps and no ``stuck`` episodes; the first accelerate starts the clock.
-    (A driver that sends only on a new observation — policy_node — belongs on the lock-step sim: while
-    it holds the car still here, no new observation comes.)
-  * ``lockstep`` — one control step per received ``cmd_vel``, as fast as the commands come: a burst
-    of Twists makes one step each, in order (a Twist still waiting for its ``cmd_action`` index steps,
-    decoded, when the next Twist arrives). The subscription keeps up to ``CMD_QUEUE`` (100) unread
-    Twists; a sender's own QoS (``cmd_vel``: reliable, keep last 10) may drop older ones if it
-    publishes more than that before they are delivered. While paused the latest command is held and
-    applied on resume (a lock-step driver waits for the observation it produces, so dropping it
-    would stall the loop).
+Services
+    ``reset`` (std_srvs/Trigger: a new episode, answered ``episode N started``) and ``pause``
+    (std_srvs/SetBool). Served one at a time in arrival order; up to ``SERVICE_QUEUE`` (256) may wait.
 
-While it waits (either mode) the last observation is sent again every ``republish_period`` s with
-its original stamps, so late subscribers (a recorder, the cockpit) get the current picture;
-consumers must treat a repeated stamp as the same observation.
+Modes (``mode``)
+    realtime    one step every 1/rate_hz s (5 Hz, for people) with the latest command, but only while a
+                driver is active: it waits (no step, sim time stands still) while no ``cmd_vel`` came
+                within ``command_timeout`` s, while the car stands and the command keeps it standing,
+                or while paused. Standing idle is never recorded.
+    lockstep    one step per ``cmd_vel``, as fast as commands come (a burst steps once each, in order;
+                up to ``CMD_QUEUE`` (100) unread). For policy_node: it acts once per observation.
+    While waiting, the last observation is re-sent every ``republish_period`` s with its original
+    stamps, so late subscribers get the current picture.
 
-After each step it publishes, in this order: ``/clock``, ``reward``, ``episode/step``, then the new
-``camera/image_raw`` and ``odom`` stamped with the new sim time (also after the last step of an
-episode). The camera frame is rendered only while ``camera/image_raw`` has a subscriber (rendering is
-half of a step's cost; a state policy's loop needs none); one who subscribes while the sim waits gets
-the current frame with the next re-send. When an episode ends the env is reset at once and the first
-observation of the next episode follows, one control period (0.2 s) of sim time later: sim time keeps increasing across episodes and
-every observation has a stamp of its own. Each episode end (and each reset) logs one line: episode,
-steps, return, reason.
-
-Parameters: seed (int 0: the track's, and episode k resets with sim.env.episode_seed(seed, k) as
-nac-train's fine-tuning does), mode ("realtime"), rate_hz (5.0), image_size (84), image_encoding
-("mono8" | "rgb8"), reward ("lane" | "speed2"), n_obstacles (int, -1 = the track's default),
-time_limit (int steps, 0 = the env's default), command_timeout (1.0 s), camera_frame ("camera"),
-republish_period (0.5 s). Only command_timeout and camera_frame can change on a running node
-(``set_parameters``); the others shape the world or its timers and are refused with a reason.
+Parameters (only command_timeout and camera_frame can change on a running node)
+    seed (int, 0)              the track's; episode k resets with sim.env.episode_seed(seed, k)
+    mode (string, realtime)    realtime | lockstep
+    rate_hz (double, 5.0), image_size (int, 84), image_encoding (mono8 | rgb8), reward (lane | speed2)
+    n_obstacles (int, -1: the track's default), time_limit (int steps, 0: the env's default)
+    command_timeout (double, 1.0 s), camera_frame (string, camera), republish_period (double, 0.5 s)
 """
 from __future__ import annotations
 
