@@ -51,17 +51,17 @@ answers = [f.result().message for f in futures if f.done() and f.result() is not
 print(json.dumps({"answered": len(answers), "messages": answers, "seconds": time.monotonic() - start}), flush=True)
 """
 
-BURST = r"""
+# A lock-step driver's start, shared by the scripts below: a Twist publisher and an episode/step
+# subscriber, both matched with the sim before anything is sent.
+MATCHED_DRIVER = r"""
 import json, sys, time
 import rclpy
 from geometry_msgs.msg import Twist
 from std_msgs.msg import String, UInt8
 from nac_ros.bags import topics
 from nac_ros.nodes.qos import profile
-n = int(sys.argv[1])
-rclpy.init(); node = rclpy.create_node("burst")
+rclpy.init(); node = rclpy.create_node("driver")
 twist_pub = node.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))  # as teleop / policy do
-action_pub = node.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
 steps = []
 node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: steps.append(json.loads(m.data)),
                          profile(topics.EPISODE_STEP))
@@ -71,6 +71,13 @@ while (twist_pub.get_subscription_count() < 1 or node.count_publishers(topics.EP
     rclpy.spin_once(node, timeout_sec=0.05)  # until the sim is matched both ways
 for _ in range(20):
     rclpy.spin_once(node, timeout_sec=0.05)  # let the sim's reader of episode/step match too
+"""
+
+BURST = MATCHED_DRIVER + r"""
+n = int(sys.argv[1])
+action_pub = node.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
+for _ in range(20):
+    rclpy.spin_once(node, timeout_sec=0.05)  # the new publisher matched too
 for i in range(n):  # straight + hold: the car stays put, so no episode ends in between
     action_pub.publish(UInt8(data=4))
     twist_pub.publish(Twist())
@@ -83,24 +90,7 @@ print(json.dumps({"steps": len(steps), "actions": sorted({s["action"] for s in s
 """
 
 
-OUT_OF_RANGE = r"""
-import json, sys, time
-import rclpy
-from geometry_msgs.msg import Twist
-from std_msgs.msg import String
-from nac_ros.bags import topics
-from nac_ros.nodes.qos import profile
-rclpy.init(); node = rclpy.create_node("out_of_range")
-twist_pub = node.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
-steps = []
-node.create_subscription(String, topics.EPISODE_STEP.name, lambda m: steps.append(json.loads(m.data)),
-                         profile(topics.EPISODE_STEP))
-deadline = time.monotonic() + 60
-while (twist_pub.get_subscription_count() < 1 or node.count_publishers(topics.EPISODE_STEP.name) < 1) \
-        and time.monotonic() < deadline:
-    rclpy.spin_once(node, timeout_sec=0.05)
-for _ in range(20):
-    rclpy.spin_once(node, timeout_sec=0.05)
+OUT_OF_RANGE = MATCHED_DRIVER + r"""
 for linear, angular in json.loads(sys.argv[1]):  # one at a time: each is one lock-step step
     before = len(steps)
     msg = Twist()
