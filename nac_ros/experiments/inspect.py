@@ -36,7 +36,7 @@ from nac_ros.bags.images import ImageFormatError, convert_image
 from nac_ros.bags.reader import DemoDataset
 from nac_ros.bags.schema import stamp_ns
 from nac_ros.experiments.inspect_files import FLAG_BELOW, WORST_N
-from nac_ros.learning.config import LearnerConfig
+from nac_ros.learning.config import FRAME_NETWORKS, LearnerConfig
 from nac_ros.learning.learner import Learner
 from nac_ros.learning.policy import load_policy
 from nac_ros.learning.replay import ReplayBuffer
@@ -119,7 +119,7 @@ def load_scorer(path: Path, data: DemoDataset) -> tuple[nn.Module, LearnerConfig
     except (CheckpointError, OSError) as exc:
         raise InspectError(f"--policy {path}: {exc}") from exc
     want = "mlp" if data.obs_mode == "state" else "cnn"
-    if cfg.network != want:
+    if cfg.network != want and not (want == "cnn" and cfg.network in FRAME_NETWORKS):
         raise InspectError(f"--policy {path}: a {cfg.network!r} network cannot score {data.obs_mode} observations "
                            f"(needs {want!r}; pass --obs to match the policy)")
     if want == "mlp" and int(q_net.obs_dim) != int(np.prod(data.obs_shape)):

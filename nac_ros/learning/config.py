@@ -13,7 +13,11 @@ from pathlib import Path
 # hard target; dqfd: Hester et al. 2018; bc: behaviour cloning, then its logits as the initial Q for DQN;
 # pcl / pcl_r: path consistency learning with / without a target network.
 METHODS = ("nac", "nac_is", "soft_q", "dqn", "dqfd", "bc", "pcl", "pcl_r")
-NETWORKS = ("cnn", "mlp", "table")
+NETWORKS = ("cnn", "cnn_small", "mlp", "table")
+FRAME_NETWORKS = ("cnn", "cnn_small")  # networks of stacked camera frames (nac_ros/learning/nets.py)
+# Augmentation of sampled frames (nac_ros/learning/augment.py): "shift" is DrQ's random shift (Kostrikov et al.
+# 2020): pad by augment_pad pixels (edge copies), crop back at a random offset, per sample, s and s' apart.
+AUGMENTS = ("none", "shift")
 OPTIMIZERS = ("adam", "sgd")
 # NAC's critic target V̂(s) (nac_ros/learning/targets.py; docs/LEARNING.md, the estimator study):
 # one_sample: Q̂(s,a) + alpha H(pi_Q'(.|s)), the paper's eq. 11 with the sampled action standing in for the
@@ -31,7 +35,8 @@ class LearnerConfig:
     alpha: float = 0.1
     gamma: float = 0.99
     # --- network
-    network: str = "cnn"  # Nature CNN on 4 stacked 84x84 frames; "mlp" for state vectors; "table" for grids
+    network: str = "cnn"  # Nature CNN on 4 stacked 84x84 frames; "cnn_small" the CPU-sized one; "mlp" for
+    # state vectors; "table" for grids
     mlp_hidden: tuple[int, ...] = (256, 256)
     frame_stack: int = 4
     # --- optimisation (paper appendix): lr 1e-4 annealed linearly to 5e-5 over the first tenth, clip 10
@@ -43,6 +48,8 @@ class LearnerConfig:
     batch_size: int = 32
     target_update_interval: int = 10_000  # T, in updates (a hard copy every T updates, the paper's)
     target_tau: float = 0.0  # > 0: Polyak averaging theta' <- (1 - tau) theta' + tau theta after every update instead
+    augment: str = "none"  # frames of every sampled batch: "none" or "shift" (AUGMENTS)
+    augment_pad: int = 4  # "shift": pixels of padding, so offsets of -pad..pad (DrQ: 4 for 84x84)
     # --- data
     replay_capacity: int = 1_000_000
     image_fit: str = "center_crop"  # pixels: how camera frames were made square (nac_ros/bags/images.py);
@@ -89,6 +96,10 @@ class LearnerConfig:
 
         need(self.method in METHODS, "method", f"must be one of {METHODS}")
         need(self.network in NETWORKS, "network", f"must be one of {NETWORKS}")
+        need(self.augment in AUGMENTS, "augment", f"must be one of {AUGMENTS}")
+        need(self.augment == "none" or self.network in FRAME_NETWORKS, "augment",
+             f"shifts camera frames: needs a network of frames {FRAME_NETWORKS}")
+        need(0 <= self.augment_pad <= 16, "augment_pad", "must be in 0..16")
         need(self.optimizer in OPTIMIZERS, "optimizer", f"must be one of {OPTIMIZERS}")
         need(self.nac_v_hat in V_HAT_ESTIMATORS, "nac_v_hat", f"must be one of {V_HAT_ESTIMATORS}")
         need(0 <= self.nac_v_hat_mix <= 1, "nac_v_hat_mix", "must be in [0, 1]")
@@ -120,7 +131,7 @@ class LearnerConfig:
 
         if self.torch_threads > 0:
             return self.torch_threads
-        return max(1, os.cpu_count() or 1) if self.network == "cnn" else 1
+        return max(1, os.cpu_count() or 1) if self.network in FRAME_NETWORKS else 1
 
     @property
     def total_updates(self) -> int:

@@ -33,8 +33,9 @@ from tqdm import tqdm
 
 from nac_ros.learning import checkpoint as ckpt
 from nac_ros.learning import targets
+from nac_ros.learning.augment import shift_batch
 from nac_ros.learning.batch import Batch, SequenceBatch
-from nac_ros.learning.config import LearnerConfig, config_from_dict
+from nac_ros.learning.config import FRAME_NETWORKS, LearnerConfig, config_from_dict
 from nac_ros.learning.evaluate import evaluate
 from nac_ros.learning.losses import method_spec
 from nac_ros.learning.nets import q_network_from_kwargs
@@ -87,7 +88,7 @@ class Learner:
         torch.set_num_threads(cfg.cpu_threads)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        frame_stack = cfg.frame_stack if cfg.network == "cnn" else 1
+        frame_stack = cfg.frame_stack if cfg.network in FRAME_NETWORKS else 1
         self.frame_stack = frame_stack
         self.net_kwargs = dict(network=cfg.network, obs_shape=list(self.obs_shape), n_actions=self.n_actions,
                                n_states=self.n_states, frame_stack=frame_stack, mlp_hidden=list(cfg.mlp_hidden))
@@ -128,6 +129,8 @@ class Learner:
         lr = self.learning_rate(self.updates)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
+        if self.cfg.augment == "shift" and isinstance(batch, Batch):  # DrQ (nac_ros/learning/augment.py)
+            batch = shift_batch(batch, self.cfg.augment_pad, self.rng)
         terms = loss_fn(batch.to(self.device), self.q_net, self.target_net, self.cfg)
         self.optimizer.zero_grad(set_to_none=True)
         terms["loss"].backward()

@@ -3,6 +3,9 @@
 * :class:`TableQ` — one entry per (cell, action), for the grid world; takes int64 cell indices (B,).
 * :class:`MLPQ` — state vectors (B, D) float32.
 * :class:`NatureCNNQ` — Mnih et al. 2015: stacked uint8 frames (B, k, 84, 84), divided by 255 here.
+* :class:`SmallCNNQ` — the same input through three narrow strided convolutions and a 128-unit head:
+  ~8x fewer multiply-adds, sized for a CPU that answers one camera frame at a time (issue: camera
+  policies on a CPU budget; bench/bench_learner.py and bench/bench_policy_latency.py measure both).
 """
 from __future__ import annotations
 
@@ -63,10 +66,33 @@ class NatureCNNQ(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.ndim != 4 or tuple(obs.shape[1:]) != (self.n_frames, self.size, self.size):
-            raise ValueError(f"NatureCNNQ takes (B, {self.n_frames}, {self.size}, {self.size}) frames, "
+            raise ValueError(f"{type(self).__name__} takes (B, {self.n_frames}, {self.size}, {self.size}) frames, "
                              f"got shape {tuple(obs.shape)}")
         x = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs.float()
         return self.head(self.conv(x))
+
+
+class SmallCNNQ(nn.Module):
+    """Frames (B, k, S, S) → conv 16@5x5/4 → conv 32@3x3/2 → conv 32@3x3/2 → 128 → Q: for S = 84 the
+    maps are 20x20, 9x9 and 4x4 (1.2 M multiply-adds against the Nature CNN's 9.6 M)."""
+
+    def __init__(self, n_frames: int = 4, n_actions: int = 9, size: int = 84):
+        super().__init__()
+        self.n_frames, self.n_actions, self.size = n_frames, n_actions, size
+        self.conv = nn.Sequential(
+            nn.Conv2d(n_frames, 16, 5, stride=4), nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2), nn.ReLU(),
+            nn.Conv2d(32, 32, 3, stride=2), nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n_flat = self.conv(torch.zeros(1, n_frames, size, size)).shape[1]
+        self.head = nn.Sequential(nn.Linear(n_flat, 128), nn.ReLU(), nn.Linear(128, n_actions))
+
+    forward = NatureCNNQ.forward  # the same input contract and /255
+
+
+FRAME_NETS = {"cnn": NatureCNNQ, "cnn_small": SmallCNNQ}  # networks of stacked camera frames
 
 
 def make_q_network(network: str, obs_shape: tuple, n_actions: int, *, n_states: int | None = None,
@@ -80,11 +106,11 @@ def make_q_network(network: str, obs_shape: tuple, n_actions: int, *, n_states: 
         if len(obs_shape) != 1:
             raise ValueError(f"network 'mlp' needs (D,) observations, got obs_shape {obs_shape}")
         return MLPQ(int(obs_shape[0]), n_actions, mlp_hidden)
-    if network == "cnn":
+    if network in FRAME_NETS:
         if len(obs_shape) != 2 or obs_shape[0] != obs_shape[1]:
-            raise ValueError(f"network 'cnn' needs square (H, W) frames, got obs_shape {obs_shape}")
-        return NatureCNNQ(frame_stack, n_actions, int(obs_shape[0]))
-    raise ValueError(f"network must be 'cnn', 'mlp' or 'table', got {network!r}")
+            raise ValueError(f"network {network!r} needs square (H, W) frames, got obs_shape {obs_shape}")
+        return FRAME_NETS[network](frame_stack, n_actions, int(obs_shape[0]))
+    raise ValueError(f"network must be one of {(*FRAME_NETS, 'mlp', 'table')}, got {network!r}")
 
 
 MAX_PARAMETERS = 200_000_000  # ~0.8 GB of float32: far above any network here, far below what a file can ask
@@ -103,6 +129,11 @@ def parameter_count(network: str, obs_shape: tuple, n_actions: int, n_states: in
         side = (((size - 8) // 4 + 1 - 4) // 2 + 1) - 2  # after the three convolutions
         conv = (8 * 8 * int(frame_stack) + 1) * 32 + (4 * 4 * 32 + 1) * 64 + (3 * 3 * 64 + 1) * 64
         return conv + (64 * max(side, 0) ** 2 + 1) * 512 + (512 + 1) * int(n_actions)
+    if network == "cnn_small":
+        size = int(obs_shape[0]) if obs_shape else 0
+        side = (((size - 5) // 4 + 1 - 3) // 2 + 1 - 3) // 2 + 1  # after the three convolutions
+        conv = (5 * 5 * int(frame_stack) + 1) * 16 + (3 * 3 * 16 + 1) * 32 + (3 * 3 * 32 + 1) * 32
+        return conv + (32 * max(side, 0) ** 2 + 1) * 128 + (128 + 1) * int(n_actions)
     return 0
 
 

@@ -59,6 +59,7 @@ import numpy as np
 import torch
 
 from nac_ros.learning import checkpoint as ckpt
+from nac_ros.learning.config import FRAME_NETWORKS
 from nac_ros.learning.learner import Learner, replay_file_of
 from nac_ros.learning.policy import FrameStacker
 from sim import actions
@@ -83,11 +84,11 @@ class _NoBar:
 def observation_space(net_kwargs: dict) -> gym.Space:
     """The space of one observation of the network a checkpoint describes (frames uint8, state float32)."""
     shape = tuple(net_kwargs["obs_shape"])
-    if net_kwargs["network"] == "cnn":
+    if net_kwargs["network"] in FRAME_NETWORKS:
         return gym.spaces.Box(0, 255, shape=shape, dtype=np.uint8)
     if net_kwargs["network"] == "mlp":
         return gym.spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
-    raise ValueError(f"a {net_kwargs['network']!r} network cannot drive the car (needs 'cnn' or 'mlp')")
+    raise ValueError(f"a {net_kwargs['network']!r} network cannot drive the car (needs one of {(*FRAME_NETWORKS, 'mlp')})")
 
 
 def _run_folder(source: Path) -> Path:

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from nac_ros.learning import checkpoint as ckpt
-from nac_ros.learning.config import LearnerConfig, config_from_dict
+from nac_ros.learning.config import FRAME_NETWORKS, LearnerConfig, config_from_dict
 from nac_ros.learning.nets import q_network_from_kwargs
 from nac_ros.learning.targets import soft_policy
 from sim.observation import STATE_FIELDS
@@ -108,13 +108,13 @@ class Policy:
     def from_checkpoint(cls, path: str | Path, seed: int = 0) -> "Policy":
         """Load ``policy.pt`` (save_policy); errors name the file."""
         q_net, cfg = load_policy(path)
-        if cfg.network == "cnn":
+        if cfg.network in FRAME_NETWORKS:
             spec = ObservationSpec("pixels", int(q_net.n_frames), int(q_net.size), None, cfg.image_fit)
         elif cfg.network == "mlp":
             spec = ObservationSpec("state", 1, None, int(q_net.obs_dim))
             check_state_dim(path, spec.state_dim)
         else:
-            raise ValueError(f"{path}: a {cfg.network!r} policy cannot drive the car (needs 'cnn' or 'mlp')")
+            raise ValueError(f"{path}: a {cfg.network!r} policy cannot drive the car (needs one of {(*FRAME_NETWORKS, 'mlp')})")
         return cls(q_net, cfg.alpha, spec, seed)
 
     def start_episode(self) -> None:
