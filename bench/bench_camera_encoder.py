@@ -21,22 +21,14 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from bench_learner import N_ACTIONS, SIZE, K, filled_replay  # the same random frames
 
 from nac_ros.learning.config import LearnerConfig
 from nac_ros.learning.learner import Learner
 from nac_ros.learning.replay import ReplayBuffer
 
-N_ACTIONS, K, SIZE = 9, 4, 84
 VARIANTS = {"cnn": ("cnn", "none"), "cnn + shift": ("cnn", "shift"), "cnn_small": ("cnn_small", "none"),
             "cnn_small + shift": ("cnn_small", "shift")}
-
-
-def filled_replay(rng: np.random.Generator, transitions: int) -> ReplayBuffer:
-    buf = ReplayBuffer(transitions + transitions // 100 + 2, (SIZE, SIZE), np.uint8, frame_stack=K)
-    for _ in range(max(1, transitions // 100)):
-        frames = rng.integers(0, 256, size=(101, SIZE, SIZE), dtype=np.uint8)
-        buf.add_episode(frames, rng.integers(0, N_ACTIONS, 100), rng.normal(size=100), True, False)
-    return buf
 
 
 def learner_of(network: str, augment: str, threads: int) -> Learner:

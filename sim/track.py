@@ -48,15 +48,10 @@ _RAY_CHUNK = 256  # poses per block of Track.ray_distances_batch: its temporarie
 CONFIG_RANGES = {
     "straight_length": (0.0, 100.0, False),
     "radius": (0.0, 50.0, False),
-    "lane_width": (0.0, 5.0, False),
+    **dict.fromkeys(("lane_width", "wall_height", "wall_thickness", "obstacle_length", "obstacle_width",
+                     "obstacle_height"), (0.0, 5.0, False)),
     "shoulder": (0.0, 5.0, True),
-    "wall_height": (0.0, 5.0, False),
-    "wall_thickness": (0.0, 5.0, False),
-    "obstacle_length": (0.0, 5.0, False),
-    "obstacle_width": (0.0, 5.0, False),
-    "obstacle_height": (0.0, 5.0, False),
-    "obstacle_free_start": (0.0, 1000.0, True),
-    "obstacle_free_end": (0.0, 1000.0, True),
+    **dict.fromkeys(("obstacle_free_start", "obstacle_free_end"), (0.0, 1000.0, True)),
     "min_obstacle_gap": (0.0, 1000.0, False),
 }
 MAX_OBSTACLES = 100  # the default has 5; each adds 4 segments to every range ray's test

@@ -11,8 +11,23 @@ from dataclasses import dataclass, fields
 import torch
 
 
+class _Tensors:
+    """What both batch types do with their tensor fields."""
+
+    def to(self, device: torch.device | str):
+        return type(self)(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+    @classmethod
+    def cat(cls, batches: list):
+        """Concatenate batches (e.g. a demo sample and an online sample)."""
+        return cls(**{f.name: torch.cat([getattr(b, f.name) for b in batches]) for f in fields(cls)})
+
+
 @dataclass
-class Batch:
+class Batch(_Tensors):
     """One-step transitions ``(s, a, r, s', terminated, truncated)`` plus what some losses need."""
 
     obs: torch.Tensor  # (B, *obs_shape) — stacked frames (B, k, H, W) for pixels
@@ -28,20 +43,9 @@ class Batch:
     nstep_next_obs: torch.Tensor  # (B, *obs_shape) observation after those m steps
     nstep_discount: torch.Tensor  # (B,) γ^m, or 0.0 if the episode terminated within the m steps
 
-    def to(self, device: torch.device | str) -> "Batch":
-        return type(self)(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
-
-    def __len__(self) -> int:
-        return int(self.action.shape[0])
-
-    @classmethod
-    def cat(cls, batches: list["Batch"]) -> "Batch":
-        """Concatenate batches (e.g. a demo sample and an online sample)."""
-        return cls(**{f.name: torch.cat([getattr(b, f.name) for b in batches]) for f in fields(cls)})
-
 
 @dataclass
-class SequenceBatch:
+class SequenceBatch(_Tensors):
     """Sub-trajectories of length up to L for path-consistency learning (PCL).
 
     ``mask[b, t] = 1`` for real steps; a sub-trajectory that hits an episode end is padded after it.
@@ -55,13 +59,3 @@ class SequenceBatch:
     terminated: torch.Tensor  # (B,) float32 1.0 = the sub-trajectory ends in a true terminal
     last_index: torch.Tensor  # (B,) int64 index t of obs[:, t] after the last real step
     is_demo: torch.Tensor  # (B,) float32
-
-    def to(self, device: torch.device | str) -> "SequenceBatch":
-        return type(self)(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
-
-    def __len__(self) -> int:
-        return int(self.action.shape[0])
-
-    @classmethod
-    def cat(cls, batches: list["SequenceBatch"]) -> "SequenceBatch":
-        return cls(**{f.name: torch.cat([getattr(b, f.name) for b in batches]) for f in fields(cls)})

@@ -50,19 +50,24 @@ class MLPQ(nn.Module):
         return self.body(obs.float())
 
 
-class NatureCNNQ(nn.Module):
+class _FramesQ(nn.Module):
+    """Stacked frames (B, k, S, S), uint8 0-255 or float → conv layers ``CONV`` (out channels, kernel,
+    stride; ReLU after each) → ``HIDDEN`` units → one Q value per action."""
+
+    CONV: tuple[tuple[int, int, int], ...] = ()
+    HIDDEN = 0
+
     def __init__(self, n_frames: int = 4, n_actions: int = 9, size: int = 84):
         super().__init__()
         self.n_frames, self.n_actions, self.size = n_frames, n_actions, size
-        self.conv = nn.Sequential(
-            nn.Conv2d(n_frames, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
-            nn.Flatten(),
-        )
+        layers, width = [], n_frames
+        for out, kernel, stride in self.CONV:
+            layers += [nn.Conv2d(width, out, kernel, stride=stride), nn.ReLU()]
+            width = out
+        self.conv = nn.Sequential(*layers, nn.Flatten())
         with torch.no_grad():
             n_flat = self.conv(torch.zeros(1, n_frames, size, size)).shape[1]
-        self.head = nn.Sequential(nn.Linear(n_flat, 512), nn.ReLU(), nn.Linear(512, n_actions))
+        self.head = nn.Sequential(nn.Linear(n_flat, self.HIDDEN), nn.ReLU(), nn.Linear(self.HIDDEN, n_actions))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.ndim != 4 or tuple(obs.shape[1:]) != (self.n_frames, self.size, self.size):
@@ -72,24 +77,17 @@ class NatureCNNQ(nn.Module):
         return self.head(self.conv(x))
 
 
-class SmallCNNQ(nn.Module):
+class NatureCNNQ(_FramesQ):
+    """The paper's network (Mnih et al. 2015): conv 32@8x8/4 → 64@4x4/2 → 64@3x3/1 → 512 → Q."""
+
+    CONV, HIDDEN = ((32, 8, 4), (64, 4, 2), (64, 3, 1)), 512
+
+
+class SmallCNNQ(_FramesQ):
     """Frames (B, k, S, S) → conv 16@5x5/4 → conv 32@3x3/2 → conv 32@3x3/2 → 128 → Q: for S = 84 the
     maps are 20x20, 9x9 and 4x4 (1.2 M multiply-adds against the Nature CNN's 9.6 M)."""
 
-    def __init__(self, n_frames: int = 4, n_actions: int = 9, size: int = 84):
-        super().__init__()
-        self.n_frames, self.n_actions, self.size = n_frames, n_actions, size
-        self.conv = nn.Sequential(
-            nn.Conv2d(n_frames, 16, 5, stride=4), nn.ReLU(),
-            nn.Conv2d(16, 32, 3, stride=2), nn.ReLU(),
-            nn.Conv2d(32, 32, 3, stride=2), nn.ReLU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            n_flat = self.conv(torch.zeros(1, n_frames, size, size)).shape[1]
-        self.head = nn.Sequential(nn.Linear(n_flat, 128), nn.ReLU(), nn.Linear(128, n_actions))
-
-    forward = NatureCNNQ.forward  # the same input contract and /255
+    CONV, HIDDEN = ((16, 5, 4), (32, 3, 2), (32, 3, 2)), 128
 
 
 FRAME_NETS = {"cnn": NatureCNNQ, "cnn_small": SmallCNNQ}  # networks of stacked camera frames
