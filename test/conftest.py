@@ -1,7 +1,38 @@
 """Fixtures shared by the test modules."""
+import os
+import shutil
 import warnings
 
 import pytest
+
+CHROMIUM_ARGS = ["--no-sandbox", "--headless=new", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def browser_missing() -> str | None:
+    if shutil.which("chromium") is None:
+        return "chromium is not installed (Debian package `chromium`; .ci/run installs it)"
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "the playwright package is not installed (requirements.txt pins it)"
+    return None
+
+
+@pytest.fixture(scope="module")
+def browser():
+    missing = browser_missing()
+    if missing:
+        if os.environ.get("NAC_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"NAC_REQUIRE_BROWSER=1 but {missing}")
+        pytest.skip(missing)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        # Playwright cannot download its own browsers here: Debian's chromium, nothing off this machine.
+        b = p.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_ARGS)
+        yield b
+        b.close()
 
 
 @pytest.fixture(scope="module")

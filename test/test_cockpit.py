@@ -8,9 +8,7 @@ Without chromium (or the playwright package) the browser tests skip, unless NAC_
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -23,36 +21,8 @@ from nac_ros.bags.summary import list_bags, summarize_bag, summarize_records
 from rosgraph import ROOT, log_has, ros_env, start_loop, start_node, stop, wait_for
 from sim import actions
 
-CHROMIUM_ARGS = ["--no-sandbox", "--headless=new", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 NEUTRAL = actions.action_index(1, 1)
 ACCELERATE = actions.action_index(1, 0)
-
-
-def browser_missing() -> str | None:
-    if shutil.which("chromium") is None:
-        return "chromium is not installed (Debian package `chromium`; .ci/run installs it)"
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return "the playwright package is not installed (requirements.txt pins it)"
-    return None
-
-
-@pytest.fixture(scope="module")
-def browser():
-    missing = browser_missing()
-    if missing:
-        if os.environ.get("NAC_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"NAC_REQUIRE_BROWSER=1 but {missing}")
-        pytest.skip(missing)
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        # Playwright cannot download its own browsers here: Debian's chromium, nothing off this machine.
-        b = p.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_ARGS)
-        yield b
-        b.close()
 
 
 # What the car and the drivers really do, seen from a process of its own: JSON lines with wall time.

@@ -59,7 +59,7 @@ def image_fields(frame: np.ndarray) -> ImageFields:
 def step_record(
     *, episode: int, step: int, obs_stamp_ns: int, next_obs_stamp_ns: int, action: int, linear_x: float,
     angular_z: float, reward: float, reward_kind: str, info: dict, terminated: bool, truncated: bool,
-    behaviour_prob: float | None = None, mistake: bool | None = None,
+    behaviour_prob: float | None = None, mistake: bool | None = None, actor: dict | None = None,
 ) -> dict:
     """The ``episode/step`` JSON object (field list: ``nac_ros.bags.topics.EPISODE_STEP_FIELDS``)."""
     if not 0 <= int(action) < actions.NUM_ACTIONS:
@@ -67,6 +67,8 @@ def step_record(
     extra = {} if behaviour_prob is None else {"behaviour_prob": float(behaviour_prob)}
     if mistake is not None:  # optional ground truth: the demonstrator's deliberate worst action (nac-demos)
         extra["mistake"] = bool(mistake)
+    if actor is not None:  # coaching: who sent the command (a cmd_actor message) and what the policy wanted
+        extra["actor"], extra["policy_action"] = actor["actor"], actor.get("policy_action")
     return {
         "episode": int(episode),
         "step": int(step),
@@ -228,6 +230,61 @@ def check_step_record(record) -> dict:
         raise RecordError(f"field 'behaviour_prob' must be in (0, 1], got {_shown_value(record['behaviour_prob'])}")
     if "mistake" in record and not isinstance(record["mistake"], bool):
         raise RecordError(f"field 'mistake' must be true or false, got {_shown_value(record['mistake'])}")
+    _check_actor(record)
+    return record
+
+
+ACTORS = ("person", "policy")  # who sent a command while coaching (the step record's optional "actor")
+
+
+def _check_actor(record: dict) -> None:
+    """The optional coaching fields: ``actor`` one of ACTORS, ``policy_action`` an action index or null."""
+    if "actor" in record and record["actor"] not in ACTORS:
+        raise RecordError(f"field 'actor' must be one of {', '.join(ACTORS)}, got {_shown_value(record['actor'])}")
+    if record.get("policy_action") is not None:
+        _integer(record, "policy_action", 0, actions.NUM_ACTIONS - 1)
+
+
+def actor_record(actor: str, action: int, policy_action: int | None) -> dict:
+    """The ``cmd_actor`` message that goes before a command while coaching (topics.CMD_ACTOR)."""
+    return {"actor": actor, "action": int(action), "policy_action": None if policy_action is None else int(policy_action)}
+
+
+def parse_actor_record(text: str | bytes) -> dict:
+    """A ``cmd_actor`` message, parsed with limits and checked (:class:`RecordError` otherwise)."""
+    record = parse_json(text, "cmd_actor message", MAX_RECORD_BYTES)
+    if not isinstance(record, dict):
+        raise RecordError(f"a cmd_actor message is a JSON object, got {type(record).__name__}")
+    try:
+        _integer(record, "action", 0, actions.NUM_ACTIONS - 1)
+        record["actor"]
+    except KeyError as exc:
+        raise RecordError(f"a cmd_actor message lacks field {exc}") from None
+    _check_actor(record)
+    return record
+
+
+def advice_record(obs_stamp_ns: int, action: int, prob: float | None, gap: float | None) -> dict:
+    """policy_node's ``policy/action`` message (drive:=false): the action for the observation stamped
+    ``obs_stamp_ns``, π_Q of it and the gap between the best and second-best Q (null when unknown)."""
+    return {"obs_stamp_ns": int(obs_stamp_ns), "action": int(action),
+            "prob": None if prob is None else float(prob), "gap": None if gap is None else float(gap)}
+
+
+def parse_advice_record(text: str | bytes) -> dict:
+    """A ``policy/action`` message, parsed with limits and checked (:class:`RecordError` otherwise)."""
+    record = parse_json(text, "policy/action message", MAX_RECORD_BYTES)
+    if not isinstance(record, dict):
+        raise RecordError(f"a policy/action message is a JSON object, got {type(record).__name__}")
+    try:
+        _integer(record, "obs_stamp_ns", 0, MAX_STAMP_NS)
+        _integer(record, "action", 0, actions.NUM_ACTIONS - 1)
+    except KeyError as exc:
+        raise RecordError(f"a policy/action message lacks field {exc}") from None
+    if record.get("prob") is not None and not (isinstance(record["prob"], (int, float)) and 0.0 <= record["prob"] <= 1.0):
+        raise RecordError(f"field 'prob' must be in [0, 1], got {_shown_value(record['prob'])}")
+    if record.get("gap") is not None:
+        _number(record, "gap", MAX_ABS_REWARD)
     return record
 
 

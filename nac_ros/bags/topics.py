@@ -52,6 +52,12 @@ EPISODE_STEP = TopicSpec("episode/step", "std_msgs/msg/String", "reliable", 100)
 TRACK_DESCRIPTION = TopicSpec("track/description", "std_msgs/msg/String", "latched", 1)
 CMD_VEL = TopicSpec("cmd_vel", "geometry_msgs/msg/Twist", "reliable", 10)
 CMD_ACTION = TopicSpec("cmd_action", "std_msgs/msg/UInt8", "reliable", 10)
+# Who sent the next command, while coaching (JSON: {"actor": "person"|"policy", "action": k, "policy_action":
+# j|null}): published before cmd_action; sim_node puts it in the step record the command makes.
+CMD_ACTOR = TopicSpec("cmd_actor", "std_msgs/msg/String", "reliable", 10)
+# What policy_node would do, when it does not drive itself (drive:=false; JSON, nac_ros/bags/schema.py
+# advice_record): the coach forwards it as the command unless the person holds a key.
+POLICY_ACTION = TopicSpec("policy/action", "std_msgs/msg/String", "reliable", 10)
 
 ALL_TOPICS = (IMAGE, ODOM, CLOCK, REWARD, EPISODE_STEP, TRACK_DESCRIPTION, CMD_VEL, CMD_ACTION)
 # What sim_node publishes (cmd_vel and cmd_action come from the driver).
@@ -76,5 +82,7 @@ EPISODE_STEP_FIELDS = (
     "termination_reason",  # null | "crash" | "off_road" | "wrong_way" | "stuck" | "time_limit"
     # optional: "behaviour_prob" — μ(a|s) of the action, written by nac-demos (the scripted
     # demonstrator knows its policy); absent when a human or another policy drove
+    # optional: "actor" — "person" | "policy", who sent the command (coaching: nac-loop coach), and
+    # "policy_action" — the action the policy would have taken (int 0..8, or null when it had none)
 )
 

@@ -3,6 +3,7 @@
     nac-loop teleop                                  # real-time sim + browser cockpit (drive, record)
     nac-loop drive --checkpoint runs/x/policy.pt     # sim + policy_node, the cockpit to watch
     nac-loop drive --checkpoint runs/x/policy.pt --learn --record bags/x   # ... and it keeps learning
+    nac-loop coach --checkpoint runs/x/policy.pt --record bags/c   # the policy drives, you take over
 
 ``teleop`` starts sim_node in real time and cockpit_node, and prints the page's address: drive with
 the keyboard or a gamepad, start and stop recordings there (bags land in ``--bag-dir``). ``drive``
@@ -12,6 +13,12 @@ recorder is connected to each of the sim's topics, so the bag holds it from the 
 policy_node fine-tunes as it drives (``learn:=true``: checkpoints in ``--learn-dir``, resumed when
 started again; ``--record`` keeps its experience as a bag for nac-train). Ctrl-C (or SIGTERM) stops every node, the
 recorders first, so their bags are closed. The nodes' own output is shown prefixed with their name.
+
+``coach`` starts sim_node in real time (5 Hz), policy_node advising (drive:=false) and cockpit_node as
+the coach (coach:=true, nodes/cockpit/coach.py): once start is pressed on the page (or with
+``--autostart``) the policy drives; holding any driving key takes over at once, and ``--grace`` seconds
+after the last key is released the policy drives again. Each step record says who acted (``actor``)
+and what the policy wanted (``policy_action``); ``--record`` and ``--learn`` work as in ``drive``.
 """
 from __future__ import annotations
 
@@ -24,6 +31,7 @@ from pathlib import Path
 from nac_ros.bags import topics
 from nac_ros.cli.common import fail
 from nac_ros.learning.checkpoint import checkpoint_problem
+from nac_ros.nodes.cockpit.coach import GRACE_S
 from nac_ros.nodes.launch import STOP_SIGNALS, Launcher, NodeSpec, interrupt_on_stop_signals, run_until_interrupted
 
 PROG = "nac-loop"
@@ -48,24 +56,36 @@ def build_parser() -> argparse.ArgumentParser:
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     teleop.add_argument("--bag-dir", type=Path, default=Path("bags"), help="where the cockpit writes recordings")
     teleop.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    drive = sub.add_parser("drive", parents=[common], help="a trained policy drives",
+    policy = argparse.ArgumentParser(add_help=False)  # what drive and coach share
+    policy.add_argument("--checkpoint", type=Path, required=True, help="policy.pt from nac-train")
+    policy.add_argument("--sample", action="store_true", help="sample π_Q instead of the greedy action")
+    policy.add_argument("--record", type=Path, default=None, help="also record the drive to this bag folder")
+    drive = sub.add_parser("drive", parents=[common, policy], help="a trained policy drives",
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    drive.add_argument("--checkpoint", type=Path, required=True, help="policy.pt from nac-train")
-    drive.add_argument("--sample", action="store_true", help="sample π_Q instead of the greedy action")
     drive.add_argument("--realtime", action="store_true",
                        help="the real-time sim at 5 Hz (default: lock-step, one step per command; in real time a "
                             "policy that stands still waits with the sim, which steps only while the car is driven)")
-    drive.add_argument("--record", type=Path, default=None, help="also record the drive to this bag folder")
     drive.add_argument("--no-cockpit", action="store_true", help="no browser page")
-    drive.add_argument("--learn", action="store_true",
-                       help="keep fine-tuning while driving (policy_node learn:=true; needs the checkpoint.pt of the "
-                            "nac-train run beside --checkpoint)")
-    drive.add_argument("--learn-dir", type=Path, default=None,
-                       help="--learn: the fine-tuning run's folder, resumed if it holds a checkpoint "
-                            "(default: ros_finetune beside --checkpoint)")
-    drive.add_argument("--learn-steps", type=int, default=0,
-                       help="--learn: environment steps to fine-tune beyond the checkpoint's (0: the run's own budget)")
+    coach = sub.add_parser("coach", parents=[common, policy], formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                           help="the policy drives the real-time sim; hold a key in the cockpit to take over")
+    coach.add_argument("--autostart", action="store_true", help="the policy drives at once (else: press start on the page)")
+    coach.add_argument("--grace", type=float, default=GRACE_S,
+                       help="seconds the person keeps the car after releasing the keys")
+    for mode in (drive, coach):
+        add_learning_options(mode)
     return p
+
+
+def add_learning_options(mode: argparse.ArgumentParser) -> None:
+    """--learn and its options (drive, coach)."""
+    mode.add_argument("--learn", action="store_true",
+                      help="keep fine-tuning while driving (policy_node learn:=true; needs the checkpoint.pt of the "
+                           "nac-train run beside --checkpoint)")
+    mode.add_argument("--learn-dir", type=Path, default=None,
+                      help="--learn: the fine-tuning run's folder, resumed if it holds a checkpoint "
+                           "(default: ros_finetune beside --checkpoint)")
+    mode.add_argument("--learn-steps", type=int, default=0,
+                      help="--learn: environment steps to fine-tune beyond the checkpoint's (0: the run's own budget)")
 
 
 def plan(args: argparse.Namespace) -> list[NodeSpec]:
@@ -80,13 +100,18 @@ def plan(args: argparse.Namespace) -> list[NodeSpec]:
     if args.record is not None:
         nodes.insert(0, NodeSpec("recorder_node", {"output": str(args.record)}))  # before the sim: misses nothing
     policy = {"checkpoint": str(args.checkpoint), "sample": args.sample}
+    if args.mode == "coach":
+        policy["drive"] = False  # it advises; the cockpit's coach decides who drives
     if args.learn:
         policy["learn"] = True
         policy["learn_steps"] = args.learn_steps
         if args.learn_dir is not None:
             policy["learn_dir"] = str(args.learn_dir)
     nodes.append(NodeSpec("policy_node", policy))
-    if not args.no_cockpit:
+    if args.mode == "coach":
+        nodes.append(NodeSpec("cockpit_node", {**cockpit, "coach": True, "autostart": args.autostart,
+                                               "grace_s": float(args.grace)}))
+    elif not args.no_cockpit:
         nodes.append(NodeSpec("cockpit_node", {**cockpit, "drive": False}))
     return nodes
 
@@ -94,7 +119,9 @@ def plan(args: argparse.Namespace) -> list[NodeSpec]:
 def check(args: argparse.Namespace) -> str | None:
     if not 0 < args.port < 65536:
         return f"--port must be 1..65535, got {args.port}"
-    if args.mode == "drive":
+    if args.mode == "coach" and not 0.0 <= args.grace <= 60.0:
+        return f"--grace must be 0..60 s, got {args.grace}"
+    if args.mode in ("drive", "coach"):
         if not args.checkpoint.exists():
             return f"--checkpoint {args.checkpoint}: no such file (train one with nac-train)"
         if args.record is not None and args.record.exists():
@@ -146,7 +173,7 @@ def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
             if not launcher.wait_for_line(spec.name, READY[spec.name], START_TIMEOUT_S):
                 launcher.say(f"{PROG}: {spec.name} did not start; stopping the others")
                 return 1
-            if spec.name == "sim_node" and args.mode == "drive" and args.record is not None:
+            if spec.name == "sim_node" and args.mode != "teleop" and args.record is not None:
                 unmatched = recorder_matched_the_sim(launcher, START_TIMEOUT_S)
                 if unmatched is not None:
                     launcher.say(f"{PROG}: recorder_node found no publisher on {unmatched} within "
@@ -156,7 +183,13 @@ def start_and_run(args: argparse.Namespace, launcher: Launcher) -> int:
     except KeyboardInterrupt:
         launcher.say(f"{PROG}: interrupted while starting")
         return 130
-    if args.mode == "teleop" or not args.no_cockpit:
+    if args.mode == "coach":
+        start = "the policy drives" if args.autostart else "press start and the policy drives"
+        launcher.say(f"{PROG} coach: open http://{args.host}:{args.port}/ in a browser: {start}; hold any driving "
+                     "key to take over, release it to hand back; Ctrl-C stops every node")
+        if (hint := browser_hint(args.port)) is not None:
+            launcher.say(hint)
+    elif args.mode == "teleop" or not args.no_cockpit:
         launcher.say(f"{PROG} {args.mode}: open http://{args.host}:{args.port}/ in a browser; Ctrl-C stops every node")
         if (hint := browser_hint(args.port)) is not None:
             launcher.say(hint)

@@ -136,8 +136,24 @@ class Policy:
 
     def act(self, obs: np.ndarray, sample: bool = False) -> int:
         """Greedy ``argmax Q`` or a sample of ``π_Q = softmax(Q/α)``."""
+        return self.decide(obs, sample).action
+
+    def decide(self, obs: np.ndarray, sample: bool = False) -> "Decision":
+        """:meth:`act` with what the policy thinks of it (shown to a coach)."""
         q = self.q_values(self.observe(obs))
-        if not sample:
-            return int(torch.argmax(q))
         probs = soft_policy(q[None], self.alpha)[0].double().numpy()
-        return int(self.rng.choice(len(probs), p=probs / probs.sum()))
+        if sample:
+            action = int(self.rng.choice(len(probs), p=probs / probs.sum()))
+        else:
+            action = int(torch.argmax(q))
+        top2 = torch.topk(q, 2).values
+        return Decision(action, float(probs[action]), float(top2[0] - top2[1]))
+
+
+@dataclass(frozen=True)
+class Decision:
+    """An action and how sure the policy is of it."""
+
+    action: int
+    prob: float  # π_Q(a|s) = softmax(Q/α) of the action
+    gap: float  # Q of the best action minus Q of the second best: near 0, the policy hesitates

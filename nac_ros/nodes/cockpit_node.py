@@ -35,6 +35,10 @@ Parameters (read at start-up; set_parameters on a running node refuses them)
     storage (string, "mcap")    "mcap" or "sqlite3", as recorder_node
     rate_hz (double, 5.0)       command rate while a page is connected
     drive (bool, true)          false: watch only (no cmd_vel / cmd_action), e.g. while policy_node drives
+    coach (bool, false)         coaching (cockpit/coach.py): the policy's ``policy/action`` drives, a held
+                                key takes over; each command goes with a ``cmd_actor`` message
+    autostart (bool, false)     coach: the policy drives from the start (else once start is pressed)
+    grace_s (double, 1.0)       coach: how long the person keeps the car after releasing the keys
     use_sim_time (bool, true)   bag messages are stamped with sim time, as recorder_node does
 
 Threads
@@ -47,6 +51,7 @@ Threads
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -60,7 +65,8 @@ from std_srvs.srv import SetBool, Trigger
 
 from nac_ros.bags import topics
 from nac_ros.bags.images import ImageFormatError
-from nac_ros.bags.schema import RecordError, parse_step_record
+from nac_ros.bags.schema import RecordError, parse_advice_record, parse_step_record
+from nac_ros.nodes.cockpit.coach import GRACE_S, Coach
 from nac_ros.nodes.cockpit.files import STATIC_FILES, static_dir
 from nac_ros.nodes.cockpit.hosts import is_loopback, url_of
 from nac_ros.nodes.cockpit.page_data import bag_path, image_packet, odom_dict, parse_description
@@ -72,7 +78,7 @@ from nac_ros.nodes.recorder_node import STORAGES, BagRecorder, RecorderError
 from sim import actions
 
 PARAMETERS = {"host": "127.0.0.1", "port": 8765, "bag_dir": "bags", "storage": "mcap", "rate_hz": 5.0,
-              "drive": True}
+              "drive": True, "coach": False, "autostart": False, "grace_s": GRACE_S}
 
 
 class CockpitNode(Node):
@@ -82,8 +88,9 @@ class CockpitNode(Node):
         self.bag_dir, self.storage = Path(p["bag_dir"]), p["storage"]
         self.recorder: BagRecorder | None = None
         self.ros_thread = RosThread(self)
-        self.web = CockpitWeb(self, rate_hz=float(p["rate_hz"]), drive=bool(p["drive"]))
-        self._create_interfaces(drive=bool(p["drive"]))
+        coach = Coach(float(p["grace_s"]), started=bool(p["autostart"])) if p["coach"] else None
+        self.web = CockpitWeb(self, rate_hz=float(p["rate_hz"]), drive=bool(p["drive"]), coach=coach)
+        self._create_interfaces(drive=bool(p["drive"]), coach=bool(p["coach"]))
         try:
             host, port = self.web.start(p["host"], int(p["port"]))
         except OSError as exc:
@@ -104,6 +111,10 @@ class CockpitNode(Node):
             raise NodeConfigError("cockpit_node: parameter 'host' is empty")
         if p["storage"] not in STORAGES:
             raise NodeConfigError(f"cockpit_node: parameter 'storage' must be one of {sorted(STORAGES)}, got {p['storage']!r}")
+        if not (isinstance(p["grace_s"], float) and 0.0 <= p["grace_s"] <= 60.0):
+            raise NodeConfigError(f"cockpit_node: parameter 'grace_s' must be 0..60 s, got {p['grace_s']!r}")
+        if p["coach"] and not p["drive"]:
+            raise NodeConfigError("cockpit_node: parameter 'coach' needs drive:=true (the coach sends the commands)")
         if not p["rate_hz"] > 0:
             raise NodeConfigError(f"cockpit_node: parameter 'rate_hz' must be > 0, got {p['rate_hz']!r}")
         if not p["bag_dir"]:
@@ -114,7 +125,7 @@ class CockpitNode(Node):
             raise NodeConfigError(f"cockpit_node: the page's files are missing from {static_dir()} (a broken install?)")
         return p
 
-    def _create_interfaces(self, drive: bool) -> None:
+    def _create_interfaces(self, drive: bool, coach: bool) -> None:
         post = self.web.post
         self.create_subscription(Image, topics.IMAGE.name, lambda m: post(self.web.on_image, self._image(m)),
                                  profile(topics.IMAGE))
@@ -126,7 +137,12 @@ class CockpitNode(Node):
                                  profile(topics.TRACK_DESCRIPTION))
         self.reset_client = self.create_client(Trigger, "reset")
         self.pause_client = self.create_client(SetBool, "pause")
-        self.pub_action = self.pub_twist = None
+        self.pub_action = self.pub_twist = self.pub_actor = None
+        if coach:
+            self.create_subscription(String, topics.POLICY_ACTION.name,
+                                     lambda m: self._json(m, parse_advice_record, self.web.on_advice),
+                                     profile(topics.POLICY_ACTION))
+            self.pub_actor = self.create_publisher(String, topics.CMD_ACTOR.name, profile(topics.CMD_ACTOR))
         if drive:
             self.pub_action = self.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
             self.pub_twist = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
@@ -155,13 +171,16 @@ class CockpitNode(Node):
         self.web.post(handler, data)
 
     # --- called from the web thread ---------------------------------------------------------------
-    def publish_command(self, action: int, twist: actions.Twist2D) -> bool:
-        """``cmd_action`` then ``cmd_vel`` (the index must not trail its Twist); False once shutting down."""
+    def publish_command(self, action: int, twist: actions.Twist2D, actor: dict | None = None) -> bool:
+        """(``cmd_actor`` while coaching,) ``cmd_action`` then ``cmd_vel`` (the index must not trail its
+        Twist); False once shutting down."""
         if self.pub_twist is None or not self.context.ok():
             return False
         msg = Twist()
         msg.linear.x, msg.angular.z = float(twist.linear_x), float(twist.angular_z)
         try:
+            if actor is not None and self.pub_actor is not None:
+                self.pub_actor.publish(String(data=json.dumps(actor)))
             self.pub_action.publish(UInt8(data=action))
             self.pub_twist.publish(msg)
         except RCLError:  # the context went away between the check and the publish (Ctrl-C)

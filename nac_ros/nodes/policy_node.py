@@ -37,11 +37,16 @@ Parameters
     image_fit (string)              center_crop | stretch | pad; default: the rule the policy trained with
     image_transport (string, raw)   raw | compressed
     publish_input (bool, false)     also publish the frame the network gets on ``policy/input_image``
+    drive (bool, true)              false: advise only, for a coach (``nac-loop coach``): each action goes
+                                    out on ``policy/action`` (JSON: the observation's stamp, the action,
+                                    π_Q of it, the best-minus-second Q gap) instead of cmd_action/cmd_vel,
+                                    and the set-point is the one the sim applied (someone else may drive)
     learn (bool, false), learn_dir (string, ``<run>/ros_finetune``), learn_steps (int, 0: the run's
     budget; N: N steps more), max_update_lag (int, 2: acting waits when updates fall further behind)
 """
 from __future__ import annotations
 
+import json
 from collections import deque
 from pathlib import Path
 
@@ -53,7 +58,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import String, UInt8
 
-from nac_ros.bags import topics
+from nac_ros.bags import schema, topics
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, MAX_IMAGE_PIXELS, ImageFormatError, check_fit, convert_message
 from nac_ros.bags.schema import (
     MAX_DESCRIPTION_BYTES,
@@ -204,6 +209,7 @@ class PolicyNode(Node):
         self.declare_parameter("image_fit", "")  # "": the policy's own rule
         self.declare_parameter("image_transport", "raw")
         self.declare_parameter("publish_input", False)
+        self.declare_parameter("drive", True)
         self.declare_parameter("learn", False)
         self.declare_parameter("learn_dir", "")
         self.declare_parameter("learn_steps", 0)
@@ -238,14 +244,21 @@ class PolicyNode(Node):
             torch.set_num_threads(threads)  # the Learner set its training threads; acting and learning get one each
         self.sample = bool(self.get_parameter("sample").value)
         self.wait_for_subscribers = int(self.get_parameter("wait_for_subscribers").value)
+        self.drive = bool(self.get_parameter("drive").value)
         self.setpoint = 0.0
+        self.applied_setpoints: dict[int, float] = {}  # next-observation stamp -> the set-point its step applied
         self.track: Track | None = None
         self.gate = ObservationGate()
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.05, self._release, clock=self.steady)  # acts on observations that timed out
 
-        self.pub_action = self.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
-        self.pub_twist = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
+        if self.drive:
+            self.pub_action = self.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
+            self.pub_twist = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
+            self.listeners = self.pub_twist
+        else:  # a coach (the cockpit's coach mode) decides what goes to cmd_vel
+            self.pub_advice = self.create_publisher(String, topics.POLICY_ACTION.name, profile(topics.POLICY_ACTION))
+            self.listeners = self.pub_advice
         self.create_subscription(String, topics.EPISODE_STEP.name, self._on_episode_step, profile(topics.EPISODE_STEP))
         spec = self.policy.spec
         self.pub_input = None
@@ -258,7 +271,7 @@ class PolicyNode(Node):
         else:
             self.create_subscription(String, topics.TRACK_DESCRIPTION.name, self._on_track, profile(topics.TRACK_DESCRIPTION))
             self.create_subscription(Odometry, topics.ODOM.name, self._on_odom, profile(topics.ODOM))
-        mode = "sampling π_Q" if self.sample else "greedy"
+        mode = ("sampling π_Q" if self.sample else "greedy") + ("" if self.drive else f", advising on {topics.POLICY_ACTION.name}")
         if self.online is not None:
             mode = f"learning into {self.online.learner.out_dir}, acting by its exploration policy"
         camera = (f", camera {self.image_transport} {spec.image_size}x{spec.image_size} mono8 by {self.image_fit}"
@@ -310,7 +323,13 @@ class PolicyNode(Node):
             return
         if self.online is not None:
             self.online.record(record)
-        self.gate.record(int(record["next_obs_stamp_ns"]), record.get("terminated", False) or record.get("truncated", False))
+        ended = record.get("terminated", False) or record.get("truncated", False)
+        self.gate.record(int(record["next_obs_stamp_ns"]), ended)
+        if not self.drive:  # someone else may have driven this step: its set-point is the sim's
+            self.applied_setpoints[int(record["next_obs_stamp_ns"])] = (
+                0.0 if ended else actions.clamp_speed_setpoint(record["linear_x"]))
+            while len(self.applied_setpoints) > 256:
+                self.applied_setpoints.pop(next(iter(self.applied_setpoints)))
         self._release()
 
     def _on_track(self, msg: String) -> None:
@@ -371,10 +390,10 @@ class PolicyNode(Node):
         self._release()
 
     def _release(self) -> None:
-        waiting = self.pub_twist.get_subscription_count()
+        waiting = self.listeners.get_subscription_count()
         if waiting < self.wait_for_subscribers:
             self.gate.keep_newest()  # the newest observation is acted on once someone listens
-            self.get_logger().info(f"waiting for {self.wait_for_subscribers} cmd_vel subscriber(s), "
+            self.get_logger().info(f"waiting for {self.wait_for_subscribers} {self.listeners.topic_name} subscriber(s), "
                                    f"{waiting} so far", throttle_duration_sec=5.0)
             return
         for stamp, obs, starts_episode in self.gate.ready(self.steady.now().nanoseconds):
@@ -383,6 +402,8 @@ class PolicyNode(Node):
                 self.setpoint = 0.0
                 if self.online is not None:
                     self.online.start_episode()
+            if not self.drive:
+                self.setpoint = self.applied_setpoints.get(stamp, self.setpoint)
             if self.policy.spec.mode == "state":
                 x, y, yaw, speed = obs  # the set-point is the one in force when acting
                 obs = state_observation(self.track, x, y, yaw, speed, self.setpoint)
@@ -390,17 +411,26 @@ class PolicyNode(Node):
 
     # --- output ------------------------------------------------------------------------------
     def _act(self, obs, stamp: int) -> None:
+        decision = None
         if self.online is not None:
             action = self.online.act(obs, stamp)
         else:
-            action = self.policy.act(obs, sample=self.sample)
+            decision = self.policy.decide(obs, sample=self.sample)
+            action = decision.action
+        if not self.drive:
+            advice = schema.advice_record(stamp, action, decision and decision.prob, decision and decision.gap)
+            self._publish(lambda: self.pub_advice.publish(String(data=json.dumps(advice))))
+            return
         twist = actions.action_to_twist(action, self.setpoint)
         self.setpoint = twist.linear_x
         cmd = Twist()
         cmd.linear.x, cmd.angular.z = float(twist.linear_x), float(twist.angular_z)
+        # the index first: the sim pairs it with the Twist
+        self._publish(lambda: (self.pub_action.publish(UInt8(data=action)), self.pub_twist.publish(cmd)))
+
+    def _publish(self, send) -> None:
         try:
-            self.pub_action.publish(UInt8(data=action))  # the index first: the sim pairs it with the Twist
-            self.pub_twist.publish(cmd)
+            send()
         except RCLError:
             if self.context.ok():
                 raise

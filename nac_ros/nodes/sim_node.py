@@ -5,7 +5,9 @@ Usage: sim_node [--ros-args -p mode:=realtime|lockstep -p seed:=N ...]
 Topics (names, types, QoS: nac_ros/bags/topics.py)
     Publishes ``camera/image_raw``, ``odom``, ``/clock``, ``reward``, ``episode/step`` and the latched
     ``track/description``; subscribes ``cmd_vel`` and ``cmd_action`` (an index that matches the Twist
-    it came with is the step's action, else the Twist is decoded by sim/actions.py's rule). A Twist
+    it came with is the step's action, else the Twist is decoded by sim/actions.py's rule), and
+    ``cmd_actor`` (who sends the next command, while coaching: the step record's ``actor`` and
+    ``policy_action`` when it names the step's action). A Twist
     outside the Twist semantics (0..4 m/s, ±1.2 rad/s) is acted on and recorded clamped
     (``clamp_twist``, a rate-limited warning); a non-finite one is ignored.
     After each step, in this order: ``/clock``, ``reward``, ``episode/step``, then ``camera/image_raw``
@@ -153,6 +155,7 @@ class SimNode(Node):
         # A deeper reader queue than the senders' (compatible): a lock-step burst is stepped, not dropped.
         deep = {name: QoSProfile(depth=CMD_QUEUE, reliability=ReliabilityPolicy.RELIABLE)
                 for name in (topics.CMD_ACTION.name, topics.CMD_VEL.name)}
+        self.create_subscription(String, topics.CMD_ACTOR.name, self._on_cmd_actor, deep[topics.CMD_ACTION.name])
         self.create_subscription(UInt8, topics.CMD_ACTION.name, self._on_cmd_action, deep[topics.CMD_ACTION.name])
         self.create_subscription(Twist, topics.CMD_VEL.name, self._on_cmd_vel, deep[topics.CMD_VEL.name])
         services = QoSProfile(depth=SERVICE_QUEUE, reliability=ReliabilityPolicy.RELIABLE)
@@ -165,6 +168,8 @@ class SimNode(Node):
         self.last_twist: tuple[float, float] | None = None
         self.last_command_wall = None
         self.pending_action: int | None = None
+        self.pending_actor: dict | None = None  # a cmd_actor message: it goes with the next Twist
+        self.last_actor: dict | None = None  # the one that came with last_twist
         self.waiting_twist: tuple[float, float] | None = None
         self.waiting_since = None
         self.held_twist: tuple[float, float] | None = None  # lock-step: the command that came while paused
@@ -272,11 +277,18 @@ class SimNode(Node):
             twist, self.waiting_twist = self.waiting_twist, None
             self._lockstep_command(twist)
 
+    def _on_cmd_actor(self, msg: String) -> None:
+        try:
+            self.pending_actor = schema.parse_actor_record(msg.data)
+        except schema.RecordError as exc:
+            self.get_logger().warn(f"ignoring a cmd_actor message: {exc}", throttle_duration_sec=5.0)
+
     def _on_cmd_vel(self, msg: Twist) -> None:
         received = (float(msg.linear.x), float(msg.angular.z))
         if not all(math.isfinite(v) for v in received):
             self.get_logger().warn(f"ignoring non-finite cmd_vel {received}", throttle_duration_sec=5.0)
             return
+        self.last_actor, self.pending_actor = self.pending_actor, None
         # Acted on and recorded clamped to the Twist semantics (sim/actions.py's one rule), so no bag of
         # ours holds a command outside them (linear.x 5000 used to be recorded as such).
         twist = tuple(actions.clamp_twist(*received))
@@ -327,6 +339,8 @@ class SimNode(Node):
             if math.isclose(expected.linear_x, linear_x, abs_tol=1e-6) and math.isclose(expected.angular_z, angular_z, abs_tol=1e-6):
                 action = self.pending_action  # lossless: the sender told us its index
         self.pending_action = None
+        # Who sent the command, if they said so and for this very action (a stale message is not its actor).
+        actor = self.last_actor if self.last_actor is not None and self.last_actor["action"] == action else None
         _, reward, terminated, truncated, info = self.env.step_twist(linear_x, angular_z, observe=False)
         self.setpoint = float(info["speed_setpoint"])
         next_stamp = self.now_ns()
@@ -335,7 +349,7 @@ class SimNode(Node):
         record = schema.step_record(
             episode=self.episode, step=self.step_index, obs_stamp_ns=self.obs_stamp_ns, next_obs_stamp_ns=next_stamp,
             action=action, linear_x=linear_x, angular_z=angular_z, reward=reward, reward_kind=self.reward_kind,
-            info=info, terminated=terminated, truncated=truncated,
+            info=info, terminated=terminated, truncated=truncated, actor=actor,
         )
         self.pub_step.publish(String(data=json.dumps(record)))
         self.step_index += 1

@@ -150,7 +150,12 @@
   }
 
   const HANDLERS = {
-    hello: (msg) => { cockpit.hello = msg; if (!msg.drive) notice("watch only: this cockpit does not drive (drive:=false)"); },
+    hello: (msg) => {
+      cockpit.hello = msg;
+      if (!msg.drive) notice("watch only: this cockpit does not drive (drive:=false)");
+      for (const el of document.querySelectorAll(".coach-only")) el.hidden = !msg.coach;
+      if (msg.coach) notice("coaching: press start and the policy drives; hold any driving key to take over, release to hand back");
+    },
     track: (msg) => { cockpit.track = msg.description; buildTrack(msg.description); drawMap(); },
     state: (msg) => { onState(msg); },
     bags: (msg) => { cockpit.bags = msg.bags; $("bag-dir").textContent = `in ${msg.bag_dir}`; drawBags(msg.bags); },
@@ -305,7 +310,19 @@
     pauseButton.textContent = state.paused ? "▶ resume" : "❚❚ pause";
     pauseButton.classList.toggle("active", state.paused);
     for (const id of ["reset", "pause"]) $(id).disabled = false;
+    if (state.coach) showCoach(state.coach);
     $("hint").textContent = hintFor(state);
+  }
+
+  function showCoach(coach) {
+    const driver = $("coach-driver");
+    driver.textContent = !coach.started ? "nobody: press start" : coach.driver === "person" ? "you (release the keys to hand back)" : "the policy";
+    driver.className = coach.started ? `driver-${coach.driver}` : "";
+    const a = coach.advice;
+    $("coach-advice").textContent = a ? `${a.action} ${a.name}` + (a.prob === null ? "" : `, π ${fmt(a.prob, 2)}, gap ${fmt(a.gap, 2)}`) : "– (no word from policy_node)";
+    $("coach-counts").textContent = `${coach.takeovers} (${coach.person_steps} steps by you, ${coach.policy_steps} by the policy)`;
+    $("coach").textContent = coach.started ? "■ stop: nobody drives" : "▶ start: the policy drives";
+    $("coach").classList.toggle("active", coach.started);
   }
 
   function hintFor(state) {
@@ -349,6 +366,7 @@
   button("reset", () => { trail = []; request("reset"); });
   button("pause", () => request("pause", { on: !(cockpit.state && cockpit.state.paused) }));
   button("refresh", () => request("bags"));
+  button("coach", () => request("coach", { on: !(cockpit.state && cockpit.state.coach && cockpit.state.coach.started) }));
 
   drawMap();
   connect();

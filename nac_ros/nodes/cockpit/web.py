@@ -8,17 +8,18 @@ import math
 import re
 import threading
 import time
-from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from aiohttp import WSMsgType, web
 from std_srvs.srv import SetBool, Trigger
 
-from nac_ros.bags import topics
+from nac_ros.bags import schema, topics
 from nac_ros.bags.schema import parse_json
+from nac_ros.nodes.cockpit.coach import Coach
 from nac_ros.nodes.cockpit.driver import NEUTRAL, Driver, parse_input
 from nac_ros.nodes.cockpit.files import STATIC_FILES, BagList, file_handler, static_dir
 from nac_ros.nodes.cockpit.hosts import MalformedRequestLog, same_origin, served_host
+from nac_ros.nodes.cockpit.loop_thread import LoopThread
 from nac_ros.nodes.episode_stats import EpisodeStats
 from nac_ros.nodes.recorder_node import RecorderError
 from sim import actions
@@ -43,11 +44,11 @@ class Page:
         self.bags_version = -1
 
 
-class CockpitWeb:
+class CockpitWeb(LoopThread):
     """The aiohttp app, in its own thread; every attribute below is only touched on its loop."""
 
-    def __init__(self, node: CockpitNode, rate_hz: float, drive: bool) -> None:
-        self.node, self.period, self.drive = node, 1.0 / rate_hz, drive
+    def __init__(self, node: CockpitNode, rate_hz: float, drive: bool, coach: Coach | None = None) -> None:
+        self.node, self.period, self.drive, self.coach = node, 1.0 / rate_hz, drive, coach
         self.loop: asyncio.AbstractEventLoop | None = None
         self.thread: threading.Thread | None = None
         self.pages: set[Page] = set()
@@ -78,56 +79,6 @@ class CockpitWeb:
         if self._bag_list is None:
             self._bag_list = BagList(self.node.bag_dir)
         return self._bag_list
-
-    # --- lifecycle (called from the ROS thread) ------------------------------------------------
-    def start(self, host: str, port: int) -> tuple[str, int]:
-        """Bind and serve in a new thread; returns the bound address. OSError if it cannot bind."""
-        ready: dict = {}
-        started = threading.Event()
-
-        def main() -> None:
-            loop = asyncio.new_event_loop()
-            self.loop = loop
-            try:
-                ready["address"] = loop.run_until_complete(self._serve(host, port))
-            except OSError as exc:
-                ready["error"] = exc
-                started.set()
-                loop.run_until_complete(self._cleanup())
-                loop.close()
-                return
-            started.set()
-            try:
-                loop.run_forever()
-            finally:
-                loop.run_until_complete(self._cleanup())
-                loop.close()
-
-        self.thread = threading.Thread(target=main, name="cockpit-web", daemon=True)
-        self.thread.start()
-        started.wait()
-        if "error" in ready:
-            self.thread.join()
-            raise ready["error"]
-        return ready["address"]
-
-    def stop(self) -> None:
-        if self.loop is None or self.thread is None or not self.thread.is_alive():
-            return
-        try:
-            self.loop.call_soon_threadsafe(self.loop.stop)
-        except RuntimeError:
-            return
-        self.thread.join(timeout=10)
-
-    def post(self, fn: Callable, *args) -> None:
-        """Run ``fn(*args)`` on the web loop (from ROS callbacks)."""
-        loop = self.loop
-        if loop is not None and not loop.is_closed():
-            try:
-                loop.call_soon_threadsafe(fn, *args)
-            except RuntimeError:  # closed between the check and the call
-                pass
 
     @web.middleware
     async def _only_served_hosts(self, request: web.Request, handler):
@@ -192,6 +143,8 @@ class CockpitWeb:
         try:
             self.stats.on_step(record)
             self.driver.on_step(record)
+            if self.coach is not None:
+                self.coach.on_step(record)
         except (KeyError, TypeError, ValueError):
             return
         self.step_wall = time.monotonic()
@@ -204,12 +157,22 @@ class CockpitWeb:
         self.track, self.track_version = description, self.track_version + 1
         self._mark_dirty()
 
+    def on_advice(self, advice: dict) -> None:
+        self.coach.on_advice(advice, self.loop.time())
+
     # --- driving --------------------------------------------------------------------------------
     def _send_command(self) -> None:
         if not self.drive:
             return
-        action, twist = self.driver.command()
-        if self.node.publish_command(action, twist):
+        actor = None
+        if self.coach is None:
+            action, twist = self.driver.command()
+        elif (chosen := self.coach.command(self.driver, self.loop.time())) is None:
+            return
+        else:
+            who, action, twist, policy_action = chosen
+            actor = schema.actor_record(who, action, policy_action)
+        if self.node.publish_command(action, twist, actor):
             self.commands_sent += 1
             self.last_command = {"action": action, "name": actions.ACTION_NAMES[action], "linear_x": twist.linear_x,
                                  "angular_z": twist.angular_z, "steer": self.driver.steer,
@@ -223,12 +186,14 @@ class CockpitWeb:
             if delay > 0:
                 await asyncio.sleep(min(delay, 0.02))
                 continue
-            if self.pages:
+            if self.pages or (self.coach is not None and self.coach.started):  # the policy needs no page
                 self._send_command()
             self.next_due = self.loop.time() + self.period
 
     def _on_input(self, page: Page, steer: int, throttle: int) -> None:
         self.driver_page = page
+        if self.coach is not None:
+            self.coach.on_input(steer, throttle, self.loop.time())
         if self.driver.set_input(steer, throttle):
             self._send_command()  # at once: key → Twist latency is this call, not the next period
             self._mark_dirty()
@@ -263,6 +228,10 @@ class CockpitWeb:
             if response.success:
                 self.paused = bool(msg.get("on"))
             return {"ok": bool(response.success), "message": response.message}
+        if kind == "coach" and self.coach is not None:  # start / stop the policy's driving
+            self.coach.started = bool(msg.get("on"))
+            return {"ok": True, "message": "the policy drives; hold a key to take over" if self.coach.started
+                    else "coaching stopped: nobody drives"}
         if kind == "bags":
             await self._refresh_bags()
             return {"ok": True, "message": f"{len(self.bags)} bag(s) in {self.node.bag_dir}"}
@@ -319,6 +288,7 @@ class CockpitWeb:
             "odom_age_s": None if self.odom_wall is None else now - self.odom_wall,
             "step_age_s": None if self.step_wall is None else now - self.step_wall,
             "pages": len(self.pages),
+            "coach": None if self.coach is None else self.coach.as_dict(self.loop.time()),
         }
 
     async def _heartbeat(self) -> None:
@@ -337,7 +307,7 @@ class CockpitWeb:
         await ws.prepare(request)
         page = Page(ws)
         self.pages.add(page)
-        await ws.send_json({"type": "hello", "drive": self.drive, "rate_hz": 1 / self.period,
+        await ws.send_json({"type": "hello", "drive": self.drive, "coach": self.coach is not None, "rate_hz": 1 / self.period,
                             "bag_dir": str(self.node.bag_dir), "actions": list(actions.ACTION_NAMES)})
         sender = asyncio.ensure_future(self._send_loop(page))
         page.dirty.set()

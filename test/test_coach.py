@@ -1,0 +1,125 @@
+"""Coaching (nac-loop coach): the policy drives the real-time sim, a held key in the cockpit takes
+over, and every step record says who acted and what the policy wanted."""
+import json
+import math
+import time
+
+import pytest
+
+from nac_ros.bags import schema
+from nac_ros.nodes.cockpit.coach import ADVICE_TIMEOUT_S, Coach
+from nac_ros.nodes.cockpit.driver import NEUTRAL, Driver
+from rosgraph import ros_env, start_loop
+from sim import actions
+from test_cockpit import free_port, loop_url, open_page, stop_loop, wait_reply
+
+LEFT_ACCELERATE = actions.action_index(0, 0)
+
+
+def advice(action: int) -> dict:
+    return schema.advice_record(1, action, 0.5, 0.1)
+
+
+def test_coach_hands_the_car_over_and_back():
+    coach, driver = Coach(grace_s=1.0), Driver()
+    coach.on_advice(advice(3), now=0.0)
+    assert coach.command(driver, 0.0) is None  # nobody drives before start
+    coach.started = True
+    assert coach.command(driver, 0.1)[:2] == ("policy", 3)
+    driver.set_input(0, 0)
+    coach.on_input(0, 0, now=0.2)  # a key: the person drives at once
+    actor, action, twist, policy_action = coach.command(driver, 0.2)
+    assert (actor, action, policy_action) == ("person", LEFT_ACCELERATE, 3)
+    assert twist == actions.action_to_twist(LEFT_ACCELERATE, driver.base)
+    coach.on_input(0, 1, now=0.3)  # another key while holding: the same takeover
+    driver.set_input(*NEUTRAL)
+    coach.on_input(*NEUTRAL, now=0.5)  # released: the person keeps the car for the grace time
+    coach.on_advice(advice(4), now=1.0)
+    assert coach.command(driver, 1.4)[:2] == ("person", actions.action_index(*NEUTRAL))
+    assert coach.command(driver, 1.6)[:2] == ("policy", 4)
+    assert coach.takeovers == 1
+    coach.on_input(2, 1, now=2.0)
+    assert coach.takeovers == 2 and coach.as_dict(2.0)["driver"] == "person"
+
+
+def test_the_policy_does_not_drive_on_old_advice():
+    coach, driver = Coach(started=True), Driver()
+    coach.on_advice(advice(5), now=0.0)
+    assert coach.command(driver, ADVICE_TIMEOUT_S / 2)[0] == "policy"
+    assert coach.command(driver, ADVICE_TIMEOUT_S + 0.1) is None  # policy_node went quiet: the sim waits
+    assert coach.as_dict(ADVICE_TIMEOUT_S + 0.1)["advice"] is None
+    driver.base = 2.0
+    coach.on_advice(advice(actions.action_index(1, 1)), now=5.0)
+    assert coach.command(driver, 5.0)[2] == actions.action_to_twist(actions.action_index(1, 1), 2.0)  # on the sim's set-point
+
+
+def test_coaching_messages_are_checked():
+    record = schema.parse_actor_record(json.dumps(schema.actor_record("person", 2, None)))
+    assert record == {"actor": "person", "action": 2, "policy_action": None}
+    for bad, field in (({"actor": "robot", "action": 1}, "actor"), ({"actor": "person", "action": 9}, "action"),
+                       ({"actor": "person", "action": 1, "policy_action": 1.5}, "policy_action"),
+                       ({"actor": "person"}, "action")):
+        with pytest.raises(schema.RecordError, match=field):
+            schema.parse_actor_record(json.dumps(bad))
+    assert schema.parse_advice_record(json.dumps(advice(8)))["action"] == 8
+    with pytest.raises(schema.RecordError, match="prob"):
+        schema.parse_advice_record(json.dumps({**advice(1), "prob": 2.0}))
+    step = json.loads(json.dumps(schema.step_record(
+        episode=0, step=0, obs_stamp_ns=0, next_obs_stamp_ns=1, action=2, linear_x=0.5, angular_z=0.0, reward=0.0,
+        reward_kind="lane", info={"reward_terms": {}, "damage": 0.0}, terminated=False, truncated=False,
+        actor=schema.actor_record("person", 2, 7))))
+    assert schema.check_step_record(step)["actor"] == "person" and step["policy_action"] == 7
+    with pytest.raises(schema.RecordError, match="actor"):
+        schema.check_step_record({**step, "actor": 3})
+
+
+def step_records(bag) -> list[dict]:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        connections = [c for c in reader.connections if c.topic == "/episode/step"]
+        return [schema.parse_step_record(reader.deserialize(raw, c.msgtype).data)
+                for c, _, raw in reader.messages(connections=connections)]
+
+
+def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, state_policy):
+    """As a user coaches: nac-loop coach, press start, hold ↑ to take over, let go, the policy drives
+    again; the bag says who acted at each step."""
+    bag, log = tmp_path / "coached", tmp_path / "coach.log"
+    loop = start_loop(["coach", "--checkpoint", state_policy, "--sample", "--port", free_port(), "--record", bag],
+                      log, ros_env())
+    try:
+        page, errors = open_page(browser, loop_url(log))
+        page.wait_for_function("cockpit.state && cockpit.state.coach !== null", timeout=30_000)
+        assert page.is_visible("#coach") and "press start" in page.inner_text("#coach-driver")
+        steps = page.evaluate("cockpit.state.episode.steps")
+        time.sleep(2.0)  # before start nobody drives: the real-time sim waits
+        assert page.evaluate("cockpit.state.episode.steps") == steps
+        page.click("#coach")
+        assert wait_reply(page, "coach")["ok"]
+        page.wait_for_function("cockpit.state.coach.advice !== null", timeout=60_000)  # policy_node advises
+        page.keyboard.down("ArrowUp")
+        page.wait_for_function("cockpit.state.coach.driver === 'person' && cockpit.state.coach.person_steps >= 8",
+                               timeout=60_000)
+        assert page.inner_text("#coach-driver").startswith("you")
+        page.keyboard.up("ArrowUp")
+        page.wait_for_function("cockpit.state.coach.driver === 'policy' && cockpit.state.coach.policy_steps >= 5",
+                               timeout=60_000)
+        assert page.evaluate("cockpit.state.coach.takeovers") == 1
+        assert page.inner_text("#coach-counts").startswith("1 (")
+        assert errors == [], errors
+        page.close()
+    finally:
+        stop_loop(loop, log, ("recorder_node", "cockpit_node", "policy_node", "sim_node"))
+    records = step_records(bag)
+    actors = [r.get("actor") for r in records]
+    assert "person" in actors and "policy" in actors, actors
+    first_person = actors.index("person")
+    assert "policy" in actors[first_person:], actors  # handed back
+    person = [r for r in records if r.get("actor") == "person"]
+    assert all(r["action"] in (actions.action_index(1, 0), actions.action_index(1, 1)) for r in person)  # ↑, then released
+    assert sum(r.get("policy_action") is not None for r in person) >= len(person) // 2  # what the policy wanted
+    policy = [r for r in records if r.get("actor") == "policy"]
+    assert all(r["policy_action"] == r["action"] for r in policy)
+    assert not math.isnan(sum(r["reward"] for r in records))
