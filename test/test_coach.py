@@ -5,6 +5,7 @@ import math
 import time
 
 import pytest
+import torch
 
 from nac_ros.bags import schema
 from nac_ros.nodes.cockpit.coach import ADVICE_TIMEOUT_S, Coach
@@ -73,6 +74,26 @@ def test_coaching_messages_are_checked():
         schema.check_step_record({**step, "actor": 3})
 
 
+@pytest.fixture(scope="module")
+def forward_policy(tmp_path_factory):
+    """An untrained state policy whose greedy action is straight + accelerate: it drives off at once
+    (a policy that stands still waits with the real-time sim for someone to take over)."""
+    from nac_ros.learning.config import LearnerConfig
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.policy import save_policy
+    from sim.env import TrackEnv
+
+    path = tmp_path_factory.mktemp("forward") / "policy.pt"
+    env = TrackEnv(obs_mode="state")
+    cfg = LearnerConfig(method="nac", network="mlp", frame_stack=1, progress=False, tensorboard=False)
+    learner = Learner(cfg, env.observation_space, 9)
+    with torch.no_grad():
+        learner.q_net.body[-1].bias[actions.action_index(1, 0)] += 100.0
+    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
+    env.close()
+    return path
+
+
 def step_records(bag) -> list[dict]:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
@@ -83,11 +104,11 @@ def step_records(bag) -> list[dict]:
                 for c, _, raw in reader.messages(connections=connections)]
 
 
-def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, state_policy):
+def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, forward_policy):
     """As a user coaches: nac-loop coach, press start, hold ↑ to take over, let go, the policy drives
     again; the bag says who acted at each step."""
     bag, log = tmp_path / "coached", tmp_path / "coach.log"
-    loop = start_loop(["coach", "--checkpoint", state_policy, "--sample", "--port", free_port(), "--record", bag],
+    loop = start_loop(["coach", "--checkpoint", forward_policy, "--port", free_port(), "--record", bag],
                       log, ros_env())
     try:
         page, errors = open_page(browser, loop_url(log))
@@ -99,11 +120,13 @@ def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, state_po
         page.click("#coach")
         assert wait_reply(page, "coach")["ok"]
         page.wait_for_function("cockpit.state.coach.advice !== null", timeout=60_000)  # policy_node advises
+        page.keyboard.down("ArrowLeft")  # the person steers left and speeds up (the policy only speeds up)
         page.keyboard.down("ArrowUp")
-        page.wait_for_function("cockpit.state.coach.driver === 'person' && cockpit.state.coach.person_steps >= 8",
+        page.wait_for_function("cockpit.state.coach.driver === 'person' && cockpit.state.coach.person_steps >= 4",
                                timeout=60_000)
         assert page.inner_text("#coach-driver").startswith("you")
         page.keyboard.up("ArrowUp")
+        page.keyboard.up("ArrowLeft")
         page.wait_for_function("cockpit.state.coach.driver === 'policy' && cockpit.state.coach.policy_steps >= 5",
                                timeout=60_000)
         assert page.evaluate("cockpit.state.coach.takeovers") == 1
@@ -118,8 +141,9 @@ def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, state_po
     first_person = actors.index("person")
     assert "policy" in actors[first_person:], actors  # handed back
     person = [r for r in records if r.get("actor") == "person"]
-    assert all(r["action"] in (actions.action_index(1, 0), actions.action_index(1, 1)) for r in person)  # ↑, then released
+    assert all(r["action"] in (LEFT_ACCELERATE, actions.action_index(0, 1), actions.action_index(1, 1)) for r in person)
+    assert sum(r["action"] == LEFT_ACCELERATE for r in person) >= 3  # ← ↑ held, then released
     assert sum(r.get("policy_action") is not None for r in person) >= len(person) // 2  # what the policy wanted
     policy = [r for r in records if r.get("actor") == "policy"]
-    assert all(r["policy_action"] == r["action"] for r in policy)
+    assert policy and all(r["policy_action"] == r["action"] == actions.action_index(1, 0) for r in policy)
     assert not math.isnan(sum(r["reward"] for r in records))

@@ -425,7 +425,9 @@ def test_episode_stats_and_bag_summary_of_records():
     assert fresh.on_step({"episode": 5, "step": 0, "reward": 0.0}) is True  # episode 1 was reset away
     s = summarize_records(records[::-1])
     assert s["episodes"] == 2 and s["steps"] == 5 and s["finished"] == 1 and s["mean_return"] == 3.5
-    assert s["end_reasons"] == {"crash": 1}
+    assert s["end_reasons"] == {"crash": 1, "recording stopped": 1}  # episode 1 was under way at the end
+    cut = summarize_records(records[3:] + [{"episode": 2, "step": 0, "reward": 0.0}])
+    assert cut["end_reasons"] == {"reset": 1, "recording stopped": 1}  # episode 1 was reset, 2 under way
 
 
 def test_summary_reads_a_demo_bag_and_reports_unreadable_ones(tmp_path):

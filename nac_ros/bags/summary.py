@@ -8,7 +8,8 @@ decides which of them become transitions.
 ``episodes`` counts the distinct episode indices in the bag (a recording that starts or stops
 mid-episode holds partial ones); ``mean_return`` is the mean over those episodes of the sum of their
 recorded rewards; ``finished`` counts the episodes whose last record ended them (terminated or
-truncated), ``end_reasons`` their reasons.
+truncated), ``end_reasons`` why each episode ended: its reason, ``reset`` for one a reset cut short
+and ``recording stopped`` for a last one still under way when the recording stopped.
 """
 from __future__ import annotations
 
@@ -77,6 +78,8 @@ def summarize_records(records: list[dict]) -> dict:
         if last.get("terminated") or last.get("truncated"):
             finished += 1
             reasons[end_reason(last)] += 1
+        else:  # a later episode in the bag: someone reset it; the last one: the recording stopped first
+            reasons["reset" if episode != max(by_episode) else "recording stopped"] += 1
     return {
         "episodes": len(returns), "steps": len(records), "finished": finished, "returns": returns,
         "mean_return": (sum(returns) / len(returns)) if returns else None, "end_reasons": dict(reasons),

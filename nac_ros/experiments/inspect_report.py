@@ -78,7 +78,7 @@ def episode_timeline(plt, s: EpisodeScores, alpha: float, flag_below: float) -> 
     ax.set_xlabel("s since the episode's first observation" if s.record_episode is not None
                   else "s since the segment's first observation (aligned by arrival)")
     ax.set_ylabel("A")
-    ax.legend(loc="lower left", fontsize=7, ncol=3, frameon=False)
+    ax.legend(loc="lower left", fontsize=10, ncol=3, frameon=False)
     return _png(fig)
 
 
@@ -109,7 +109,7 @@ def roc_figure(plt, scored: list[EpisodeScores]) -> str:
     ax.plot([0, 1], [0, 1], color="#999", lw=0.6, ls=":")
     ax.set_xlabel("false positive rate")
     ax.set_ylabel("true positive rate (mistakes found)")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=10, loc="lower right")
     return _png(fig)
 
 

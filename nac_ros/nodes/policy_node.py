@@ -77,6 +77,7 @@ from sim.observation import state_observation
 from sim.track import Track
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
+ADVICE_REPEAT_S = 0.5  # drive:=false: the latest advice again this often (a coach's timeout is 1 s)
 INPUT_IMAGE_TOPIC = "policy/input_image"  # publish_input:=true; reliable, so any subscriber matches it
 
 
@@ -259,6 +260,10 @@ class PolicyNode(Node):
         else:  # a coach (the cockpit's coach mode) decides what goes to cmd_vel
             self.pub_advice = self.create_publisher(String, topics.POLICY_ACTION.name, profile(topics.POLICY_ACTION))
             self.listeners = self.pub_advice
+            self.last_advice: String | None = None
+            # The real-time sim waits while nobody drives, and no new observation means no new advice:
+            # the latest is sent again, so a coach can tell a waiting policy from a stopped one.
+            self.create_timer(ADVICE_REPEAT_S, self._repeat_advice, clock=self.steady)
         self.create_subscription(String, topics.EPISODE_STEP.name, self._on_episode_step, profile(topics.EPISODE_STEP))
         spec = self.policy.spec
         self.pub_input = None
@@ -419,7 +424,8 @@ class PolicyNode(Node):
             action = decision.action
         if not self.drive:
             advice = schema.advice_record(stamp, action, decision and decision.prob, decision and decision.gap)
-            self._publish(lambda: self.pub_advice.publish(String(data=json.dumps(advice))))
+            self.last_advice = String(data=json.dumps(advice))
+            self._repeat_advice()
             return
         twist = actions.action_to_twist(action, self.setpoint)
         self.setpoint = twist.linear_x
@@ -427,6 +433,10 @@ class PolicyNode(Node):
         cmd.linear.x, cmd.angular.z = float(twist.linear_x), float(twist.angular_z)
         # the index first: the sim pairs it with the Twist
         self._publish(lambda: (self.pub_action.publish(UInt8(data=action)), self.pub_twist.publish(cmd)))
+
+    def _repeat_advice(self) -> None:
+        if self.last_advice is not None:
+            self._publish(lambda: self.pub_advice.publish(self.last_advice))
 
     def _publish(self, send) -> None:
         try:

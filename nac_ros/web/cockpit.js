@@ -105,11 +105,16 @@
     return false;
   }
   function sendInput() { send({ type: "input", ...cockpit.input }); }
+  const inFlight = new Set();  // request types awaiting their reply: a double click sends one, not two
   function request(type, extra) {
+    if (inFlight.has(type)) return null;
     const id = ++requestId;
-    if (!send({ type, id, ...extra })) notice(`not connected: cannot ${type}`, true);
+    if (!send({ type, id, ...extra })) { notice(`not connected: cannot ${type}`, true); return null; }
+    inFlight.add(type);
+    const el = $(type); if (el) el.disabled = true;
     return id;
   }
+  function replied(type) { inFlight.delete(type); const el = $(type); if (el) el.disabled = false; }
   cockpit.send = send;
   cockpit.ping = () => send({ type: "ping", t: performance.now() });
 
@@ -159,7 +164,7 @@
     track: (msg) => { cockpit.track = msg.description; buildTrack(msg.description); drawMap(); },
     state: (msg) => { onState(msg); },
     bags: (msg) => { cockpit.bags = msg.bags; $("bag-dir").textContent = `in ${msg.bag_dir}`; drawBags(msg.bags); },
-    reply: (msg) => { cockpit.replies.push(msg); notice(msg.message, !msg.ok); },
+    reply: (msg) => { replied(msg.request); cockpit.replies.push(msg); notice(msg.message, !msg.ok); },
     pong: (msg) => {
       const rtt = performance.now() - msg.t;
       cockpit.pongs.push(rtt);
@@ -309,7 +314,7 @@
     const pauseButton = $("pause");
     pauseButton.textContent = state.paused ? "▶ resume" : "❚❚ pause";
     pauseButton.classList.toggle("active", state.paused);
-    for (const id of ["reset", "pause"]) $(id).disabled = false;
+    for (const id of ["record", "reset", "pause", "coach"]) $(id).disabled = inFlight.has(id);
     if (state.coach) showCoach(state.coach);
     $("hint").textContent = hintFor(state);
   }
@@ -330,6 +335,9 @@
     if (state.paused) return "paused";
     const still = state.odom && Math.abs(state.odom.speed) < 0.05;
     if (still && (state.step_age_s === null || state.step_age_s > 1)) {
+      const coach = state.coach;
+      if (coach && coach.started && coach.driver === "policy") return "the policy keeps the car standing and the sim waits: hold ↑ (or W) to help it off";
+      if (coach && !coach.started) return "press ▶ start and the policy drives";
       return state.drive ? "the sim waits for you: hold ↑ (or W) to drive" : "the sim waits for a driver";
     }
     return "";
