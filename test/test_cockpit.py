@@ -226,12 +226,14 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
 def test_reset_pause_and_sigterm_while_recording(browser, graph):
     watcher = graph["watcher"]
     page, errors = open_page(browser, graph["url"])
-    page.click("#record")
+    page.dblclick("#record")  # a double click starts one recording, without an error (issue 27)
     assert wait_reply(page, "record")["ok"]
     page.wait_for_function("cockpit.state.recording !== null", timeout=10_000)
     name = page.evaluate("cockpit.state.recording.name")
     page.keyboard.down("ArrowUp")
     time.sleep(1.0)
+    assert page.evaluate("cockpit.replies.filter(r => r.request === 'record').length") == 0  # no second reply
+    assert "error" not in page.get_attribute("#notice", "class")
     page.keyboard.up("ArrowUp")
 
     # pause: the sim stops stepping although the car is moving and commands keep coming
