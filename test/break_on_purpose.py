@@ -326,6 +326,21 @@ BREAKS = [
      '        if side * side > 4 * MAX_IMAGE_PIXELS:',
      '        if False:',
      'test/test_fuzz_messages.py::test_a_thin_frame_padded_square_is_refused_not_a_69_terabyte_allocation'),
+    ("the coach hands the car back at once when the keys are released (no grace time)",
+     "nac_ros/nodes/cockpit/coach.py", "            self.person_until = now + self.grace_s",
+     "            self.person_until = now", "test/test_coach.py::test_coach_hands_the_car_over_and_back"),
+    ("the coach drives on advice policy_node gave long ago", "nac_ros/nodes/cockpit/coach.py",
+     "now - self.advice_wall <= ADVICE_TIMEOUT_S", "True",
+     "test/test_coach.py::test_the_policy_does_not_drive_on_old_advice"),
+    ("policy_node says its advice once: a coach waiting on a standing car never hears it", "nac_ros/nodes/policy_node.py",
+     "            self.create_timer(ADVICE_REPEAT_S, self._repeat_advice, clock=self.steady)\n", "",
+     "test/test_coach.py::test_coach_in_the_browser_takeovers_are_recorded"),
+    ("a double click on record sends two requests", "nac_ros/web/cockpit.js",
+     "    if (inFlight.has(type)) return null;\n", "",
+     "test/test_cockpit.py::test_reset_pause_and_sigterm_while_recording"),
+    ("the bag table says nothing of episodes ended by a reset or by stopping the recording", "nac_ros/bags/summary.py",
+     '            reasons["reset" if episode != max(by_episode) else "recording stopped"] += 1', "            pass",
+     "test/test_cockpit.py::test_episode_stats_and_bag_summary_of_records"),
 ]
 
 
