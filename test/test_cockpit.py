@@ -226,7 +226,9 @@ def test_drive_in_the_browser_record_and_train(browser, graph, tmp_path):
 def test_reset_pause_and_sigterm_while_recording(browser, graph):
     watcher = graph["watcher"]
     page, errors = open_page(browser, graph["url"])
-    page.dblclick("#record")  # a double click starts one recording, without an error (issue 27)
+    page.click("#record")  # a person's double click starts one recording, without an error (issue 27)
+    time.sleep(0.15)
+    page.click("#record", force=True)  # force: on the button even if it is disabled, as a mouse would
     assert wait_reply(page, "record")["ok"]
     page.wait_for_function("cockpit.state.recording !== null", timeout=10_000)
     name = page.evaluate("cockpit.state.recording.name")
