@@ -336,7 +336,7 @@ BREAKS = [
      "            self.create_timer(ADVICE_REPEAT_S, self._repeat_advice, clock=self.steady)\n", "",
      "test/test_coach.py::test_coach_in_the_browser_takeovers_are_recorded"),
     ("a double click on record sends two requests", "nac_ros/web/cockpit.js",
-     "    inFlight.add(type);\n", "",
+     "      if (e.timeStamp - last < DOUBLE_CLICK_MS) return;\n", "",
      "test/test_cockpit.py::test_reset_pause_and_sigterm_while_recording"),
     ("the bag table says nothing of episodes ended by a reset or by stopping the recording", "nac_ros/bags/summary.py",
      '            reasons["reset" if episode != max(by_episode) else "recording stopped"] += 1', "            pass",

@@ -367,8 +367,15 @@
     if (!bags.length) { const tr = document.createElement("tr"); tr.innerHTML = "<td colspan=6>no bags yet: press ● record</td>"; body.appendChild(tr); }
   }
 
+  const DOUBLE_CLICK_MS = 400;  // a second click this soon is the same click (a double click starts, not stops)
   function button(id, action) {
-    $(id).addEventListener("click", (e) => { e.currentTarget.blur(); action(); });  // focus back to the page: keys drive
+    let last = -Infinity;
+    $(id).addEventListener("click", (e) => {
+      e.currentTarget.blur();  // focus back to the page: keys drive
+      if (e.timeStamp - last < DOUBLE_CLICK_MS) return;
+      last = e.timeStamp;
+      action();
+    });
   }
   button("record", () => request("record", { on: !(cockpit.state && cockpit.state.recording) }));
   button("reset", () => { trail = []; request("reset"); });
