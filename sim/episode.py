@@ -35,3 +35,20 @@ class Episode:
     @property
     def episode_return(self) -> float:
         return float(np.sum(self.rewards, dtype=np.float64))
+
+    def pieces(self, keep: np.ndarray) -> list[Episode]:
+        """The runs of steps where ``keep`` (T,) is true, each an episode of its own: a piece ends
+        terminated only if it holds the episode's terminal step, the others truncated (bootstrapped)."""
+        out, t = [], 0
+        while t < len(self):
+            if not keep[t]:
+                t += 1
+                continue
+            u = t
+            while u + 1 < len(self) and keep[u + 1]:
+                u += 1
+            ends = self.terminated and u == len(self) - 1
+            out.append(Episode(self.observations[t:u + 2], self.actions[t:u + 1], self.rewards[t:u + 1], ends,
+                               not ends, self.behaviour_probs[t:u + 1], self.source))
+            t = u + 1
+        return out

@@ -2,12 +2,16 @@
 over, and every step record says who acted and what the policy wanted."""
 import json
 import math
+import subprocess
+import sys
 import time
 
 import pytest
 import torch
 
 from nac_ros.bags import schema
+from nac_ros.bags.reader import read_bags
+from nac_ros.bags.takeovers import coaching_summary, takeover_demonstrations
 from nac_ros.nodes.cockpit.coach import ADVICE_TIMEOUT_S, Coach
 from nac_ros.nodes.cockpit.driver import NEUTRAL, Driver
 from rosgraph import ros_env, start_loop
@@ -147,3 +151,15 @@ def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, forward_
     policy = [r for r in records if r.get("actor") == "policy"]
     assert policy and all(r["policy_action"] == r["action"] == actions.action_index(1, 0) for r in policy)
     assert not math.isnan(sum(r["reward"] for r in records))
+
+    # nac-train reads the takeovers: every step a demonstration, or (--takeovers person) the person's only
+    data = read_bags([bag], obs="state")
+    person_read = int(sum(ep.takeovers.sum() for ep in data.episodes))
+    assert 0 < person_read < data.transitions and coaching_summary(data).startswith(f"coached: the person drove {person_read} of")
+    kept = takeover_demonstrations(data, "person")
+    assert kept.transitions == person_read and all(len(ep) for ep in kept.episodes)
+    train = subprocess.run([sys.executable, "-m", "nac_ros.cli.train", "--bag", str(bag), "--obs", "state", "--takeovers",
+                            "person", "--pretrain-steps", "20", "--online-steps", "0", "--eval-episodes", "1",
+                            "--no-progress", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+    assert train.returncode == 0, train.stderr[-3000:]
+    assert f"the person drove {person_read} of" in train.stdout and "only the person's steps are" in train.stdout

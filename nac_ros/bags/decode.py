@@ -149,7 +149,7 @@ def _json(path: Path, what: str, text: str, max_bytes: int):
 # The step record fields the alignment rules read; a record keeps only these (one key object for all of
 # them): a whole record with its reward terms is ~2.4 kB in memory, a third of the frame it refers to.
 _RECORD_FIELDS = ("episode", "step", "obs_stamp_ns", "next_obs_stamp_ns", "action", "linear_x", "reward", "damage",
-                  "behaviour_prob", "terminated", "mistake")
+                  "behaviour_prob", "terminated", "mistake", "actor", "policy_action")
 
 
 def _clamp_twist(linear_x, angular_z, clamped: Counter) -> tuple:

@@ -23,6 +23,8 @@ class BagEpisode(Episode):
     obs_stamps_ns: np.ndarray | None = None  # (T+1,) int64 header stamps of s_0 .. s_T
     mistakes: np.ndarray | None = None  # (T,) bool: the step record's optional ``mistake`` flag; None if absent
     record_ids: np.ndarray | None = None  # (T, 2) int64 (episode, step) of each step record; None by arrival
+    takeovers: np.ndarray | None = None  # (T,) bool: the person acted (step record "actor"); None if no record says
+    policy_actions: np.ndarray | None = None  # (T,) int64: what the policy wanted while coaching, -1 unknown
     store_rows: np.ndarray | None = None  # (T+1,) int64 rows in the read's ObservationStore, until read_bags
     # gathers them into one SlotRows (observations is empty until then)
 
@@ -69,13 +71,18 @@ class ReadContext:
 
 def bag_episode(ctx: ReadContext, obs: list, acts: list, rews: list, mus: list, terminated: bool, truncated: bool,
                 stamps: list[int], steps: list[dict] | None = None) -> BagEpisode:
-    mistakes = record_ids = None
+    mistakes = record_ids = takeovers = policy_actions = None
     if steps is not None:
         record_ids = np.array([(int(r["episode"]), int(r["step"])) for r in steps], dtype=np.int64)
         if any("mistake" in r for r in steps):
             mistakes = np.array([bool(r.get("mistake", False)) for r in steps], dtype=bool)
+        if any("actor" in r for r in steps):  # a coached recording (nac-loop coach)
+            takeovers = np.array([r.get("actor") == "person" for r in steps], dtype=bool)
+            policy_actions = np.array([-1 if r.get("policy_action") is None else int(r["policy_action"])
+                                       for r in steps], dtype=np.int64)
     # observations: rows in ctx.store until read_bags gathers them (reader.py's docstring, "Memory")
     return BagEpisode(np.empty((0,), dtype=np.uint8), np.asarray(acts, dtype=np.int64),
                       np.asarray(rews, dtype=np.float32), terminated, truncated, np.asarray(mus, dtype=np.float32),
                       str(ctx.path), obs_stamps_ns=np.asarray(stamps, dtype=np.int64), mistakes=mistakes,
-                      record_ids=record_ids, store_rows=np.asarray(obs, dtype=np.int64))
+                      record_ids=record_ids, store_rows=np.asarray(obs, dtype=np.int64), takeovers=takeovers,
+                      policy_actions=policy_actions)

@@ -21,6 +21,7 @@ import numpy as np
 
 from nac_ros.bags.images import DEFAULT_IMAGE_FIT, IMAGE_FITS
 from nac_ros.bags.reader import BagError, BagTopics, DemoDataset, read_bags
+from nac_ros.bags.takeovers import TAKEOVERS, coaching_summary, takeover_demonstrations
 from nac_ros.cli.common import fail
 from nac_ros.experiments.advice import Recording, policy_advice, recording_advice
 from nac_ros.learning.checkpoint import CheckpointError
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="override one LearnerConfig field of the preset (repeatable), e.g. --set nac_n_step=10 "
                         "--set target_tau=0.005; docs/LEARNING.md lists them")
+    p.add_argument("--takeovers", choices=TAKEOVERS, default="all",
+                   help="a coached bag (nac-loop coach): every step is a demonstration (all), or only the steps the "
+                        "person drove (person: HG-DAgger's choice)")
     p.add_argument("--drop-flagged", type=float, default=None, metavar="FRACTION",
                    help="train on the demonstrations without this fraction of their steps, those with the lowest "
                         "soft advantage under NAC trained on the bag first (nac-inspect's score; in OUT/flagged-by)")
@@ -219,6 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, ValueError) as exc:
         return fail(PROG, str(exc))
     print(data.summary())
+    if (coached := coaching_summary(data)) is not None:
+        print(f"{coached}; --takeovers {args.takeovers}: "
+              + ("every step is a demonstration" if args.takeovers == "all" else "only the person's steps are"))
+        data = takeover_demonstrations(data, args.takeovers)
     recording = Recording.of(data.episodes)  # before the replay buffer takes the episodes
     for line in recording_advice(recording):
         print(f"advice: {line}")

@@ -69,6 +69,7 @@ class EpisodeScores:
     taken_prob: np.ndarray  # (T,) π_Q(a|s) of the demonstrated action
     policy_prob: np.ndarray  # (T,) π_Q of the policy's own action
     mistakes: np.ndarray | None  # (T,) bool ground truth, None where the bag does not say
+    takeovers: np.ndarray | None = None  # (T,) bool: a person drove the step (a coached bag), None if not coached
     bc_logp: np.ndarray | None = None  # (T,) log π_BC(a|s), the baseline, if one was trained
     flags: np.ndarray = field(init=False)  # (T,) bool
 
@@ -180,7 +181,8 @@ def score_episodes(q_net: nn.Module, alpha: float, data: DemoDataset, flag_below
             stamps_ns=np.arange(len(ep) + 1, dtype=np.int64) if stamps is None else np.asarray(stamps),
             actions=ep.actions.copy(), rewards=ep.rewards.astype(np.float64),
             advantage=alpha * taken, policy_actions=greedy, taken_prob=np.exp(taken),
-            policy_prob=np.exp(logp[t, greedy]), mistakes=getattr(ep, "mistakes", None))
+            policy_prob=np.exp(logp[t, greedy]), mistakes=getattr(ep, "mistakes", None),
+            takeovers=getattr(ep, "takeovers", None))
         s.flag(flag_below)
         scored.append(s)
     return scored
@@ -348,21 +350,9 @@ def drop_flagged(episodes: list[Episode], advantages: list[np.ndarray], fraction
     drop = np.zeros(len(flat), bool)
     drop[np.argsort(flat, kind="mergesort")[:n_drop]] = True
     pieces, offset = [], 0
-    for ep, adv in zip(episodes, advantages):
-        dropped = drop[offset:offset + len(ep)]
+    for ep in episodes:
+        pieces += ep.pieces(~drop[offset:offset + len(ep)])
         offset += len(ep)
-        t = 0
-        while t < len(ep):
-            if dropped[t]:
-                t += 1
-                continue
-            u = t
-            while u + 1 < len(ep) and not dropped[u + 1]:
-                u += 1
-            ends = ep.terminated and u == len(ep) - 1
-            pieces.append(Episode(ep.observations[t:u + 2], ep.actions[t:u + 1], ep.rewards[t:u + 1], ends,
-                                  not ends, ep.behaviour_probs[t:u + 1], ep.source))
-            t = u + 1
     return pieces, n_drop
 
 

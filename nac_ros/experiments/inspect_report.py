@@ -75,6 +75,10 @@ def episode_timeline(plt, s: EpisodeScores, alpha: float, flag_below: float) -> 
         lo = float(min(s.advantage.min(), flag_below))
         ax.plot(x[s.mistakes], np.full(int(s.mistakes.sum()), lo * 1.08), "|", color="black", ms=8,
                 label="demonstrator's mistake (truth)")
+    if s.takeovers is not None and s.takeovers.any():  # a coached bag: where the person drove
+        hi = float(max(s.advantage.max(), 0.0))
+        ax.plot(x[s.takeovers], np.full(int(s.takeovers.sum()), hi + 0.05 * abs(hi or 1.0)), "s", color="#e67e22",
+                ms=3, label="the person drove (takeover)")
     ax.set_xlabel("s since the episode's first observation" if s.record_episode is not None
                   else "s since the segment's first observation (aligned by arrival)")
     ax.set_ylabel("A")
