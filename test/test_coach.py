@@ -163,3 +163,35 @@ def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, forward_
                             "--no-progress", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
     assert train.returncode == 0, train.stderr[-3000:]
     assert f"the person drove {person_read} of" in train.stdout and "only the person's steps are" in train.stdout
+
+
+def test_the_scripted_coach_takes_over_before_a_crash_and_hands_back(tmp_path, forward_policy):
+    """nac-demos --driver coach: the policy floors it; the person-like coach takes over before it hits
+    something and hands back once the car is safe, and the bag says who drove each step."""
+    bag = tmp_path / "coached"
+    run = subprocess.run([sys.executable, "-m", "nac_ros.cli.demos", "--out", str(bag), "--driver", "coach",
+                          "--checkpoint", str(forward_policy), "--transitions", "300", "--time-limit", "200",
+                          "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    records = step_records(bag)
+    actors = [r["actor"] for r in records]
+    takeovers = handovers = 0
+    for r, before in zip(records, [None, *records]):
+        same = before is not None and before["episode"] == r["episode"]
+        was = before["actor"] if same else "policy"  # each episode starts with the policy driving
+        takeovers += (was, r["actor"]) == ("policy", "person")
+        handovers += (was, r["actor"]) == ("person", "policy")
+    assert takeovers >= 2 and handovers >= 2, actors
+    assert f"coached: {takeovers} takeovers; the person drove {actors.count('person')} steps" in run.stdout, run.stdout
+    # the policy never drives into what is ahead: it had the car in no crash
+    crashes = [r for r in records if r.get("termination_reason") == "crash"]
+    assert all(r["actor"] == "person" for r in crashes), crashes
+    assert all(r["policy_action"] == actions.action_index(1, 0) for r in records)  # what it wanted, every step
+    data = read_bags([bag], obs="state")
+    assert coaching_summary(data).startswith(f"coached: the person drove {actors.count('person')} of {len(records)}")
+
+
+def test_a_checkpoint_without_the_coach_driver_is_one_line(tmp_path, forward_policy):
+    run = subprocess.run([sys.executable, "-m", "nac_ros.cli.demos", "--out", str(tmp_path / "b"), "--checkpoint",
+                          str(forward_policy)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "coach driver needs the checkpoint" in run.stderr and "Traceback" not in run.stderr

@@ -30,7 +30,7 @@ from sim.person import PersonDriver
 from sim.track import TrackConfig
 
 STYLES = ("expert", "human-like")
-DRIVERS = ("scripted", "person")
+DRIVERS = ("scripted", "person", "coach")  # coach: a policy driving with a scripted coach (passed in as ``driver``)
 
 
 @dataclass
@@ -40,7 +40,7 @@ class DemoConfig:
     # scoring); several values make a mixed-quality bag, episode i driven with corrupt[i % len(corrupt)]
     epsilon: float = 0.01  # uniform random actions on top
     style: str = "expert"  # or "human-like": style drawn per episode (scripted driver)
-    driver: str = "scripted"  # or "person": the keyboard driver of sim/person.py
+    driver: str = "scripted"  # or "person": the keyboard driver of sim/person.py; "coach": see ``checkpoint``
     person_style: tuple[str, ...] = ("normal",)  # person: careful / normal / fast; several alternate by episode
     seed: int = 0  # demonstrator and reset seeds
     track_seed: int = 0
@@ -49,6 +49,7 @@ class DemoConfig:
     time_limit: int = 500  # steps per episode
     image_size: int = 84
     storage: str = "mcap"
+    checkpoint: str | None = None  # coach: the policy that drives while sim/coach.py's coach watches
 
     def validate(self) -> None:
         if self.transitions < 1:
@@ -63,8 +64,10 @@ class DemoConfig:
         self.person_style = tuple([self.person_style] if isinstance(self.person_style, str) else self.person_style)
         if not self.person_style or any(s not in PERSON_STYLES for s in self.person_style):
             raise ValueError(f"person_style must be one or more of {tuple(PERSON_STYLES)}, got {self.person_style}")
-        if self.driver == "person" and self.corrupt != (0.0,):
+        if self.driver != "scripted" and self.corrupt != (0.0,):
             raise ValueError("corrupt is the scripted driver's knob; the person driver makes its own slips")
+        if (self.driver == "coach") != (self.checkpoint is not None):
+            raise ValueError("the coach driver needs the checkpoint of the policy it coaches, and only it takes one")
 
 
 @dataclass
@@ -76,14 +79,20 @@ class Rollout:
     mistakes: list[np.ndarray]  # per episode, (T,) bool: the step's action was the deliberate worst-action draw
 
 
-def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = True) -> Rollout:
+def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = True, driver=None) -> Rollout:
+    """``driver`` (``cfg.driver == "coach"``): an object with ``reset(env, seed)`` and ``act_labelled(env)``
+    whose ``actor`` after each step is the step record's ``cmd_actor`` message (schema.actor_record)."""
     cfg.validate()
+    if (driver is None) == (cfg.driver == "coach"):
+        raise ValueError("record_demonstrations: a coach driver is passed as driver=, and only for driver 'coach'")
     track_kwargs = {"seed": cfg.track_seed}
     if cfg.n_obstacles is not None:
         track_kwargs["n_obstacles"] = cfg.n_obstacles
     env = TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=cfg.reward,
                    image_size=cfg.image_size, time_limit=cfg.time_limit)
-    if cfg.driver == "person":
+    if driver is not None:
+        experts = [driver]
+    elif cfg.driver == "person":
         experts = [PersonDriver(style, seed=cfg.seed + k) for k, style in enumerate(cfg.person_style)]
     else:
         experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
@@ -118,7 +127,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
                     linear_x=twist.linear_x, angular_z=twist.angular_z, reward=reward, reward_kind=cfg.reward,
                     info=info, terminated=terminated, truncated=truncated,
                     behaviour_prob=None if mu is None else float(mu[a]),
-                    mistake=mistake,
+                    mistake=mistake, actor=getattr(expert, "actor", None),
                 )
                 bag.write_step(record, next_stamp)
                 bag.write_observation(env, next_stamp, frame)

@@ -3,6 +3,11 @@
     nac-demos --out bags/expert_p30 --corrupt 0.3 --transitions 3000 --style expert --seed 0
     nac-demos --out bags/person --driver person --person-style normal --transitions 1500 --time-limit 400
     nac-demos --out bags/person --driver person --cockpit http://127.0.0.1:8765/ --transitions 1500
+    nac-demos --out bags/coached --driver coach --checkpoint runs/mine/policy.pt --transitions 1500
+
+With ``--driver coach`` a trained state policy drives and the person-like driver coaches it
+(sim/coach.py: it takes over when the car is about to crash, leave the road, turn the wrong way or stand
+still, and hands back once safe); each step record says who acted, as ``nac-loop coach`` records.
 
 With ``--cockpit URL`` the person-like driver records through a running cockpit (``nac-loop teleop``)
 in a real browser instead, as a person would (nac_ros/experiments/cockpit_person.py); the sim's own
@@ -47,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cockpit", metavar="URL", default=None,
                    help="--driver person only: drive this running cockpit (nac-loop teleop) in Chromium and move "
                         "its recording to --out")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="--driver coach: the policy.pt (a state policy from nac-train) the person-like driver coaches")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -62,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = DemoConfig(transitions=args.transitions, corrupt=corrupt, epsilon=args.epsilon, style=args.style,
                      seed=args.seed, track_seed=args.track_seed, n_obstacles=args.n_obstacles, reward=args.reward,
                      time_limit=args.time_limit, storage=args.storage, driver=args.driver,
-                     person_style=tuple(args.person_style.split(",")))
+                     person_style=tuple(args.person_style.split(",")),
+                     checkpoint=None if args.checkpoint is None else str(args.checkpoint))
     try:
         cfg.validate()
     except ValueError as exc:
@@ -78,6 +86,17 @@ def main(argv: list[str] | None = None) -> int:
             return fail(PROG, str(exc))
         print(f"recorded {done['steps']} steps in {done['episodes']} episode(s) through {args.cockpit} "
               f"in {done['seconds']:.0f} s")
+    elif cfg.driver == "coach":
+        from nac_ros.experiments.coaching import CoachedDriver
+        from nac_ros.learning.checkpoint import CheckpointError
+
+        try:
+            driver = CoachedDriver.of(cfg.checkpoint, cfg.person_style[0], cfg.seed)
+        except (CheckpointError, ValueError, OSError) as exc:
+            return fail(PROG, f"--checkpoint: {exc}")
+        record_demonstrations(args.out, cfg, progress=not args.no_progress, driver=driver)
+        print(f"coached: {driver.takeovers} takeovers; the person drove {driver.steps['person']} steps, the policy "
+              f"{driver.steps['policy']}")
     else:
         record_demonstrations(args.out, cfg, progress=not args.no_progress)
     print(read_bags([args.out], obs="state").summary())
