@@ -101,3 +101,13 @@ def twist_to_action(linear_x: float, angular_z: float, previous_linear_x: float 
 def _up_none_down(value: float, threshold: float) -> int:
     """0 above ``threshold``, 2 below ``-threshold``, 1 between: the index order of both action parts."""
     return 0 if value > threshold else 2 if value < -threshold else 1
+
+
+STILL_SPEED = 0.05  # m/s: below this the car stands still
+
+
+def waits_standing(speed: float, speed_setpoint: float, linear_x: float) -> bool:
+    """Whether the real-time sim waits instead of stepping: the car stands still, its set-point is 0 and
+    the command keeps it so. Nothing is recorded while it waits, so a person's recording holds no idle
+    time (sim_node's rule; nac-demos applies it to the drivers that stand for people)."""
+    return abs(speed) < STILL_SPEED and speed_setpoint <= 0.0 and linear_x <= 0.0

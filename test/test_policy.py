@@ -54,3 +54,40 @@ def test_a_policy_file_that_asks_for_a_giant_network_is_refused_before_allocatin
                                 "config": LearnerConfig(network="mlp").to_dict()})
     with pytest.raises(ckpt.CheckpointError, match=r"asks for 1\.1e\+12 parameters"):
         load_policy(path)
+
+
+def test_a_state_history_policy_stacks_states_trains_saves_and_exports(tmp_path):
+    """state_history = 3 (the driving study's history_3): the MLP reads the last three state vectors,
+    acting stacks them like the replay buffer, and the file and its ONNX export keep the stack."""
+    from dataclasses import replace
+
+    from nac_ros.learning.config import train_preset
+    from nac_ros.learning.export import export_policy, load_onnx_policy
+    from nac_ros.learning.learner import Learner
+    from nac_ros.learning.policy import save_policy
+    from nac_ros.learning.replay import ReplayBuffer
+    from sim.env import TrackEnv
+
+    env = TrackEnv(obs_mode="state")
+    cfg = replace(train_preset("quick", "state"), state_history=3, progress=False, tensorboard=False)
+    learner = Learner(cfg, env.observation_space, 9)
+    assert learner.frame_stack == 3 and learner.q_net.body[0].in_features == 3 * 17
+    states = [env.reset(seed=0)[0]]
+    for a in (3, 3, 0, 1):
+        states.append(env.step(a)[0])
+    replay = ReplayBuffer(16, (17,), np.float32, frame_stack=3)
+    replay.add_episode(np.stack(states), np.array([3, 3, 0, 1]), np.ones(4), False, True)
+    learner.update(replay.sample(8, np.random.default_rng(0)), online=True)  # (B, 3, 17) in
+    path = tmp_path / "policy.pt"
+    save_policy(path, learner.q_net, learner.net_kwargs, cfg)
+    policy = Policy.from_checkpoint(path)
+    assert policy.spec.frame_stack == 3 and policy.spec.state_dim == 17
+    first = policy.observe(states[0])
+    assert first.shape == (1, 3, 17) and (first[0] == states[0]).all()  # the first state fills the stack
+    assert (policy.observe(states[1])[0, -1] == states[1]).all()
+    model, _ = export_policy(path, "onnx", tmp_path / "policy.onnx")
+    onnx, doc = load_onnx_policy(model)
+    assert doc["input"]["shape"] == ["batch", 3, 17] and doc["observation"]["frame_stack"] == 3
+    x = np.stack([states[0], states[1], states[2]])[None]
+    np.testing.assert_allclose(onnx.q_values(x).numpy(), policy.q_values(x).numpy(), rtol=1e-5, atol=1e-5)
+    env.close()

@@ -10,6 +10,11 @@ runs on across episodes with one control period per reset, the observation after
 published too) with the demonstrator in the place of teleop_node, so the bag matches one that
 recorder_node writes from ``sim_node`` + a driver. The rollout's own transitions are returned for
 checking (the round-trip test reads the bag back and compares).
+
+The person-like and coach drivers stand for a person at the real-time sim (``nac-loop teleop`` /
+``coach``), which does not step while the car stands still and the command keeps it so
+(``sim.actions.waits_standing``): their decisions there are made (a reaction delay runs out, a stop
+ends) but no step is taken or recorded, so their bags hold no idle time, as a cockpit recording does.
 """
 from __future__ import annotations
 
@@ -30,7 +35,9 @@ from sim.person import PersonDriver
 from sim.track import TrackConfig
 
 STYLES = ("expert", "human-like")
-DRIVERS = ("scripted", "person", "coach")  # coach: a policy driving with a scripted coach (passed in as ``driver``)
+DRIVERS = ("scripted", "person", "coach")
+PEOPLE = ("person", "coach")  # drivers that stand for a person at the real-time sim (its waiting rule applies)
+MAX_WAIT_DECISIONS = 1000  # a person who never drives off is a bug, not a recording  # coach: a policy driving with a scripted coach (passed in as ``driver``)
 
 
 @dataclass
@@ -97,6 +104,7 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
     else:
         experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
                    for k, p in enumerate(cfg.corrupt)]
+    people = cfg.driver in PEOPLE  # they drive the real-time sim, which waits while the car stands
     pixel_eps, state_eps, mistakes = [], [], []
     total, episode, offset_ns = 0, 0, 0
     bar = tqdm(total=cfg.transitions, desc="nac-demos", unit="tr", disable=not progress, dynamic_ncols=True)
@@ -115,9 +123,16 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
             setpoint = 0.0
             terminated = truncated = False
             step = 0
+            waited = 0
             while not (terminated or truncated):
                 a, mistake, mu = expert.act_labelled(env)
                 twist = actions.action_to_twist(a, setpoint)  # what env.step(a) commands
+                if people and actions.waits_standing(float(env.car_velocity()[0]), setpoint, twist.linear_x):
+                    waited += 1  # the real-time sim waits: a person's recording has no idle step
+                    if waited > MAX_WAIT_DECISIONS:
+                        raise RuntimeError(f"the {cfg.driver} driver stood still for {waited} decisions")
+                    continue
+                waited = 0
                 bag.write_command(a, twist.linear_x, twist.angular_z, obs_stamp)
                 frame, reward, terminated, truncated, info = env.step(a)
                 setpoint = info["speed_setpoint"]

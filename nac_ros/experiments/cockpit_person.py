@@ -32,7 +32,6 @@ STEER_KEYS = {0: "ArrowLeft", 2: "ArrowRight"}
 THROTTLE_KEYS = {0: "ArrowUp", 2: "ArrowDown"}
 POLL_S = 0.02  # how often the page's state is read (the sim steps every 0.2 s)
 PERIOD_S = 0.2  # the real-time sim's control period (5 Hz)
-STILL_SPEED = 0.05  # m/s: below it the real-time sim waits unless told to accelerate
 READY = "window.cockpit && cockpit.connected && cockpit.track !== null && cockpit.state && cockpit.state.odom"
 STEP = "cockpit.state && [cockpit.state.episode.episode, cockpit.state.episode.steps, cockpit.state.odom, " \
        "cockpit.state.recording, cockpit.state.episode.episodes_ended]"
@@ -119,7 +118,7 @@ def _record(page, driver: PersonDriver, track: Track, out: Path, transitions: in
             if (episode, n) == seen or episode is None:
                 # the real-time sim does not step while the car stands still and nobody accelerates: a
                 # person waiting there still acts as time goes by, once a period
-                if not (abs(odom["speed"]) < STILL_SPEED and now - decided_at >= PERIOD_S):
+                if not (abs(odom["speed"]) < actions.STILL_SPEED and now - decided_at >= PERIOD_S):
                     if now - last_step_at > timeout_s:
                         raise CockpitDriveError(f"no step from the sim for {timeout_s:.0f} s (is sim_node running?)")
                     time.sleep(POLL_S)

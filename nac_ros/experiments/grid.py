@@ -54,6 +54,7 @@ DRIVING_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "utd_2": ("nac", ("updates_per_step=2",)),
     "n_step_10": ("nac", ("nac_n_step=10",)),
     "polyak": ("nac", ("target_tau=0.005",)),
+    "history_3": ("nac", ("state_history=3",)),  # the last 3 states: joined once the state could carry them
     "bc": ("bc", ()),  # the imitation reference
 }
 DRIVING_CHOICE_SEEDS = (100, 101, 102)  # learner seeds; demonstrations of seed 1 on the default track (0)

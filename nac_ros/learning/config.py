@@ -38,7 +38,9 @@ class LearnerConfig:
     network: str = "cnn"  # Nature CNN on 4 stacked 84x84 frames; "cnn_small" the CPU-sized one; "mlp" for
     # state vectors; "table" for grids
     mlp_hidden: tuple[int, ...] = (256, 256)
-    frame_stack: int = 4
+    frame_stack: int = 4  # camera frames stacked (cnn, cnn_small)
+    state_history: int = 1  # mlp: the last k state vectors stacked, oldest first (a driver who taps keys
+    # acts on what the car did over the last steps, not on one state: docs/LEARNING.md, the driving study)
     # --- optimisation (paper appendix): lr 1e-4 annealed linearly to 5e-5 over the first tenth, clip 10
     optimizer: str = "adam"  # the paper does not name one; "sgd" for tables (docs/ARCHITECTURE.md, Adam-on-a-table pitfall)
     lr_start: float = 1e-4
@@ -116,6 +118,7 @@ class LearnerConfig:
         for name in ("pretrain_updates", "online_steps", "learning_starts", "eval_interval", "checkpoint_interval",
                      "torch_threads"):
             need(getattr(self, name) >= 0, name, "must be >= 0")
+        need(1 <= self.state_history <= 8, "state_history", "must be 1..8 state vectors")
         need(self.demo_fraction_online is None or 0 <= self.demo_fraction_online <= 1,
              "demo_fraction_online", "must be None or in [0, 1]")
         need(self.updates_per_step > 0, "updates_per_step", "must be > 0")

@@ -65,8 +65,10 @@ def observation_spec(spec: ObservationSpec, image_fit: str) -> dict:
             "stacking": "the last frame_stack frames, oldest first; at an episode start the first frame fills the stack",
         }
     return {
-        "mode": "state", "frame_stack": 1, "state_dim": spec.state_dim, "fields": list(STATE_FIELDS),
+        "mode": "state", "frame_stack": spec.frame_stack, "state_dim": spec.state_dim, "fields": list(STATE_FIELDS),
         "normalisation": "none outside the network: the fields as sim.observation.state_observation scales them",
+        **({} if spec.frame_stack == 1 else {
+            "stacking": "the last frame_stack state vectors, oldest first; at an episode start the first fills the stack"}),
     }
 
 
@@ -86,7 +88,7 @@ def action_table() -> dict:
 def build_spec(spec: ObservationSpec, alpha: float, method: str, model_file: str, fmt: str, source: str,
                image_fit: str) -> dict:
     pixels = spec.mode == "pixels"
-    shape = ["batch", spec.frame_stack, spec.image_size, spec.image_size] if pixels else ["batch", spec.state_dim]
+    shape = ["batch", *input_shape(spec)]
     return {
         "format": SPEC_FORMAT,
         "model": model_file, "model_format": fmt, "source_checkpoint": source, "method": method,
@@ -100,10 +102,15 @@ def build_spec(spec: ObservationSpec, alpha: float, method: str, model_file: str
     }
 
 
-def _example_input(spec: ObservationSpec) -> torch.Tensor:
+def input_shape(spec: ObservationSpec) -> list[int]:
+    """One observation's shape as the network takes it (a batch dimension goes before)."""
     if spec.mode == "pixels":
-        return torch.zeros((1, spec.frame_stack, spec.image_size, spec.image_size), dtype=torch.uint8)
-    return torch.zeros((1, spec.state_dim), dtype=torch.float32)
+        return [spec.frame_stack, spec.image_size, spec.image_size]
+    return [spec.state_dim] if spec.frame_stack == 1 else [spec.frame_stack, spec.state_dim]
+
+
+def _example_input(spec: ObservationSpec) -> torch.Tensor:
+    return torch.zeros((1, *input_shape(spec)), dtype=torch.uint8 if spec.mode == "pixels" else torch.float32)
 
 
 def export_policy(checkpoint: str | Path, fmt: str, out: str | Path | None = None, *,
@@ -222,7 +229,9 @@ def _check_spec(doc) -> ObservationSpec:
         spec, dtype, shape = ObservationSpec("pixels", k, size, None, fit), "uint8", ["batch", k, size, size]
     else:
         dim = _int(doc, "observation.state_dim", 1, MAX_STATE_DIM)
-        spec, dtype, shape = ObservationSpec("state", 1, None, dim), "float32", ["batch", dim]
+        k = _int(doc, "observation.frame_stack", 1, MAX_FRAME_STACK)
+        spec, dtype = ObservationSpec("state", k, None, dim), "float32"
+        shape = ["batch", *input_shape(spec)]
     _str(doc, "input.name")
     _str(doc, "input.dtype", (dtype,))
     _shape(doc, "input.shape", shape)
@@ -300,7 +309,7 @@ def load_onnx_policy(model_path: str | Path, seed: int = 0, threads: int = 1) ->
     if name not in inputs or doc["output"]["name"] not in {o.name for o in session.get_outputs()}:
         raise ExportError(f"{model_path}: the model's inputs/outputs are not the spec's {name!r} -> "
                           f"{doc['output']['name']!r}")
-    want = ([spec.frame_stack, spec.image_size, spec.image_size] if spec.mode == "pixels" else [spec.state_dim])
+    want = input_shape(spec)
     if list(inputs[name].shape[1:]) != want:
         raise ExportError(f"{model_path}: input shape {inputs[name].shape} does not match the spec's {want}")
     if spec.mode == "state":

@@ -88,7 +88,8 @@ class Learner:
         torch.set_num_threads(cfg.cpu_threads)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        frame_stack = cfg.frame_stack if cfg.network in FRAME_NETWORKS else 1
+        frame_stack = (cfg.frame_stack if cfg.network in FRAME_NETWORKS else
+                       cfg.state_history if cfg.network == "mlp" else 1)
         self.frame_stack = frame_stack
         self.net_kwargs = dict(network=cfg.network, obs_shape=list(self.obs_shape), n_actions=self.n_actions,
                                n_states=self.n_states, frame_stack=frame_stack, mlp_hidden=list(cfg.mlp_hidden))

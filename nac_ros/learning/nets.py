@@ -31,23 +31,26 @@ class TableQ(nn.Module):
 
 
 class MLPQ(nn.Module):
-    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...] = (256, 256)):
+    """State vectors (B, D), or with ``n_frames`` k > 1 the last k of them (B, k, D), flattened."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...] = (256, 256), n_frames: int = 1):
         super().__init__()
-        if obs_dim < 1 or n_actions < 1:
-            raise ValueError(f"MLPQ needs obs_dim >= 1 and n_actions >= 1, got {obs_dim}, {n_actions}")
+        if obs_dim < 1 or n_actions < 1 or n_frames < 1:
+            raise ValueError(f"MLPQ needs obs_dim, n_actions and n_frames >= 1, got {obs_dim}, {n_actions}, {n_frames}")
         layers: list[nn.Module] = []
-        width = obs_dim
+        width = obs_dim * n_frames
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
         layers.append(nn.Linear(width, n_actions))
-        self.obs_dim, self.n_actions = obs_dim, n_actions
+        self.obs_dim, self.n_actions, self.n_frames = obs_dim, n_actions, n_frames
         self.body = nn.Sequential(*layers)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
-            raise ValueError(f"MLPQ takes (B, {self.obs_dim}) observations, got shape {tuple(obs.shape)}")
-        return self.body(obs.float())
+        want = (self.obs_dim,) if self.n_frames == 1 else (self.n_frames, self.obs_dim)
+        if tuple(obs.shape[1:]) != want:
+            raise ValueError(f"MLPQ takes (B, {', '.join(map(str, want))}) observations, got shape {tuple(obs.shape)}")
+        return self.body(obs.float().flatten(1))
 
 
 class _FramesQ(nn.Module):
@@ -103,7 +106,7 @@ def make_q_network(network: str, obs_shape: tuple, n_actions: int, *, n_states: 
     if network == "mlp":
         if len(obs_shape) != 1:
             raise ValueError(f"network 'mlp' needs (D,) observations, got obs_shape {obs_shape}")
-        return MLPQ(int(obs_shape[0]), n_actions, mlp_hidden)
+        return MLPQ(int(obs_shape[0]), n_actions, mlp_hidden, n_frames=frame_stack)
     if network in FRAME_NETS:
         if len(obs_shape) != 2 or obs_shape[0] != obs_shape[1]:
             raise ValueError(f"network {network!r} needs square (H, W) frames, got obs_shape {obs_shape}")
@@ -120,7 +123,7 @@ def parameter_count(network: str, obs_shape: tuple, n_actions: int, n_states: in
     if network == "table":
         return int(n_states or 0) * int(n_actions)
     if network == "mlp":
-        widths = [int(obs_shape[0]) if obs_shape else 0, *map(int, mlp_hidden), int(n_actions)]
+        widths = [int(obs_shape[0]) * int(frame_stack) if obs_shape else 0, *map(int, mlp_hidden), int(n_actions)]
         return sum((a + 1) * b for a, b in zip(widths, widths[1:]))
     if network == "cnn":
         size = int(obs_shape[0]) if obs_shape else 0

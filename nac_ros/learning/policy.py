@@ -111,7 +111,7 @@ class Policy:
         if cfg.network in FRAME_NETWORKS:
             spec = ObservationSpec("pixels", int(q_net.n_frames), int(q_net.size), None, cfg.image_fit)
         elif cfg.network == "mlp":
-            spec = ObservationSpec("state", 1, None, int(q_net.obs_dim))
+            spec = ObservationSpec("state", int(getattr(q_net, "n_frames", 1)), None, int(q_net.obs_dim))
             check_state_dim(path, spec.state_dim)
         else:
             raise ValueError(f"{path}: a {cfg.network!r} policy cannot drive the car (needs one of {(*FRAME_NETWORKS, 'mlp')})")

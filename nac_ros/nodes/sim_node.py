@@ -60,7 +60,6 @@ from sim.track import TrackConfig
 
 MODES = ("realtime", "lockstep")
 INDEX_WAIT_S = 0.02  # lock-step: how long a Twist waits for its cmd_action index
-STILL_SPEED = 0.05  # m/s: below this the car counts as standing still (the real-time waiting rule)
 SERVICE_QUEUE = 256  # requests that may wait for reset/pause (the default depth of 10 dropped the rest)
 CMD_QUEUE = 100  # unread commands the lock-step sim keeps (one step each)
 
@@ -86,7 +85,7 @@ def realtime_command(last_twist: tuple[float, float] | None, idle_s: float, comm
     """The Twist a real-time tick steps with, or None when the sim waits (rule: module docstring)."""
     if paused or last_twist is None or idle_s >= command_timeout:
         return None  # paused, or no driver
-    if abs(speed) < STILL_SPEED and setpoint <= 0.0 and last_twist[0] <= 0.0:
+    if actions.waits_standing(speed, setpoint, last_twist[0]):
         return None  # standing still and told to stay still: stepping would only record idle time
     return last_twist
 
