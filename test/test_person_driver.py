@@ -78,6 +78,10 @@ def test_nac_demos_records_a_person_without_behaviour_probabilities(tmp_path):
         records = [json.loads(reader.deserialize(raw, c.msgtype).data) for c, _, raw in reader.messages(conns)]
     assert len(records) >= 120 and not any("behaviour_prob" in rec for rec in records)
     assert all(isinstance(rec["mistake"], bool) for rec in records)
+    # as the real-time sim, no step is recorded while the car stands and the command keeps it standing:
+    # each episode starts with ↑ although the driver reacts two steps late
+    assert all(rec["action"] == A.action_index(1, 0) for rec in records if rec["step"] == 0)
+    assert all(rec["linear_x"] > 0 for rec in records)  # (a stop comes after step 60: none in these episodes)
     refused = subprocess.run([sys.executable, "-m", "nac_ros.cli.demos", "--out", str(tmp_path / "x"), "--driver",
                               "person", "--corrupt", "0.3"], capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "corrupt" in refused.stderr and "Traceback" not in refused.stderr
