@@ -39,16 +39,16 @@ class Episode:
     def pieces(self, keep: np.ndarray) -> list[Episode]:
         """The runs of steps where ``keep`` (T,) is true, each an episode of its own: a piece ends
         terminated only if it holds the episode's terminal step, the others truncated (bootstrapped)."""
-        out, t = [], 0
-        while t < len(self):
-            if not keep[t]:
-                t += 1
-                continue
-            u = t
-            while u + 1 < len(self) and keep[u + 1]:
-                u += 1
+        out = []
+        for t, u in true_runs(keep):
             ends = self.terminated and u == len(self) - 1
             out.append(Episode(self.observations[t:u + 2], self.actions[t:u + 1], self.rewards[t:u + 1], ends,
                                not ends, self.behaviour_probs[t:u + 1], self.source))
-            t = u + 1
         return out
+
+
+def true_runs(mask) -> list[tuple[int, int]]:
+    """``(first, last)`` index of each run of true values in ``mask``, in order."""
+    m = np.asarray(mask, dtype=bool)
+    edges = np.flatnonzero(np.diff(np.concatenate(([False], m, [False])).astype(np.int8)))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]

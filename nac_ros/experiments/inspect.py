@@ -42,7 +42,7 @@ from nac_ros.learning.policy import load_policy
 from nac_ros.learning.replay import ReplayBuffer
 from nac_ros.learning.targets import soft_log_policy
 from sim import actions
-from sim.episode import Episode
+from sim.episode import Episode, true_runs
 
 TOP_FRACTION = 0.10  # precision is measured on this most-suspect share of the steps
 FRAME_PX = 168  # camera frames in the report are shown at most this wide (nearest-neighbour scaling)
@@ -254,21 +254,11 @@ def truth_check(scored: list[EpisodeScores], fraction: float = TOP_FRACTION) -> 
 def stretches(s: EpisodeScores) -> list[dict]:
     """Runs of flagged steps: first and last step, their stamps (start: the observation the first step
     acted on; end: the one after the last step), the lowest advantage, the mistakes inside."""
-    out, t = [], 0
-    flags = s.flags
-    while t < len(flags):
-        if not flags[t]:
-            t += 1
-            continue
-        u = t
-        while u + 1 < len(flags) and flags[u + 1]:
-            u += 1
-        out.append({"first_step": int(s.steps[t]), "last_step": int(s.steps[u]),
-                    "start_ns": int(s.stamps_ns[t]), "end_ns": int(s.stamps_ns[u + 1]), "steps": u - t + 1,
-                    "min_advantage": float(s.advantage[t:u + 1].min()),
-                    **({"mistakes": int(s.mistakes[t:u + 1].sum())} if s.mistakes is not None else {})})
-        t = u + 1
-    return out
+    return [{"first_step": int(s.steps[t]), "last_step": int(s.steps[u]),
+             "start_ns": int(s.stamps_ns[t]), "end_ns": int(s.stamps_ns[u + 1]), "steps": u - t + 1,
+             "min_advantage": float(s.advantage[t:u + 1].min()),
+             **({"mistakes": int(s.mistakes[t:u + 1].sum())} if s.mistakes is not None else {})}
+            for t, u in true_runs(s.flags)]
 
 
 @dataclass
