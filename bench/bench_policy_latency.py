@@ -17,6 +17,8 @@ to it (the action the node sent last, a reward), as the lock-step sim does, so t
 transition and runs one Nature-CNN update per image in its learning thread while it answers; the
 updates it made are printed (from its checkpoint on Ctrl-C).
 
+Rows "small" run the CPU-sized camera encoder (``network=cnn_small``) beside the Nature CNN.
+
 Targets (issue 14): p50 ≤ the relay's p50 + 1.5 ms and p99 ≤ 10 ms, with and without learning running.
 Run: .venv/bin/python bench/bench_policy_latency.py [-n 300]
 """
@@ -58,15 +60,16 @@ except KeyboardInterrupt:
 """
 
 
-def make_policy(path: Path) -> None:
-    """A Nature-CNN policy with its initial weights (latency does not depend on training), as a nac-train
-    run folder: ``policy.pt`` and the ``checkpoint.pt`` that learning starts from (updates after 32 steps)."""
+def make_policy(path: Path, network: str = "cnn") -> None:
+    """A camera policy (``network``: the Nature CNN or cnn_small) with its initial weights (latency does
+    not depend on training), as a nac-train run folder: ``policy.pt`` and the ``checkpoint.pt`` that
+    learning starts from (updates after 32 steps)."""
     from nac_ros.learning.config import LearnerConfig
     from nac_ros.learning.learner import Learner
     from sim.env import TrackEnv
 
     env = TrackEnv(obs_mode="pixels")
-    cfg = LearnerConfig(method="nac", network="cnn", progress=False, tensorboard=False, pretrain_updates=0,
+    cfg = LearnerConfig(method="nac", network=network, progress=False, tensorboard=False, pretrain_updates=0,
                         online_steps=1_000_000, learning_starts=32, replay_capacity=20_000, checkpoint_interval=0)
     learner = Learner(cfg, env.observation_space, 9, out_dir=path.parent)
     learner.save_checkpoint()  # policy.pt + checkpoint.pt
@@ -247,13 +250,17 @@ def main() -> None:
     env.pop("OMP_NUM_THREADS", None)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "policy.pt"
+        path, small = Path(tmp) / "policy.pt", Path(tmp) / "small" / "policy.pt"
         make_policy(path)
-        onnx = export_onnx(path)
+        small.parent.mkdir()
+        make_policy(small, "cnn_small")
+        onnx, small_onnx = export_onnx(path), export_onnx(small)
         # this process's bare forward passes on one thread, as policy_node's default (the Learner that
         # made the policy set its own training threads)
         torch.set_num_threads(1)
-        runtimes = {"torch": Policy.from_checkpoint(path), "onnxruntime": load_onnx_policy(onnx, threads=1)[0]}
+        runtimes = {"torch": Policy.from_checkpoint(path), "onnxruntime": load_onnx_policy(onnx, threads=1)[0],
+                    "torch, cnn_small": Policy.from_checkpoint(small),
+                    "onnxruntime, cnn_small": load_onnx_policy(small_onnx, threads=1)[0]}
         bare = bare_forward(runtimes, args.n)
         # The same after 25 ms asleep (a 40 Hz camera): on these VMs a forward after an idle wait is
         # slower than back to back, and that is the forward a node answering a camera pays.
@@ -264,6 +271,8 @@ def main() -> None:
                 ("policy_node torch", "mono8 84x84", policy_node_command(path)),
                 (LEARNING_ROW, "mono8 84x84", learn),
                 ("policy_node onnxruntime", "mono8 84x84", policy_node_command(onnx)),
+                ("policy_node torch small", "mono8 84x84", policy_node_command(small)),
+                ("policy_node onnx small", "mono8 84x84", policy_node_command(small_onnx)),
                 ("bare rclpy relay", "bgr8 640x480", [*relay, "raw"]),
                 ("policy_node torch", "bgr8 640x480", policy_node_command(path)),
                 ("policy_node onnxruntime", "bgr8 640x480", policy_node_command(onnx)),
@@ -288,14 +297,15 @@ def main() -> None:
         rows = [(t.name, t.camera, t.latencies) for t in targets]
         learned = [learning_updates(t.log) for t in targets if t.name == LEARNING_ROW]
     print(f"policy latency, {args.n} images per row, one at a time (policy_node as a user starts it)")
-    print(f"  {'bare forward in-process (frame stack + Nature CNN)':<52}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}")
+    print(f"  {'bare forward in-process (frame stack + network)':<52}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}")
     for name, ms in bare.items():
         print(f"  {name + ', back to back':<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))
     for name, ms in after_idle.items():
         print(f"  {name + f', each after {IDLE_GAP_S * 1e3:.0f} ms asleep':<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))
     for label, runs_ in (("back to back", bare), ("after sleeping", after_idle)):
         t50, o50 = percentiles(runs_["torch"])[0], percentiles(runs_["onnxruntime"])[0]
-        print(f"  onnxruntime / torch, p50, {label}: {o50 / t50:.2f}x")
+        s50 = percentiles(runs_["torch, cnn_small"])[0]
+        print(f"  onnxruntime / torch, p50, {label}: {o50 / t50:.2f}x; cnn_small / Nature CNN (torch): {s50 / t50:.2f}x")
     print(f"\n  {'image published -> Twist received (2 processes)':<40}{'answered':>9}{'p50 ms':>8}{'p99 ms':>8}"
           f"{'max ms':>8}{'p50 - relay':>12}  target p50 <= relay + 1.5, p99 <= 10")
     relay_p50 = {camera: percentiles(ms)[0] for name, camera, ms in rows if name.startswith("bare") and ms}
