@@ -353,11 +353,36 @@ def write_report_for(grid: Grid, root: Path, preset: ReproPreset, keep: Path | N
     print(f"report: {report} ({len(results_by_id)}/{len(grid.cells)} training cells finished)")
 
 
+def run_coaching(args: argparse.Namespace) -> int:
+    """--experiments coaching: the coaching study's chains (nac_ros/experiments/coaching_study.py), kept in
+    --keep (default: the run folder)."""
+    from nac_ros.experiments import coaching_study
+
+    train = [f"--{k}" for k, v in (("pretrain-steps", args.pretrain_steps), ("online-steps", args.online_steps),
+                                   ("eval-interval", args.eval_interval)) if v is not None]
+    values = [str(v) for v in (args.pretrain_steps, args.online_steps, args.eval_interval) if v is not None]
+    plan = coaching_study.CoachingPlan.scaled(args.seeds, args.demo_transitions, args.eval_episodes,
+                                              tuple(x for pair in zip(train, values) for x in pair))
+    keep = args.keep or args.out
+    if args.dry_run:
+        todo = coaching_study.chains_to_run(plan, keep)
+        print(f"coaching study: {json.dumps(asdict(plan))}\n{len(todo)} chains to run: {todo}")
+        return 0
+    if args.report_only:
+        coaching_study.write_report(plan, keep)
+    else:
+        coaching_study.run(plan, args.out, keep, jobs=args.jobs or 2)
+    print(f"nac-repro: the coaching study's report: {keep / 'report.md'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     root: Path = args.out
     if (problem := check_args(args)) is not None:
         return fail(PROG, problem)
+    if _split(args.experiments) == ("coaching",):
+        return run_coaching(args)
     preset = preset_from_args(args)
     try:
         grid, cells = grid_from_args(args, preset)

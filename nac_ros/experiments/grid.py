@@ -25,7 +25,7 @@ WIDE_COMPARISON = ("nac", "dqfd", "bc", "dqn", "soft_q", "pcl")  # Fig. 4 right 
 PEER_METHODS = ("d3rlpy_cql", "d3rlpy_bc")
 EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft", "estimators")
 # Studies of our own, run on request (--experiments driving), not part of the paper's grid: hours of cells.
-STUDIES = ("driving", "driving_judge")
+STUDIES = ("driving", "driving_judge", "coaching")  # coaching: chains of runs (experiments/coaching_study.py)
 
 # The estimator study (docs/LEARNING.md): NAC after the demonstrations with one change each from the paper's
 # literal form (eq. 8-11 as written: one-sample V̂, 1-step Q̂, actor scale 1, hard target copies every T,

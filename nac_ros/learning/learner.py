@@ -263,10 +263,12 @@ class Learner:
                 self._log_terms("online", terms)
                 bar.set_postfix(loss=f"{terms['loss']:.4g}")
 
-    def _log_episode(self, ep_return: float, ep_len: int, info: dict) -> None:
+    def _log_episode(self, ep_return: float, ep_len: int, info: dict, terminated: bool = False) -> None:
         self.episodes += 1
         self.logger.log("online", self.updates, self.env_steps, "charts/episodic_return", ep_return)
         self.logger.log("online", self.updates, self.env_steps, "charts/episodic_length", ep_len)
+        # crashes while learning (the coaching study counts them): the episode ended in a true terminal
+        self.logger.log("online", self.updates, self.env_steps, "charts/episodic_crash", float(terminated))
         if "success" in info:
             self.logger.log("online", self.updates, self.env_steps, "charts/episodic_success", float(info["success"]))
 
@@ -315,7 +317,7 @@ class Learner:
                 bar.update(1)
                 self._learn(1, demos, n_demo, bar)
                 self._after_env_steps(self.env_steps - 1, eval_env, t0, s0, bar)
-            self._log_episode(ep_return, ep_len, info)
+            self._log_episode(ep_return, ep_len, info, bool(terminated) and done)
             if cfg.checkpoint_interval and self.env_steps - last_ckpt >= cfg.checkpoint_interval:
                 self.save_checkpoint()
                 last_ckpt = self.env_steps
@@ -381,7 +383,7 @@ class Learner:
                 if done[i]:
                     self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], bool(terminated[i]),
                                             bool(truncated[i]), piece["mu"])
-                    self._log_episode(float(returns[i]), int(lengths[i]), {})
+                    self._log_episode(float(returns[i]), int(lengths[i]), {}, bool(terminated[i]))
                     returns[i], lengths[i] = 0.0, 0
                 elif len(piece["act"]) >= self.VECTOR_FLUSH_STEPS:
                     self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], False, False, piece["mu"])

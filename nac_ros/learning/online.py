@@ -369,7 +369,7 @@ class OnlineLearner:
         self._sync_weights()
         lr._after_env_steps(lr.env_steps - 1, None, self._t0, self._s0, self._bar)
         if terminated or truncated:
-            lr._log_episode(self._ep_return, self._ep_len, {})
+            lr._log_episode(self._ep_return, self._ep_len, {}, bool(terminated))
             self._ep_return, self._ep_len = 0.0, 0
             if lr.cfg.checkpoint_interval and lr.env_steps - self._last_ckpt >= lr.cfg.checkpoint_interval:
                 self.save()
