@@ -24,8 +24,8 @@ def test_every_arm_runs_is_kept_and_reported(tmp_path):
     assert len(coach) == 5 and all(a["person_steps"] <= b["person_steps"] for a, b in zip(coach, coach[1:]))
     assert [p["person_steps"] for p in chains["record-s0"]["points"]] == sorted(
         p["person_steps"] for p in chains["record-s0"]["points"])
-    assert "learning_crashes" in chains["finetune-s0"]["points"][0]
+    assert "learning_crashes" in chains["finetune-s0"]["points"][0] and chains["record-s0"]["expert_return"] > 0
     report = (keep / "report.md").read_text()
-    assert "| coach | 4 |" in report and "| finetune | 0 |" in report and (keep / "coaching.png").stat().st_size > 0
+    assert "| coach | 4 |" in report and "The scripted expert on the same track" in report and "| finetune | 0 |" in report and (keep / "coaching.png").stat().st_size > 0
     again = subprocess.run([*cmd, "--dry-run"], capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "0 chains to run" in again.stdout, again.stdout + again.stderr

@@ -130,7 +130,15 @@ def run_chain(arm: str, seed: int, plan: CoachingPlan, root: Path) -> dict:
     work = root / f"{arm}-s{seed}"
     work.mkdir(parents=True, exist_ok=True)
     log, t0, points = work / "chain.log", time.perf_counter(), []
+    extra = {}
     if arm == "record":
+        expert = work / "expert"  # the reference: the scripted expert on the same track, seed and episodes
+        if not (expert / "metadata.yaml").exists():
+            _run([*_module("nac_ros.cli.demos"), "--out", expert, "--transitions", plan.time_limit * 3, "--time-limit",
+                  plan.time_limit, "--seed", s, "--track-seed", plan.track_seed, "--no-progress"], log)
+        from nac_ros.bags.summary import summarize_bag
+
+        extra["expert_return"] = summarize_bag(expert).mean_return
         for n in plan.record_steps:
             bag = _record(work / f"person-{n}", plan, s, n, log)
             points.append({"person_steps": bag["person_steps"], "crashes": bag["crashes"],
@@ -150,7 +158,8 @@ def run_chain(arm: str, seed: int, plan: CoachingPlan, root: Path) -> dict:
                 person, crashes = person + bag["person_steps"], crashes + bag["crashes"]
                 points.append({"person_steps": person, "crashes": crashes, "round": r,
                                **_train(bags, work / f"train-{r}", s, plan, log)})
-    return {"arm": arm, "seed": seed, "plan": asdict(plan), "points": points, "wall_s": time.perf_counter() - t0}
+    return {"arm": arm, "seed": seed, "plan": asdict(plan), "points": points, "wall_s": time.perf_counter() - t0,
+            **extra}
 
 
 def chains_to_run(plan: CoachingPlan, keep: Path) -> list[tuple[str, int]]:
@@ -208,6 +217,11 @@ def write_report(plan: CoachingPlan, keep: Path) -> list[dict]:
             lines.append(f"| {arm} | {i} | {steps:.0f} | {m:.1f} ± {ci:.1f} | "
                          f"{np.mean([p['crash_share'] for p in pts]):.0%} | {np.mean([p['mean_length'] for p in pts]):.0f} "
                          f"| {crashes:.1f} | {len(pts)} |")
+    experts = [c["expert_return"] for c in chains if c.get("expert_return") is not None]
+    if experts:
+        m, ci = mean_ci(experts)
+        lines += ["", f"The scripted expert on the same track, seeds and episodes: {m:.1f} ± {ci:.1f} per episode "
+                      f"(0.9x: {0.9 * m:.1f})."]
     (keep / "report.md").write_text("\n".join(lines) + "\n")
     if curves:
         from nac_ros.experiments.figures import pyplot
