@@ -327,7 +327,7 @@ BREAKS = [
      '        if False:',
      'test/test_fuzz_messages.py::test_a_thin_frame_padded_square_is_refused_not_a_69_terabyte_allocation'),
     ("a person-like recording holds the idle steps the real-time sim never takes", "nac_ros/bags/demos.py",
-     "                if people and actions.waits_standing(", "                if False and actions.waits_standing(",
+     "        if people and actions.waits_standing(", "        if False and actions.waits_standing(",
      "test/test_person_driver.py::test_nac_demos_records_a_person_without_behaviour_probabilities"),
     ("the coach hands the car back at once when the keys are released (no grace time)",
      "nac_ros/nodes/cockpit/coach.py", "            self.person_until = now + self.grace_s",

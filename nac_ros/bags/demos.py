@@ -97,15 +97,8 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
         track_kwargs["n_obstacles"] = cfg.n_obstacles
     env = TrackEnv(obs_mode="pixels", track_config=TrackConfig(**track_kwargs), reward=cfg.reward,
                    image_size=cfg.image_size, time_limit=cfg.time_limit)
-    if driver is not None:
-        experts = [driver]
-    elif cfg.driver == "person":
-        experts = [PersonDriver(style, seed=cfg.seed + k) for k, style in enumerate(cfg.person_style)]
-    else:
-        experts = [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
-                   for k, p in enumerate(cfg.corrupt)]
-    people = cfg.driver in PEOPLE  # they drive the real-time sim, which waits while the car stands
-    pixel_eps, state_eps, mistakes = [], [], []
+    experts = [driver] if driver is not None else _drivers(cfg)
+    rollout = Rollout([], [], [])
     total, episode, offset_ns = 0, 0, 0
     bar = tqdm(total=cfg.transitions, desc="nac-demos", unit="tr", disable=not progress, dynamic_ncols=True)
     with DemoBagWriter(path, storage=cfg.storage) as bag:
@@ -113,56 +106,69 @@ def record_demonstrations(path: str | Path, cfg: DemoConfig, progress: bool = Tr
         description["demonstrator"] = asdict(cfg)
         bag.write_track(description, 0)
         while total < cfg.transitions:
-            frame, _ = env.reset(seed=cfg.seed + episode)
             expert = experts[episode % len(experts)]
-            expert.reset(env, seed=int(np.random.SeedSequence([cfg.seed, episode]).generate_state(1)[0]))
-            frames, states = [frame], [env.state_observation()]
-            acts, rews, mus, slips = [], [], [], []
-            obs_stamp = offset_ns
-            bag.write_observation(env, obs_stamp, frame)
-            setpoint = 0.0
-            terminated = truncated = False
-            step = 0
-            waited = 0
-            while not (terminated or truncated):
-                a, mistake, mu = expert.act_labelled(env)
-                twist = actions.action_to_twist(a, setpoint)  # what env.step(a) commands
-                if people and actions.waits_standing(float(env.car_velocity()[0]), setpoint, twist.linear_x):
-                    waited += 1  # the real-time sim waits: a person's recording has no idle step
-                    if waited > MAX_WAIT_DECISIONS:
-                        raise RuntimeError(f"the {cfg.driver} driver stood still for {waited} decisions")
-                    continue
-                waited = 0
-                bag.write_command(a, twist.linear_x, twist.angular_z, obs_stamp)
-                frame, reward, terminated, truncated, info = env.step(a)
-                setpoint = info["speed_setpoint"]
-                next_stamp = offset_ns + int(round(env.sim_time * 1e9))
-                record = schema.step_record(
-                    episode=episode, step=step, obs_stamp_ns=obs_stamp, next_obs_stamp_ns=next_stamp, action=a,
-                    linear_x=twist.linear_x, angular_z=twist.angular_z, reward=reward, reward_kind=cfg.reward,
-                    info=info, terminated=terminated, truncated=truncated,
-                    behaviour_prob=None if mu is None else float(mu[a]),
-                    mistake=mistake, actor=getattr(expert, "actor", None),
-                )
-                bag.write_step(record, next_stamp)
-                bag.write_observation(env, next_stamp, frame)
-                frames.append(frame)
-                states.append(env.state_observation())
-                acts.append(a)
-                rews.append(reward)
-                mus.append(np.nan if mu is None else mu[a])
-                slips.append(mistake)
-                obs_stamp = next_stamp
-                step += 1
-                bar.update(1)
-            total += step
-            offset_ns = obs_stamp + schema.CONTROL_PERIOD_NS  # a reset takes one control period
-            source = str(path)
-            for store, obs in ((pixel_eps, frames), (state_eps, states)):
-                store.append(Episode(np.stack(obs), np.asarray(acts, np.int64), np.asarray(rews, np.float32),
-                                     bool(terminated), bool(truncated), np.asarray(mus, np.float32), source))
-            mistakes.append(np.asarray(slips, dtype=bool))
+            steps, offset_ns = _record_episode(bag, env, expert, cfg, episode, offset_ns, rollout, str(path), bar)
+            total += steps
             episode += 1
     bar.close()
     env.close()
-    return Rollout(pixel_eps, state_eps, mistakes)
+    return rollout
+
+
+def _drivers(cfg: DemoConfig) -> list:
+    """The drivers of the episodes in turn: one person per style, or one scripted expert per ``corrupt``."""
+    if cfg.driver == "person":
+        return [PersonDriver(style, seed=cfg.seed + k) for k, style in enumerate(cfg.person_style)]
+    return [ScriptedExpert(p=p, epsilon=cfg.epsilon, style=cfg.style, seed=cfg.seed + k)
+            for k, p in enumerate(cfg.corrupt)]
+
+
+def _record_episode(bag: DemoBagWriter, env: TrackEnv, expert, cfg: DemoConfig, episode: int, offset_ns: int,
+                    rollout: Rollout, source: str, bar) -> tuple[int, int]:
+    """One episode into ``bag`` and ``rollout``; (its steps, the sim time the next episode starts at)."""
+    people = cfg.driver in PEOPLE  # they drive the real-time sim, which waits while the car stands
+    frame, _ = env.reset(seed=cfg.seed + episode)
+    expert.reset(env, seed=int(np.random.SeedSequence([cfg.seed, episode]).generate_state(1)[0]))
+    frames, states = [frame], [env.state_observation()]
+    acts, rews, mus, slips = [], [], [], []
+    obs_stamp = offset_ns
+    bag.write_observation(env, obs_stamp, frame)
+    setpoint = 0.0
+    terminated = truncated = False
+    step = waited = 0
+    while not (terminated or truncated):
+        a, mistake, mu = expert.act_labelled(env)
+        twist = actions.action_to_twist(a, setpoint)  # what env.step(a) commands
+        if people and actions.waits_standing(float(env.car_velocity()[0]), setpoint, twist.linear_x):
+            waited += 1  # the real-time sim waits: a person's recording has no idle step
+            if waited > MAX_WAIT_DECISIONS:
+                raise RuntimeError(f"the {cfg.driver} driver stood still for {waited} decisions")
+            continue
+        waited = 0
+        bag.write_command(a, twist.linear_x, twist.angular_z, obs_stamp)
+        frame, reward, terminated, truncated, info = env.step(a)
+        setpoint = info["speed_setpoint"]
+        next_stamp = offset_ns + int(round(env.sim_time * 1e9))
+        record = schema.step_record(
+            episode=episode, step=step, obs_stamp_ns=obs_stamp, next_obs_stamp_ns=next_stamp, action=a,
+            linear_x=twist.linear_x, angular_z=twist.angular_z, reward=reward, reward_kind=cfg.reward,
+            info=info, terminated=terminated, truncated=truncated,
+            behaviour_prob=None if mu is None else float(mu[a]),
+            mistake=mistake, actor=getattr(expert, "actor", None),
+        )
+        bag.write_step(record, next_stamp)
+        bag.write_observation(env, next_stamp, frame)
+        frames.append(frame)
+        states.append(env.state_observation())
+        acts.append(a)
+        rews.append(reward)
+        mus.append(np.nan if mu is None else mu[a])
+        slips.append(mistake)
+        obs_stamp = next_stamp
+        step += 1
+        bar.update(1)
+    for store, obs in ((rollout.pixel_episodes, frames), (rollout.state_episodes, states)):
+        store.append(Episode(np.stack(obs), np.asarray(acts, np.int64), np.asarray(rews, np.float32),
+                             bool(terminated), bool(truncated), np.asarray(mus, np.float32), source))
+    rollout.mistakes.append(np.asarray(slips, dtype=bool))
+    return step, obs_stamp + schema.CONTROL_PERIOD_NS  # a reset takes one control period
