@@ -77,6 +77,12 @@ from sim.observation import state_observation
 from sim.track import Track
 
 IMAGE_TRANSPORTS = ("raw", "compressed")
+# Parameters with their defaults (the module docstring says what each means); image_fit "": the policy's own rule.
+PARAMETERS = {
+    "checkpoint": "", "sample": False, "seed": 0, "wait_for_subscribers": 1, "torch_threads": 1, "image_fit": "",
+    "image_transport": "raw", "publish_input": False, "drive": True, "learn": False, "learn_dir": "",
+    "learn_steps": 0, "max_update_lag": 2,
+}  # fmt: skip
 ADVICE_REPEAT_S = 0.5  # drive:=false: the latest advice again this often (a coach's timeout is 1 s)
 INPUT_IMAGE_TOPIC = "policy/input_image"  # publish_input:=true; reliable, so any subscriber matches it
 
@@ -202,19 +208,8 @@ class ObservationGate:
 class PolicyNode(Node):
     def __init__(self, **node_options) -> None:
         super().__init__("policy_node", **node_options)  # options: an in-process test's context, parameters
-        self.declare_parameter("checkpoint", "")
-        self.declare_parameter("sample", False)
-        self.declare_parameter("seed", 0)
-        self.declare_parameter("wait_for_subscribers", 1)
-        self.declare_parameter("torch_threads", 1)
-        self.declare_parameter("image_fit", "")  # "": the policy's own rule
-        self.declare_parameter("image_transport", "raw")
-        self.declare_parameter("publish_input", False)
-        self.declare_parameter("drive", True)
-        self.declare_parameter("learn", False)
-        self.declare_parameter("learn_dir", "")
-        self.declare_parameter("learn_steps", 0)
-        self.declare_parameter("max_update_lag", 2)
+        for name, default in PARAMETERS.items():
+            self.declare_parameter(name, default)
         threads = int(self.get_parameter("torch_threads").value)
         if threads < 0:
             raise NodeConfigError(f"policy_node: parameter 'torch_threads' must be >= 0, got {threads}")
@@ -252,7 +247,16 @@ class PolicyNode(Node):
         self.gate = ObservationGate()
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.05, self._release, clock=self.steady)  # acts on observations that timed out
+        self._create_interfaces()
+        spec = self.policy.spec
+        mode = ("sampling π_Q" if self.sample else "greedy") + ("" if self.drive else f", advising on {topics.POLICY_ACTION.name}")
+        if self.online is not None:
+            mode = f"learning into {self.online.learner.out_dir}, acting by its exploration policy"
+        camera = (f", camera {self.image_transport} {spec.image_size}x{spec.image_size} mono8 by {self.image_fit}"
+                  if spec.mode == "pixels" else "")
+        self.get_logger().info(f"policy_node ready: {path} ({spec.mode} observations, {mode}, {self.runtime}{camera})")
 
+    def _create_interfaces(self) -> None:
         if self.drive:
             self.pub_action = self.create_publisher(UInt8, topics.CMD_ACTION.name, profile(topics.CMD_ACTION))
             self.pub_twist = self.create_publisher(Twist, topics.CMD_VEL.name, profile(topics.CMD_VEL))
@@ -276,12 +280,6 @@ class PolicyNode(Node):
         else:
             self.create_subscription(String, topics.TRACK_DESCRIPTION.name, self._on_track, profile(topics.TRACK_DESCRIPTION))
             self.create_subscription(Odometry, topics.ODOM.name, self._on_odom, profile(topics.ODOM))
-        mode = ("sampling π_Q" if self.sample else "greedy") + ("" if self.drive else f", advising on {topics.POLICY_ACTION.name}")
-        if self.online is not None:
-            mode = f"learning into {self.online.learner.out_dir}, acting by its exploration policy"
-        camera = (f", camera {self.image_transport} {spec.image_size}x{spec.image_size} mono8 by {self.image_fit}"
-                  if spec.mode == "pixels" else "")
-        self.get_logger().info(f"policy_node ready: {path} ({spec.mode} observations, {mode}, {self.runtime}{camera})")
 
     @staticmethod
     def _load(path: str, seed: int, threads: int) -> tuple[Policy, str]:
