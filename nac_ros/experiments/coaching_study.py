@@ -85,12 +85,13 @@ def _record(out: Path, plan: CoachingPlan, seed: int, steps: int, log: Path, che
         who = ["--driver", "coach", "--checkpoint", checkpoint] if checkpoint else ["--driver", "person"]
         _run([*_module("nac_ros.cli.demos"), "--out", out, *who, "--person-style", plan.style, "--transitions", steps,
               "--time-limit", plan.time_limit, "--seed", seed, "--track-seed", plan.track_seed, "--no-progress"], log)
-    from nac_ros.bags.summary import summarize_bag
+    from nac_ros.bags.summary import summarize_records
 
-    summary = summarize_bag(out)
-    person = sum(r.get("actor", "person") == "person" for r in _records(out))
-    return {"steps": summary.steps, "person_steps": person, "crashes": sum(
-        v for k, v in summary.end_reasons.items() if k not in ("time_limit", "reset", "recording stopped"))}
+    records = _records(out)  # read once: the summary's counts and who acted
+    summary = summarize_records(records)
+    person = sum(r.get("actor", "person") == "person" for r in records)
+    return {"steps": summary["steps"], "person_steps": person, "crashes": sum(
+        v for k, v in summary["end_reasons"].items() if k not in ("time_limit", "reset", "recording stopped"))}
 
 
 def _records(bag: Path) -> list[dict]:
