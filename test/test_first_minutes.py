@@ -80,7 +80,7 @@ def start_in_terminal(session: str, argv: list[str], log: Path, env_path: str | 
 
 def launcher_pid_of(session: str) -> int:
     shell = int(tmux("display-message", "-p", "-t", session, "#{pane_pid}").strip())
-    out = subprocess.run(["ps", "-eo", "pid,ppid,args"], capture_output=True, text=True).stdout
+    out = subprocess.run(["ps", "-ww", "-eo", "pid,ppid,args"], capture_output=True, text=True).stdout
     for line in out.splitlines()[1:]:
         pid, ppid, args = line.split(None, 2)
         if "nac-loop" in args and int(ppid) in (shell, *own_nodes(shell)):
