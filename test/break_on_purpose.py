@@ -117,7 +117,7 @@ BREAKS = [
      'json.loads((out / "cell.json").read_text()).get("status") == "never":',
      "test/test_repro.py::test_more_seeds_after_fewer_run_only_the_new_seeds"),
     ("a node's teardown after a signal races rclpy's signal thread", "nac_ros/nodes/common.py",
-     "        uninstall_signal_handlers()\n", "",
+     "    uninstall_signal_handlers()\n", "",
      "test/test_ctrl_c.py::test_the_teardown_after_a_signal_starts_once_rclpys_signal_thread_is_done"),
     ("a node that crashes in native code prints no Python stack", "nac_ros/nodes/common.py",
      "    faulthandler.enable()", "    pass",

@@ -238,6 +238,26 @@ def _next_chunk(data, start: int, walk: _Walk) -> tuple[int, _KeptChunk] | None:
 def _walk(data) -> _Walk:
     """Every chunk of an MCAP file that checks, from its start, resyncing after each damaged region."""
     walk = _Walk()
+    pos = _after_header(data, walk)
+    while pos is not None and pos < len(data):
+        taken = _take_record(data, pos, walk)
+        if taken is None:
+            return walk
+        if isinstance(taken, int):
+            pos = taken
+            continue
+        found = _next_chunk(data, pos + 1, walk)
+        resumed = found[0] if found else len(data)
+        walk.dropped.append(f"at offset {pos} ({resumed - pos} bytes): {taken}")
+        if found is None:
+            return walk
+        walk.chunks.append(found[1])
+        pos = found[1].end
+    return walk
+
+
+def _after_header(data, walk: _Walk) -> int | None:
+    """The offset after the file's magic and header record; None where the file stops inside them."""
     head = bytes(data[:8])
     if head != MCAP_MAGIC[:len(head)]:
         raise ReindexError("not an MCAP file (bad magic)")
@@ -245,58 +265,44 @@ def _walk(data) -> _Walk:
     if rec is None:  # killed while writing the header: nothing was recorded yet
         if len(data) > 8:
             walk.dropped.append(f"a cut-off header ({len(data)} bytes)")
-        return walk
+        return None
     if rec[0] != _OP_HEADER:
         raise ReindexError("no MCAP header record")
-    pos = rec[2]
-    while pos < len(data):
-        rec = _record(data, pos)
-        why = None
-        if rec is None:
-            why = ("a record cut off at the end of the file" if pos + 9 > len(data) else
-                   "a record longer than the rest of the file (a damaged length, or cut off)")
-        else:
-            op, body, end = rec
-            if op in (_OP_DATA_END, _OP_FOOTER) and (op != _OP_DATA_END or end - body == 4):
-                walk.data_end = op == _OP_DATA_END
-                return walk
-            if op == _OP_CHUNK:
-                try:
-                    walk.chunks.append(_check_chunk(data, pos, body, end, walk))
-                    pos = end
-                    continue
-                except _Damage as exc:
-                    why = str(exc)
-                    lost, _ = _indexed_messages(data, end)
-                    walk.dropped_messages += lost
-            elif op == _OP_MESSAGE_INDEX:  # of the chunk before; the writer indexes the kept chunks anew
-                pos = end
-                continue
-            elif op in (_OP_SCHEMA, _OP_CHANNEL):  # outside chunks (other writers)
-                try:
-                    if op == _OP_SCHEMA:
-                        s = _parse(Schema, data[body:end])
-                        walk.schemas.setdefault(s.id, s)
-                    else:
-                        c = _parse(Channel, data[body:end])
-                        walk.channels.setdefault(c.id, c)
-                    pos = end
-                    continue
-                except _Damage as exc:
-                    why = str(exc)
-            elif op in _OPS_SKIPPED:
-                pos = end
-                continue
+    return rec[2]
+
+
+def _take_record(data, pos: int, walk: _Walk) -> int | str | None:
+    """The record at ``pos`` into ``walk``: the next record's offset, None at the data's end, or why it
+    is damaged (the caller resyncs at the next chunk that checks)."""
+    rec = _record(data, pos)
+    if rec is None:
+        return ("a record cut off at the end of the file" if pos + 9 > len(data) else
+                "a record longer than the rest of the file (a damaged length, or cut off)")
+    op, body, end = rec
+    if op in (_OP_DATA_END, _OP_FOOTER) and (op != _OP_DATA_END or end - body == 4):
+        walk.data_end = op == _OP_DATA_END
+        return None
+    if op == _OP_CHUNK:
+        try:
+            walk.chunks.append(_check_chunk(data, pos, body, end, walk))
+            return end
+        except _Damage as exc:
+            walk.dropped_messages += _indexed_messages(data, end)[0]
+            return str(exc)
+    if op in (_OP_SCHEMA, _OP_CHANNEL):  # outside chunks (other writers)
+        try:
+            if op == _OP_SCHEMA:
+                schema = _parse(Schema, data[body:end])
+                walk.schemas.setdefault(schema.id, schema)
             else:
-                why = f"an unknown record (opcode 0x{op:02x})"
-        found = _next_chunk(data, pos + 1, walk)
-        resumed = found[0] if found else len(data)
-        walk.dropped.append(f"at offset {pos} ({resumed - pos} bytes): {why}")
-        if found is None:
-            return walk
-        walk.chunks.append(found[1])
-        pos = found[1].end
-    return walk
+                channel = _parse(Channel, data[body:end])
+                walk.channels.setdefault(channel.id, channel)
+            return end
+        except _Damage as exc:
+            return str(exc)
+    if op == _OP_MESSAGE_INDEX or op in _OPS_SKIPPED:  # an index of the chunk before: the writer indexes anew
+        return end
+    return f"an unknown record (opcode 0x{op:02x})"
 
 
 def _summary_records(data, walk: _Walk) -> None:

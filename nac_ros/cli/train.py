@@ -232,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"advice: {line}")
     if data.track_description is None:
         return fail(PROG, f"{args.bag[0]}: no {topics.track} message: the track to fine-tune on is unknown")
+    return _train(args, method, data, recording, sys.argv if argv is None else [PROG, *argv])
+
+
+def _train(args: argparse.Namespace, method: str, data: DemoDataset, recording: Recording, argv: list[str]) -> int:
+    """Build the sims and the learner, fine-tune, evaluate, write the results: the exit status."""
     from nac_ros.experiments import training  # torch and PyBullet, now that the arguments and bags are good
 
     kind = training.reward_kind(data, args.reward)
@@ -248,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             data = drop_flagged(args, data, env)
         except ValueError as exc:  # inspect.InspectError: a --flagged-by policy that cannot score the bag
             return fail(PROG, str(exc))
-    command = {"argv": sys.argv if argv is None else [PROG, *argv], "bags": [str(b) for b in args.bag]}
+    command = {"argv": argv, "bags": [str(b) for b in args.bag]}
     try:
         learner, demos = training.start_learner(args.out, cfg, data, env, from_scratch=args.from_scratch,
                                                 command=command)

@@ -252,84 +252,113 @@ def build_grid(preset: ReproPreset, experiments: tuple[str, ...] = EXPERIMENTS, 
     if unknown:
         raise ValueError(f"unknown experiments {sorted(unknown)}; choose from {', '.join(EXPERIMENTS + STUDIES)}")
     n_study_seeds = preset.study_seeds if seeds is None else len(seeds)  # --seeds N: N of them, from 100 on
-    seeds = list(range(preset.seeds)) if seeds is None else list(seeds)
-    bags: dict[str, BagSpec] = {}
-
-    def add_bag(spec: BagSpec) -> str:
-        bags.setdefault(spec.name, spec)
-        return spec.name
-
-    def bag(kind: str, n: int, corrupt: float = 0.0, style: str = "expert", seed: int = 0) -> str:
-        name = f"{kind}_{n}" if seed == 0 else f"{kind}_{n}_d{seed}"
-        spec = BagSpec(name, corrupt=corrupt, style=style, transitions=n, time_limit=preset.time_limit, seed=seed)
-        bags.setdefault(spec.name, spec)
-        return spec.name
-
-    def cells(bag_name: str, names: tuple[str, ...], scratch: tuple[str, ...] = (), reward: str = "bag") -> list[Cell]:
-        base = Cell("nac", bag_name, 0, preset.obs, reward=reward, train_preset=preset.train_preset,
-                    pretrain_updates=preset.pretrain_updates, online_steps=preset.online_steps,
-                    eval_interval=preset.eval_interval, eval_episodes=preset.eval_episodes)
-        out = [replace(base, method=m, seed=s, online_steps=0 if m in PEER_METHODS else base.online_steps)
-               for m in names for s in seeds]
-        out += [replace(base, method=m, seed=s, from_scratch=True, pretrain_updates=0) for m in scratch for s in seeds]
-        return [c for c in out if methods is None or c.label in methods or c.method in methods]
-
-    n = preset.demo_transitions
-    peer = PEER_METHODS if peers and preset.obs == "state" else ()
+    build = _Builder(preset, list(range(preset.seeds)) if seeds is None else list(seeds), methods, n_study_seeds,
+                     PEER_METHODS if peers and preset.obs == "state" else ())
     out: list[Experiment] = []
     for name in experiments:
-        if name == "baselines":
-            e = Experiment(name, "(1) Can NAC benefit from both demonstrations and rewards? (paper Fig. 3)",
-                           [Condition("expert demonstrations", cells(bag("expert", n), DEMO_METHODS + peer, SCRATCH_METHODS))])
-        elif name == "imperfect":
-            e = Experiment(name, "(2) Is NAC robust to ill-behaved demonstrations? (paper Fig. 5 left, appendix)",
-                           [Condition(_percent(p), cells(bag("expert", n) if p == 0 else bag(f"p{round(p * 100)}", n, p),
-                                                         SUPERVISED_COMPARISON + peer)) for p in IMPERFECT_LEVELS])
-        elif name == "amount":
-            e = Experiment(name, "(3) Can NAC learn with a limited amount of demonstrations? (Fig. 5 right, appendix)",
-                           [Condition(f"{a} transitions", cells(bag("expert", a), SUPERVISED_COMPARISON))
-                            for a in preset.amounts])
-        elif name == "reward":
-            e = Experiment(name, "Is NAC robust to a less informative reward, speed^2? (paper Fig. 6)",
-                           [Condition("speed^2 reward", cells(bag("expert", n), WIDE_COMPARISON, reward="speed2"))])
-        elif name == "human":
-            e = Experiment(name, "Diverse human-like demonstrations (paper Fig. 4 right)",
-                           [Condition("human-like demonstrations", cells(bag("human", n, style="human-like"),
-                                                                         WIDE_COMPARISON))])
+        if name in STUDIES:
+            e = _driving(name, build, peers)
         elif name == "estimators":
-            study_seeds = [ESTIMATOR_SEED_BASE + i for i in range(n_study_seeds)]
-
-            def study(p: float) -> list[Cell]:
-                b = bag("expert", n, seed=1) if p == 0 else bag(f"p{round(p * 100)}", n, p, seed=1)
-                base = Cell("nac", b, 0, preset.obs, train_preset=preset.train_preset,
-                            pretrain_updates=preset.pretrain_updates, online_steps=0, eval_interval=0,
-                            eval_episodes=preset.eval_episodes)
-                out = [replace(base, method=m, variant=v, overrides=o, seed=s)
-                       for v, (m, o) in ESTIMATOR_VARIANTS.items() for s in study_seeds]
-                return [c for c in out if methods is None or c.label in methods or c.variant in methods]
-
-            e = Experiment(name, "Which V̂ and target make NAC learn from demonstrations? (the estimator study, "
-                                 "docs/LEARNING.md; after the demonstrations, held-out demonstrations and seeds)",
-                           [Condition(_percent(p), study(p)) for p in ESTIMATOR_LEVELS])
-        elif name in STUDIES:
-            e = _driving(name, preset, methods, add_bag, peers)
-        else:  # minecraft
-            e = Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4, on generated maps)",
-                           gridworld=GridworldCell(preset.gridworld_seeds, preset.gridworld_maps,
-                                                   preset.gridworld_map_seed))
+            e = build.estimators()
+        else:
+            e = build.paper(name)
         if conditions is not None:
             e.conditions = [c for c in e.conditions if c.name in conditions]
         e.conditions = [c for c in e.conditions if c.cells]
         if e.conditions or (e.gridworld is not None and (methods is None and conditions is None)):
             out.append(e)
     used = {c.bag for e in out for c in e.cells}
-    return Grid(preset, {k: v for k, v in bags.items() if k in used}, out)
+    return Grid(preset, {k: v for k, v in build.bags.items() if k in used}, out)
 
 
-def _driving(name: str, preset: ReproPreset, methods: tuple[str, ...] | None, add_bag, peers: bool) -> Experiment:
+@dataclass
+class _Builder:
+    """The bags and cells of one :func:`build_grid` call: each bag once, each cell filtered by ``methods``."""
+
+    preset: ReproPreset
+    seeds: list[int]
+    methods: tuple[str, ...] | None
+    n_study_seeds: int
+    peer: tuple[str, ...]
+    bags: dict[str, BagSpec] = field(default_factory=dict)
+
+    def add_bag(self, spec: BagSpec) -> str:
+        self.bags.setdefault(spec.name, spec)
+        return spec.name
+
+    def bag(self, kind: str, n: int, corrupt: float = 0.0, style: str = "expert", seed: int = 0) -> str:
+        name = f"{kind}_{n}" if seed == 0 else f"{kind}_{n}_d{seed}"
+        return self.add_bag(BagSpec(name, corrupt=corrupt, style=style, transitions=n,
+                                    time_limit=self.preset.time_limit, seed=seed))
+
+    def base(self, bag_name: str, reward: str = "bag", online_steps: int | None = None,
+             eval_interval: int | None = None) -> Cell:
+        p = self.preset
+        return Cell("nac", bag_name, 0, p.obs, reward=reward, train_preset=p.train_preset,
+                    pretrain_updates=p.pretrain_updates,
+                    online_steps=p.online_steps if online_steps is None else online_steps,
+                    eval_interval=p.eval_interval if eval_interval is None else eval_interval,
+                    eval_episodes=p.eval_episodes)
+
+    def cells(self, bag_name: str, names: tuple[str, ...], scratch: tuple[str, ...] = (),
+              reward: str = "bag") -> list[Cell]:
+        base = self.base(bag_name, reward)
+        out = [replace(base, method=m, seed=s, online_steps=0 if m in PEER_METHODS else base.online_steps)
+               for m in names for s in self.seeds]
+        out += [replace(base, method=m, seed=s, from_scratch=True, pretrain_updates=0)
+                for m in scratch for s in self.seeds]
+        return [c for c in out if self.methods is None or c.label in self.methods or c.method in self.methods]
+
+    def paper(self, name: str) -> Experiment:
+        """One of the paper's experiments (sec. 5) by name."""
+        n, peer, bag, cells = self.preset.demo_transitions, self.peer, self.bag, self.cells
+        if name == "baselines":
+            return Experiment(name, "(1) Can NAC benefit from both demonstrations and rewards? (paper Fig. 3)",
+                              [Condition("expert demonstrations",
+                                         cells(bag("expert", n), DEMO_METHODS + peer, SCRATCH_METHODS))])
+        if name == "imperfect":
+            return Experiment(name, "(2) Is NAC robust to ill-behaved demonstrations? (paper Fig. 5 left, appendix)",
+                              [Condition(_percent(p), cells(bag("expert", n) if p == 0 else
+                                                            bag(f"p{round(p * 100)}", n, p),
+                                                            SUPERVISED_COMPARISON + peer)) for p in IMPERFECT_LEVELS])
+        if name == "amount":
+            return Experiment(name, "(3) Can NAC learn with a limited amount of demonstrations? (Fig. 5 right, "
+                                    "appendix)",
+                              [Condition(f"{a} transitions", cells(bag("expert", a), SUPERVISED_COMPARISON))
+                               for a in self.preset.amounts])
+        if name == "reward":
+            return Experiment(name, "Is NAC robust to a less informative reward, speed^2? (paper Fig. 6)",
+                              [Condition("speed^2 reward", cells(bag("expert", n), WIDE_COMPARISON, reward="speed2"))])
+        if name == "human":
+            return Experiment(name, "Diverse human-like demonstrations (paper Fig. 4 right)",
+                              [Condition("human-like demonstrations",
+                                         cells(bag("human", n, style="human-like"), WIDE_COMPARISON))])
+        p = self.preset  # minecraft
+        return Experiment(name, "Does NAC leave a sub-optimal demonstrated path? (paper sec. 5.4, on generated maps)",
+                          gridworld=GridworldCell(p.gridworld_seeds, p.gridworld_maps, p.gridworld_map_seed))
+
+    def estimators(self) -> Experiment:
+        """The estimator study: every :data:`ESTIMATOR_VARIANTS` after the demonstrations, on held-out seeds."""
+        n = self.preset.demo_transitions
+        study_seeds = [ESTIMATOR_SEED_BASE + i for i in range(self.n_study_seeds)]
+
+        def study(p: float) -> list[Cell]:
+            b = self.bag("expert", n, seed=1) if p == 0 else self.bag(f"p{round(p * 100)}", n, p, seed=1)
+            base = self.base(b, online_steps=0, eval_interval=0)
+            out = [replace(base, method=m, variant=v, overrides=o, seed=s)
+                   for v, (m, o) in ESTIMATOR_VARIANTS.items() for s in study_seeds]
+            return [c for c in out if self.methods is None or c.label in self.methods or c.variant in self.methods]
+
+        return Experiment("estimators", "Which V̂ and target make NAC learn from demonstrations? (the estimator "
+                                        "study, docs/LEARNING.md; after the demonstrations, held-out demonstrations "
+                                        "and seeds)",
+                          [Condition(_percent(p), study(p)) for p in ESTIMATOR_LEVELS])
+
+
+def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
     """The driving study's choice grid (``driving``) or its held-out judgement (``driving_judge``): one
     condition per bag, its cells every variant x seed (docs/LEARNING.md, "The driving study")."""
-    judge = name == "driving_judge"
+    judge, preset, methods = name == "driving_judge", build.preset, build.methods
     seed, track = (7, 3) if judge else (1, 0)
     n, limit = preset.demo_transitions, preset.time_limit
     specs = {"expert": BagSpec(f"drv_expert_d{seed}_t{track}", 0.0, transitions=n, time_limit=limit, seed=seed,
@@ -345,9 +374,7 @@ def _driving(name: str, preset: ReproPreset, methods: tuple[str, ...] | None, ad
     seeds = DRIVING_JUDGE_SEEDS if judge else DRIVING_CHOICE_SEEDS
     conditions = []
     for label, spec in specs.items():
-        base = Cell("nac", add_bag(spec), 0, preset.obs, train_preset=preset.train_preset,
-                    pretrain_updates=preset.pretrain_updates, online_steps=preset.online_steps,
-                    eval_interval=preset.eval_interval, eval_episodes=preset.eval_episodes)
+        base = build.base(build.add_bag(spec))
         cells = [replace(base, method=m, variant=v, overrides=o, seed=s) for v, (m, o) in variants.items() for s in seeds]
         if judge and peers and preset.obs == "state":
             cells += [replace(base, method="d3rlpy_cql", seed=s, online_steps=0) for s in seeds]

@@ -347,7 +347,6 @@ class Learner:
         checkpoint are not in it (fewer than ``VECTOR_FLUSH_STEPS`` per env)."""
         cfg = self.cfg
         n = venv.num_envs
-        stackers = [FrameStacker(self.frame_stack) for _ in range(n)]
         t0, s0 = time.perf_counter(), self.env_steps
         last_ckpt = self.env_steps
 
@@ -358,13 +357,10 @@ class Learner:
                 self.episodes_started += int(m)
             return seeds
 
-        all_envs = np.ones(n, dtype=bool)
-        obs, _ = venv.reset(seed=new_seeds(all_envs))
-        pieces = [{"obs": [obs[i]], "act": [], "rew": [], "mu": []} for i in range(n)]
-        states = np.stack([stackers[i].reset(obs[i]) for i in range(n)])
-        returns, lengths = np.zeros(n), np.zeros(n, dtype=np.int64)
+        obs, _ = venv.reset(seed=new_seeds(np.ones(n, dtype=bool)))
+        run = _RunningEpisodes(self.frame_stack, obs)
         while self.env_steps < cfg.online_steps:
-            actions, mus = self.act_batch(states)
+            actions, mus = self.act_batch(run.states)
             venv.step_async(actions)
             self._learn(n, demos, n_demo, bar)  # while the environments step
             obs, rewards, terminated, truncated, infos = venv.step_wait()
@@ -373,30 +369,20 @@ class Learner:
             bar.update(n)
             done = np.logical_or(terminated, truncated)
             for i in range(n):
-                piece = pieces[i]
-                piece["obs"].append(obs[i])
-                piece["act"].append(int(actions[i]))
-                piece["rew"].append(float(rewards[i]))
-                piece["mu"].append(float(mus[i]))
-                returns[i] += float(rewards[i])
-                lengths[i] += 1
+                piece = run.record(i, obs[i], int(actions[i]), float(rewards[i]), float(mus[i]))
                 if done[i]:
                     self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], bool(terminated[i]),
                                             bool(truncated[i]), piece["mu"])
-                    self._log_episode(float(returns[i]), int(lengths[i]), {}, bool(terminated[i]))
-                    returns[i], lengths[i] = 0.0, 0
-                elif len(piece["act"]) >= self.VECTOR_FLUSH_STEPS:
-                    self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], False, False, piece["mu"])
-                    pieces[i] = {"obs": [obs[i]], "act": [], "rew": [], "mu": []}
-                    states[i] = stackers[i].step(obs[i])
+                    self._log_episode(float(run.returns[i]), int(run.lengths[i]), {}, bool(terminated[i]))
                     continue
-                else:
-                    states[i] = stackers[i].step(obs[i])
+                if len(piece["act"]) >= self.VECTOR_FLUSH_STEPS:
+                    self.replay.add_episode(piece["obs"], piece["act"], piece["rew"], False, False, piece["mu"])
+                    run.pieces[i] = _new_piece(obs[i])
+                run.states[i] = run.stackers[i].step(obs[i])
             if done.any():
                 reset_obs, _ = venv.reset(seed=new_seeds(done), options={"reset_mask": done})
                 for i in np.flatnonzero(done):
-                    pieces[i] = {"obs": [reset_obs[i]], "act": [], "rew": [], "mu": []}
-                    states[i] = stackers[i].reset(reset_obs[i])
+                    run.restart(i, reset_obs[i])
             self._after_env_steps(before, eval_env, t0, s0, bar)
             if cfg.checkpoint_interval and self.env_steps - last_ckpt >= cfg.checkpoint_interval:
                 self.save_checkpoint()
@@ -507,3 +493,33 @@ class Learner:
 
     def close(self) -> None:
         self.logger.close()
+
+
+def _new_piece(obs) -> dict[str, list]:
+    return {"obs": [obs], "act": [], "rew": [], "mu": []}
+
+
+class _RunningEpisodes:
+    """Each vector env's running episode: the piece not yet in the replay, its frame stack, return, length."""
+
+    def __init__(self, frame_stack: int, obs: np.ndarray):
+        n = len(obs)
+        self.stackers = [FrameStacker(frame_stack) for _ in range(n)]
+        self.pieces = [_new_piece(obs[i]) for i in range(n)]
+        self.states = np.stack([self.stackers[i].reset(obs[i]) for i in range(n)])
+        self.returns, self.lengths = np.zeros(n), np.zeros(n, dtype=np.int64)
+
+    def record(self, i: int, obs, action: int, reward: float, mu: float) -> dict[str, list]:
+        piece = self.pieces[i]
+        piece["obs"].append(obs)
+        piece["act"].append(action)
+        piece["rew"].append(reward)
+        piece["mu"].append(mu)
+        self.returns[i] += reward
+        self.lengths[i] += 1
+        return piece
+
+    def restart(self, i: int, reset_obs) -> None:
+        self.pieces[i] = _new_piece(reset_obs)
+        self.states[i] = self.stackers[i].reset(reset_obs)
+        self.returns[i], self.lengths[i] = 0.0, 0

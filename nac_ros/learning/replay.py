@@ -217,6 +217,40 @@ class ReplayBuffer:
     def _add_episode(self, observations, actions, rewards, terminated: bool, truncated: bool, behaviour_probs,
                      obs_in_place: bool) -> None:
         """:meth:`add_episode`; ``obs_in_place``: the observations already are the slots' rows (adopted)."""
+        obs, act, rew, mu = self._checked_episode(observations, actions, rewards, behaviour_probs)
+        num_slots = obs.shape[0]
+        self._check_demo_room(num_slots - int(self._open_without_step()))
+        self.start_episode(obs[0])  # closes an open episode, writes the reset observation
+        start = self._next_pos - 1
+        t = act.shape[0]
+        # Only the newest `capacity` slots survive an episode longer than the ring.
+        first_kept = max(0, num_slots - self.capacity)
+        pos = start + np.arange(first_kept, num_slots)
+        slots = pos % self.capacity
+        self._num_steps -= int(self._has_step[slots].sum())
+        if not obs_in_place:
+            self._obs[slots] = obs[first_kept:]
+        self._episode_start[slots] = start
+        step_idx = np.arange(first_kept, t)
+        step_slots = slots[:-1]
+        self._action[step_slots] = act[step_idx]
+        self._reward[step_slots] = rew[step_idx]
+        self._behaviour_prob[step_slots] = mu[step_idx]
+        self._terminated[step_slots] = False
+        self._truncated[step_slots] = False
+        self._has_step[step_slots] = True
+        last = slots[-1]
+        self._has_step[last] = False
+        self._behaviour_prob[last] = np.nan
+        self._terminated[last] = self._truncated[last] = False
+        self._terminated[step_slots[-1]] = bool(terminated)
+        self._truncated[step_slots[-1]] = bool(truncated)
+        self._num_steps += len(step_slots)
+        self._next_pos = start + num_slots
+        self._episode_open = False
+
+    def _checked_episode(self, observations, actions, rewards, behaviour_probs):
+        """An episode's arrays in the buffer's dtypes, or a ValueError naming what is wrong."""
         obs = np.asarray(observations)
         if obs.shape[1:] != self.obs_shape:
             raise ValueError(f"observations must have shape (T+1, {', '.join(map(str, self.obs_shape))}) "
@@ -250,36 +284,7 @@ class ReplayBuffer:
             if not np.all(ok):
                 raise ValueError("behaviour_probs must be in (0, 1] or NaN")
             mu = np.where(mu > 0, np.maximum(mu, _MIN_PROB), mu)
-        num_slots = obs.shape[0]
-        self._check_demo_room(num_slots - int(self._open_without_step()))
-        self.start_episode(obs[0])  # closes an open episode, writes the reset observation
-        start = self._next_pos - 1
-        t = act.shape[0]
-        # Only the newest `capacity` slots survive an episode longer than the ring.
-        first_kept = max(0, num_slots - self.capacity)
-        pos = start + np.arange(first_kept, num_slots)
-        slots = pos % self.capacity
-        self._num_steps -= int(self._has_step[slots].sum())
-        if not obs_in_place:
-            self._obs[slots] = obs[first_kept:]
-        self._episode_start[slots] = start
-        step_idx = np.arange(first_kept, t)
-        step_slots = slots[:-1]
-        self._action[step_slots] = act[step_idx]
-        self._reward[step_slots] = rew[step_idx]
-        self._behaviour_prob[step_slots] = mu[step_idx]
-        self._terminated[step_slots] = False
-        self._truncated[step_slots] = False
-        self._has_step[step_slots] = True
-        last = slots[-1]
-        self._has_step[last] = False
-        self._behaviour_prob[last] = np.nan
-        self._terminated[last] = self._truncated[last] = False
-        self._terminated[step_slots[-1]] = bool(terminated)
-        self._truncated[step_slots[-1]] = bool(truncated)
-        self._num_steps += len(step_slots)
-        self._next_pos = start + num_slots
-        self._episode_open = False
+        return obs, act, rew, mu
 
     def _open_without_step(self) -> bool:
         last = self._next_pos - 1

@@ -163,14 +163,9 @@ def run_node(
     previous = {sig: signal.signal(sig, lambda signum, _frame: stop_signals.append(signum))
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     stop_with_launcher()
-    try:
-        rclpy.init(args=ros_args_with_defaults(argv, param_defaults or {}))
-    except (RCLError, UnknownROSArgsError) as exc:  # e.g. a malformed `--ros-args -p name:=value`
-        print(f"error: bad ROS arguments: {exc} (see --help)", file=sys.stderr)
-        return 2
-    if stop_signals:  # stopped before rclpy's handlers were in place: nothing started, nothing to clean
-        rclpy.try_shutdown()
-        return 0
+    failed = _init_rclpy(argv, param_defaults or {}, stop_signals)
+    if failed is not None:
+        return failed
     node: Node | None = None
     try:
         try:
@@ -187,18 +182,34 @@ def run_node(
         if not stop_signals and (node is None or node.context.ok()):
             raise
     finally:
-        # rclpy's signal thread shuts the contexts down and triggers the executors' guard conditions; the
-        # spin above can end (on the noted signal) before that thread is done, and the teardown below
-        # frees what it touches. Uninstalling rclpy's handlers joins the thread first (a likely cause of
-        # sim_node exiting -11 once on an ordinary SIGINT, on a loaded machine). Python's handler stays: a
-        # second Ctrl-C is still only noted.
-        uninstall_signal_handlers()
-        if node is not None:
-            if on_shutdown is not None:
-                on_shutdown(node)  # a second Ctrl-C is only noted: it cannot cut a bag's close short
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        _tear_down(node, on_shutdown, previous)
     # A node that stopped itself on an error (recorder_node on a full disk) sets exit_status.
     return int(getattr(node, "exit_status", 0))
+
+
+def _init_rclpy(argv: list[str], param_defaults: dict[str, str], stop_signals: list[int]) -> int | None:
+    """rclpy.init with our parameter defaults; an exit status where the node must not start, else None."""
+    try:
+        rclpy.init(args=ros_args_with_defaults(argv, param_defaults))
+    except (RCLError, UnknownROSArgsError) as exc:  # e.g. a malformed `--ros-args -p name:=value`
+        print(f"error: bad ROS arguments: {exc} (see --help)", file=sys.stderr)
+        return 2
+    if stop_signals:  # stopped before rclpy's handlers were in place: nothing started, nothing to clean
+        rclpy.try_shutdown()
+        return 0
+    return None
+
+
+def _tear_down(node: Node | None, on_shutdown: Callable[[Node], None] | None, previous: dict) -> None:
+    """rclpy's signal thread shuts the contexts down and triggers the executors' guard conditions; the spin
+    can end (on the noted signal) before that thread is done, and the teardown frees what it touches.
+    Uninstalling rclpy's handlers joins the thread first (a likely cause of sim_node exiting -11 once on an
+    ordinary SIGINT, on a loaded machine). Python's handler stays: a second Ctrl-C is still only noted."""
+    uninstall_signal_handlers()
+    if node is not None:
+        if on_shutdown is not None:
+            on_shutdown(node)  # a second Ctrl-C is only noted: it cannot cut a bag's close short
+        node.destroy_node()
+    rclpy.try_shutdown()
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
