@@ -106,7 +106,7 @@ lint: venv
 # The edit-test loop: lint, then every test that needs no live ROS graph, browser or long training
 # (markers in setup.cfg, found by test/conftest.py), on every core. make test stays the whole suite.
 test-fast: venv lint
-	$(BIN)/python -m pytest -q -n auto -m "not graph and not browser and not slow" test
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup -m "not graph and not browser and not slow" test
 
 bench: venv
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

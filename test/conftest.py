@@ -1,7 +1,9 @@
 """Fixtures shared by the test modules."""
+import functools
 import os
 import shutil
 import warnings
+from pathlib import Path
 
 import pytest
 
@@ -82,19 +84,26 @@ GRAPH_CALLS = ("start_node(", "start_loop(", "nac_ros.cli.loop", '"nac-loop"', "
 BROWSER_CALLS = ("chromium", "playwright", "open_page(")
 
 
+@functools.cache
+def _source(obj) -> str:
+    """``obj``'s source without its docstring; once per function (inspect.getsource tokenizes the file: seconds
+    over a whole collection, on every xdist worker)."""
+    import inspect
+
+    try:
+        text = inspect.getsource(obj)
+    except (OSError, TypeError):
+        return ""
+    doc = inspect.getdoc(obj) or ""
+    return text.replace(doc, "") if doc else text
+
+
 def _code_of(item) -> str:
     """The source a test runs: its function, its fixtures (transitively) and the module functions it calls."""
     import inspect
     import re
 
-    def source(obj) -> str:
-        try:
-            text = inspect.getsource(obj)
-        except (OSError, TypeError):
-            return ""
-        doc = inspect.getdoc(obj) or ""
-        return text.replace(doc, "") if doc else text
-
+    source = _source
     text = source(item.function)
     for defs in getattr(item, "_fixtureinfo", None).name2fixturedefs.values() if hasattr(item, "_fixtureinfo") else ():
         for fixturedef in defs:
@@ -116,3 +125,31 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.browser)
         if any(call in code for call in GRAPH_CALLS):
             item.add_marker(pytest.mark.graph)
+
+
+# --- runs shared by test_hostile_runs and test_train_cli (one xdist group, so made once) --------------------
+@pytest.fixture(scope="session")
+def small_bag(tmp_path_factory):
+    """A nac-demos bag of 150 transitions, clean and 30 % imperfect episodes."""
+    from nac_ros.bags.demos import DemoConfig, record_demonstrations
+
+    path = tmp_path_factory.mktemp("bags") / "mixed"
+    record_demonstrations(path, DemoConfig(transitions=150, corrupt=(0.0, 0.3), seed=1, time_limit=60), progress=False)
+    return path
+
+
+@pytest.fixture(scope="session")
+def finetuned_run(tmp_path_factory, small_bag):
+    """A finished short nac-train run with an online replay (its checkpoint names the replay file); tests
+    copy it before they break it."""
+    import subprocess
+    import sys
+
+    run = tmp_path_factory.mktemp("finetuned") / "run"
+    out = subprocess.run([sys.executable, "-m", "nac_ros.cli.train", "--bag", str(small_bag), "--obs", "state",
+                          "--pretrain-steps", "20", "--online-steps", "30", "--eval-episodes", "1", "--out", str(run),
+                          "--no-progress"], capture_output=True, text=True, timeout=600,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert len(list(run.glob("replay-*.npz"))) == 1
+    return run

@@ -74,6 +74,7 @@ def test_config_selects_them_and_refuses_a_shift_of_state_vectors():
         LearnerConfig(augment="crop")
 
 
+@pytest.mark.slow  # trains and exports: the full suite
 def test_the_small_encoder_trains_with_shifts_drives_as_a_policy_and_exports(tmp_path):
     """nac-train's learner on pixel demonstrations with network=cnn_small and augment=shift; the
     policy.pt it writes acts through Policy and exports to ONNX with the same Q values."""

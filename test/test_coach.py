@@ -165,6 +165,7 @@ def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, forward_
     assert f"the person drove {person_read} of" in train.stdout and "only the person's steps are" in train.stdout
 
 
+@pytest.mark.slow  # seconds of simulated driving: the full suite
 def test_the_scripted_coach_takes_over_before_a_crash_and_hands_back(tmp_path, forward_policy):
     """nac-demos --driver coach: the policy floors it; the person-like coach takes over before it hits
     something and hands back once the car is safe, and the bag says who drove each step."""

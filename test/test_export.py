@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+# one xdist worker runs the module (make test-fast --dist loadgroup): its costly fixtures are made once
+pytestmark = pytest.mark.xdist_group("export")
+
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / "bags" / "demo_mixed"
 TOL = 1e-5
@@ -119,6 +122,7 @@ def test_exported_network_runs_without_nac_ros_and_equals_torch(policy_and_input
     assert json.loads(run.stdout)["actions"][0] == "left+accelerate"
 
 
+@pytest.mark.slow  # trains two policies and exports them: the full suite
 def test_spec_declares_what_goes_in_and_comes_out(policy_and_inputs):
     mode, checkpoint, _, inputs = policy_and_inputs
     spec = json.loads(checkpoint.with_name("policy.onnx.json").read_text())
@@ -140,6 +144,7 @@ def test_spec_declares_what_goes_in_and_comes_out(policy_and_inputs):
         assert obs["state_dim"] == inputs.shape[1] == len(obs["fields"])
 
 
+@pytest.mark.slow  # trains two policies and exports them: the full suite
 def test_onnx_policy_acts_as_the_torch_policy(policy_and_inputs):
     """load_onnx_policy (what policy_node uses): greedy and sampled actions equal the torch Policy's."""
     from nac_ros.learning.export import load_onnx_policy
@@ -170,6 +175,7 @@ def test_policy_node_drives_with_the_onnx_file(policy_and_inputs, tmp_path):
     assert got["actions"].tolist() == replay_actions(checkpoint, frames)
 
 
+@pytest.mark.slow  # trains two policies and exports them: the full suite
 def test_bad_inputs_are_one_clear_line(policy_and_inputs, tmp_path):
     from rosgraph import ros_env, start_node
 

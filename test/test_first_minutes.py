@@ -158,6 +158,7 @@ def assert_gone(nodes: list[int], when: str) -> None:
     assert not left, f"nodes still running {when}: {left}"
 
 
+@pytest.mark.slow  # a nac-train run: the full suite
 def test_every_evaluation_prints_a_line_when_it_happens(tmp_path):
     """nac-train as the README runs it (progress bars on): each greedy evaluation is a line of its own with
     its interval, crash share and episode length, not only the bar's ``eval_return=``."""

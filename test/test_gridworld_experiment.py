@@ -98,6 +98,7 @@ def test_cli_writes_table_png_and_configs(tmp_path, capsys, short_pretraining):
     assert data["max_steps"] == 20 and data["config"]["nac"]["alpha"] == pytest.approx(gridworld_alpha(12))
 
 
+@pytest.mark.slow  # an experiment run: the full suite
 def test_cli_generates_maps_and_counts_switches(tmp_path, capsys, short_pretraining):
     assert cli.main(["--generate", "3", "--seed", "5", "--maps-only", "--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in (tmp_path / "maps").iterdir()) == ["gen5_000.txt", "gen5_001.txt", "gen5_002.txt"]
@@ -122,6 +123,7 @@ def test_cli_generates_maps_and_counts_switches(tmp_path, capsys, short_pretrain
     assert "| NAC switches | " in section and "Wilson" in section and "| gen5_001.txt | " in section
 
 
+@pytest.mark.slow  # an experiment run: the full suite
 def test_phase_diagram_reads_routes_during_fine_tuning(tmp_path, short_pretraining):
     grid = G.default_map()
     rows = X.phase_diagram([("minecraft.txt", grid)], [0.6], [1.0], [60, 120], [0])

@@ -16,13 +16,15 @@ import numpy as np
 import pytest
 import torch
 
-from nac_ros.bags.demos import DemoConfig, record_demonstrations
 from nac_ros.learning.checkpoint import CheckpointError, load_checkpoint
 from nac_ros.learning.export import ExportError, build_spec, load_spec, spec_path
 from nac_ros.learning.online import start_run
 from nac_ros.learning.policy import ObservationSpec
 from nac_ros.learning.replay import ReplayBuffer
 from rosgraph import ROOT, ros_env, start_node
+
+# one xdist worker runs the module (make test-fast --dist loadgroup): its costly fixtures are made once
+pytestmark = pytest.mark.xdist_group("trained_runs")
 
 
 def cli(module: str, *args, timeout=300) -> subprocess.CompletedProcess:
@@ -32,24 +34,6 @@ def cli(module: str, *args, timeout=300) -> subprocess.CompletedProcess:
 
 def error_lines(out: str) -> list[str]:
     return [line for line in out.splitlines() if line.strip() and not line.startswith("pybullet build")]
-
-
-@pytest.fixture(scope="module")
-def small_bag(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bags") / "mixed"
-    record_demonstrations(path, DemoConfig(transitions=150, corrupt=(0.0, 0.3), seed=1, time_limit=60), progress=False)
-    return path
-
-
-@pytest.fixture(scope="module")
-def finetuned_run(tmp_path_factory, small_bag):
-    """A finished short nac-train run with an online replay (its checkpoint names the replay file)."""
-    run = tmp_path_factory.mktemp("finetuned") / "run"
-    out = cli("train", "--bag", small_bag, "--obs", "state", "--pretrain-steps", "20", "--online-steps", "30",
-              "--eval-episodes", "1", "--out", run, "--no-progress")
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert len(list(run.glob("replay-*.npz"))) == 1
-    return run
 
 
 @pytest.fixture

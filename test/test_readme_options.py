@@ -18,6 +18,7 @@ from rosbags.rosbag2 import Reader, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from nac_ros.bags.demos import DemoConfig, record_demonstrations
+from nac_ros.bags.reader import read_bags
 from rosgraph import ROOT, log_has, ros_env, start_node, stop, tmux, wait_for
 from sim import actions
 
@@ -122,13 +123,11 @@ def test_train_topic_options_read_a_bag_recorded_under_other_names(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.run([*base, *flags, "--out", str(run)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    ref = subprocess.run([sys.executable, "-m", "nac_ros.cli.train", "--bag", str(bag), "--obs", "state",
-                          "--pretrain-steps", "20", "--online-steps", "0", "--eval-episodes", "1", "--no-progress",
-                          "--out", str(tmp_path / "ref")], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert ref.returncode == 0, ref.stderr[-3000:]
+    original = read_bags([bag], obs="state")  # the bag under its own names, read as nac-train reads it
     a = json.loads((run / "results.json").read_text())["demonstrations"]
-    b = json.loads((tmp_path / "ref" / "results.json").read_text())["demonstrations"]
-    assert a == b and a["transitions"] >= 40  # the same data, read under the other names
+    assert (a["episodes"], a["transitions"]) == (len(original.returns), original.transitions)
+    assert a["mean_return"] == pytest.approx(float(np.mean(original.returns)))
+    assert a["transitions"] >= 40  # the same data, read under the other names
 
 
 WATCH_STEPS = """

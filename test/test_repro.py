@@ -16,6 +16,9 @@ from nac_ros.experiments.grid import ESTIMATOR_LEVELS, ESTIMATOR_VARIANTS, EXPER
 from nac_ros.experiments.report import mean_ci, mean_std_curve, t95
 from rosgraph import ROOT
 
+# one xdist worker runs the module (make test-fast --dist loadgroup): its costly fixtures are made once
+pytestmark = pytest.mark.xdist_group("repro")
+
 TINY = ["--pretrain-steps", "150", "--online-steps", "120", "--demo-transitions", "120", "--eval-interval", "60",
         "--eval-episodes", "1"]
 
@@ -82,6 +85,17 @@ def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("repro") / "serial"
     args = ["--preset", "quick", "--out", out, "--experiments", "baselines", "--methods", "nac,dqn (no demos)",
             "--seeds", "1", "--jobs", "1", *TINY]
+    res = nac_repro(*args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out, args, res
+
+
+@pytest.fixture(scope="module")
+def nac_run(tmp_path_factory):
+    """The fast tier's run: the bag and one NAC cell (tiny_run's second cell costs ~10 s more)."""
+    out = tmp_path_factory.mktemp("repro") / "nac"
+    args = ["--preset", "quick", "--out", out, "--experiments", "baselines", "--methods", "nac", "--seeds", "1",
+            "--jobs", "1", *TINY]
     res = nac_repro(*args)
     assert res.returncode == 0, res.stdout + res.stderr
     return out, args, res
@@ -261,12 +275,12 @@ def _files(root):
     return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_report_only_redraws_the_same_report_byte_for_byte(tiny_run):
+def test_report_only_redraws_the_same_report_byte_for_byte(nac_run):
     """--report-only (README: "redraws"): in the run's own folder (the report names its paths), the
     report is drawn again from the cells, byte for byte the same, and no cell runs."""
     import shutil
 
-    out, args, _ = tiny_run
+    out, args, _ = nac_run
     report_before, cells_before = _files(out / "report"), _files(out / "cells")
     shutil.rmtree(out / "report")
     res = nac_repro(*args, "--report-only", timeout=300)
@@ -275,12 +289,12 @@ def test_report_only_redraws_the_same_report_byte_for_byte(tiny_run):
     assert _files(out / "cells") == cells_before and "done" not in res.stdout  # no cell ran
 
 
-def test_more_seeds_after_fewer_run_only_the_new_seeds(tiny_run, tmp_path):
+def test_more_seeds_after_fewer_run_only_the_new_seeds(nac_run, tmp_path):
     """--seeds 2 after --seeds 1 (README: "--seeds 5 after --seeds 3 adds only the new seeds"): the
     seed-0 cells and the bag are kept untouched, only the seed-1 cells run."""
     import shutil
 
-    serial_out, args, _ = tiny_run
+    serial_out, args, _ = nac_run
     out = tmp_path / "copy"
     shutil.copytree(serial_out, out)
     kept = _files(out / "cells") | {Path("bags") / k: v for k, v in _files(out / "bags").items()}
@@ -288,12 +302,11 @@ def test_more_seeds_after_fewer_run_only_the_new_seeds(tiny_run, tmp_path):
     more[more.index("--seeds") + 1] = "2"
     res = nac_repro(*more)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "2 done, 3 already finished" in res.stdout, res.stdout
+    assert "1 done, 2 already finished" in res.stdout, res.stdout
     after = _files(out / "cells") | {Path("bags") / k: v for k, v in _files(out / "bags").items()}
     assert {k: after[k] for k in kept} == kept  # nothing of the first run was redone or rewritten
-    for cid in ("expert_120-nac-s1", "expert_120-dqn-scratch-s1"):
-        cell = json.loads((out / "cells" / cid / "cell.json").read_text())
-        assert cell["status"] == "done" and cell["cell"]["seed"] == 1 and not cell["resumed"]
+    cell = json.loads((out / "cells" / "expert_120-nac-s1" / "cell.json").read_text())
+    assert cell["status"] == "done" and cell["cell"]["seed"] == 1 and not cell["resumed"]
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert len(summary["experiments"]["baselines"]["expert demonstrations"]["nac"]["final"]) == 2
 

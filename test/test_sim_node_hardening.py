@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from rosgraph import ROOT, log_has, ros_env, rss_mb, start_node, stop, wait_for
 from sim import car
@@ -159,6 +160,7 @@ def test_lockstep_burst_steps_once_per_twist(tmp_path):
     assert result == {"steps": 50, "actions": [4]}, result
 
 
+@pytest.mark.slow  # 16 s of resets, guarding no break_on_purpose entry: the full suite runs it
 def test_rss_stays_flat_over_1000_resets():
     env = TrackEnv(obs_mode="pixels")
     try:

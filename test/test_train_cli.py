@@ -9,8 +9,10 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from nac_ros.bags.demos import DemoConfig, record_demonstrations
 from rosgraph import ROOT, ros_env, start_node, stop
+
+# one xdist worker runs the module (make test-fast --dist loadgroup): its costly fixtures are made once
+pytestmark = pytest.mark.xdist_group("trained_runs")
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 REAL_BAG = ROOT.parent / "shared" / "data" / "real-bags" / "nav2_turtlebot.mcap"
@@ -19,13 +21,6 @@ REAL_BAG = ROOT.parent / "shared" / "data" / "real-bags" / "nav2_turtlebot.mcap"
 def nac_train(*args, cwd=None, timeout=600):
     return subprocess.run([sys.executable, "-m", "nac_ros.cli.train", *map(str, args)], capture_output=True,
                           text=True, timeout=timeout, cwd=cwd or ROOT)
-
-
-@pytest.fixture(scope="module")
-def small_bag(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bags") / "mixed"
-    record_demonstrations(path, DemoConfig(transitions=150, corrupt=(0.0, 0.3), seed=1, time_limit=60), progress=False)
-    return path
 
 
 def image_msg(width, height, stamp_s):
@@ -192,16 +187,6 @@ def test_bad_option_is_one_clear_line(args, expected, tmp_path, small_bag):
     out = nac_train("--bag", small_bag, "--obs", "state", "--out", tmp_path / "run", "--no-progress", *args)
     assert out.returncode == 2 and expected in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
-
-
-@pytest.fixture(scope="module")
-def finetuned_run(tmp_path_factory, small_bag):
-    """A finished short run with an online replay (the checkpoint names its replay file)."""
-    run = tmp_path_factory.mktemp("finetuned") / "run"
-    out = nac_train("--bag", small_bag, "--obs", "state", "--pretrain-steps", "20", "--online-steps", "30",
-                    "--eval-episodes", "1", "--out", run, "--no-progress")
-    assert out.returncode == 0, out.stderr[-3000:]
-    return run
 
 
 def _break(run, how):
