@@ -335,3 +335,35 @@ def test_kept_cells_make_a_study_continue_on_a_fresh_machine(tmp_path):
     # a cell whose budget differs is not taken for a kept one
     third = nac_repro("--out", tmp_path / "machine3", *args[:-2], "--eval-episodes", "2", "--dry-run")
     assert third.returncode == 0
+
+
+
+def _result(cell, share: float, crash: float = 0.0):
+    """A finished driving cell: 100 after the demonstrations, ``share`` of a reference of 100 at the end."""
+    from nac_ros.experiments.report import CellResult
+
+    return CellResult(cell, [], [], 100.0, 100.0 * share, 100.0, final_crash_share=crash, final_length=200.0)
+
+
+def test_the_driving_rule_keeps_changes_then_asks_for_and_judges_their_combination():
+    """docs/LEARNING.md's rule: a change is kept for +0.05 on the final score; two or more kept ones run
+    together next (of two that set one parameter, the better one's value); the choice is the best final
+    score among default, kept and combined whose crash share is at most 20 %."""
+    from dataclasses import replace
+
+    from nac_ros.experiments.report import driving_verdict
+
+    exp = build_grid(PRESETS["quick"], ("driving",)).experiments[0]
+    finals = {"mix": 0.9, "demos_25": 0.8, "demos_50": 0.85, "polyak": 0.32}
+    results = {c.id: _result(c, finals.get(c.variant, 0.3)) for c in exp.cells}
+    verdict = driving_verdict(exp, results)
+    assert "Kept changes: mix, demos_25, demos_50." in verdict and "not yet" in verdict
+    assert "`combined` = --set nac_v_hat=mix --set demo_fraction_online=0.5 (DRIVING_VARIANTS)" in verdict
+    # the combination's cells, as DRIVING_VARIANTS would plan them
+    exp.conditions = [replace(cond, cells=cond.cells + [replace(c, variant="combined") for c in cond.cells
+                                                         if c.variant == "default"]) for cond in exp.conditions]
+    combined = [c for c in exp.cells if c.variant == "combined"]
+    results |= {c.id: _result(c, 0.95) for c in combined}
+    assert "Choice among default, mix, demos_25, demos_50, combined: **combined**" in driving_verdict(exp, results)
+    results |= {c.id: _result(c, 0.95, crash=0.5) for c in combined}  # crashing in half its episodes
+    assert "Choice among default, mix, demos_25, demos_50: **mix**" in driving_verdict(exp, results)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nac_ros.experiments.figures import pyplot
-from nac_ros.experiments.grid import Cell, Experiment, Grid
+from nac_ros.experiments.grid import DRIVING_VARIANTS, Cell, Experiment, Grid
 from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.learning.evaluate import mean_ci, t95  # noqa: F401  (t95: part of this module's interface)
 from nac_ros.learning.runlog import read_csv
@@ -300,30 +300,51 @@ def driving_scores(exp: Experiment, results: dict[str, CellResult]) -> dict[str,
     return out
 
 
+COMBINED = "combined"  # the variant of every kept change together (docs/LEARNING.md, "The driving study")
+
+
+def combination(kept: list[str], scores: dict[str, dict]) -> tuple[str, ...]:
+    """The ``--set`` items of the kept changes together; where two kept changes set the same parameter
+    (``demos_25`` and ``demos_50``), the one with the better final score gives it."""
+    chosen: dict[str, tuple[float, str]] = {}
+    for v in kept:
+        for item in DRIVING_VARIANTS[v][1]:
+            key = item.split("=", 1)[0]
+            if key not in chosen or scores[v]["final"] > chosen[key][0]:
+                chosen[key] = (scores[v]["final"], item)
+    return tuple(item for _, item in chosen.values())
+
+
 def driving_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
-    """The rule applied to the finished cells: which single changes are kept, and the choice."""
+    """The rule applied to the finished cells: which single changes are kept, their combination, the choice."""
     scores = driving_scores(exp, results)
     base = scores.get("default")
     lines = ["| variant | score after the demonstrations | final score | final crash share | final episode length "
              "| cells | kept |", "|---|---|---|---|---|---|---|"]
     kept = []
     for v, s in scores.items():
-        keep = (v not in ("default", "bc") and base is not None and s["complete"] and base["complete"]
+        keep = (v not in ("default", "bc", COMBINED) and base is not None and s["complete"] and base["complete"]
                 and s["final"] - base["final"] >= KEEP_GAIN and s["after_demos"] >= base["after_demos"] - KEEP_DEMOS_LOSS)
         kept += [v] if keep else []
         shown = {k: "–" if math.isnan(s[k]) else fmt.format(s[k]) for k, fmt in
                  (("after_demos", "{:.3f}"), ("final", "{:.3f}"), ("crash_share", "{:.0%}"), ("length", "{:.0f}"))}
         lines.append(f"| {v} | {shown['after_demos']} | {shown['final']} | {shown['crash_share']} | {shown['length']} "
                      f"| {s['done']}/{s['total']} | {'yes' if keep else ''} |")
-    if not all(s["complete"] for s in scores.values()):
-        missing = sum(s["total"] - s["done"] for s in scores.values())
+    singles = {v: s for v, s in scores.items() if v != COMBINED}
+    if not all(s["complete"] for s in singles.values()):
+        missing = sum(s["total"] - s["done"] for s in singles.values())
         return "\n".join(lines + ["", f"Verdict: not yet: {missing} cells to run."])
-    candidates = [v for v in scores if v != "bc" and (v == "default" or v in kept)]
+    combined = combination(kept, scores) if len(kept) > 1 else ()
+    if combined and not scores.get(COMBINED, {}).get("complete"):
+        return "\n".join(lines + ["", f"Kept changes: {', '.join(kept)}. Verdict: not yet: their combination runs "
+                                       f"next, `{COMBINED}` = " + " ".join(f"--set {i}" for i in combined)
+                                   + " (DRIVING_VARIANTS)."])
+    candidates = [v for v in scores if v == "default" or v in kept or (v == COMBINED and combined)]
     safe = [v for v in candidates if scores[v]["crash_share"] <= MAX_CRASH_SHARE] or candidates
     choice = max(safe, key=lambda v: scores[v]["final"])
-    return "\n".join(lines + ["", f"Kept changes: {', '.join(kept) or 'none'}. Choice among "
-                               f"{', '.join(safe)}: **{choice}**" + (" (with two or more kept changes, run their "
-                                                                    "combination next, docs/LEARNING.md)" if len(kept) > 1 else "")])
+    return "\n".join(lines + ["", f"Kept changes: {', '.join(kept) or 'none'}"
+                               + (f" (together: {' '.join(combined)})" if combined else "")
+                               + f". Choice among {', '.join(safe)}: **{choice}**"])
 
 
 def driving_table(exp: Experiment, results: dict[str, CellResult]) -> str:
