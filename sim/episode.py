@@ -28,6 +28,9 @@ class Episode:
     source: str = ""  # where it came from (a bag path, a generator)
     slot_rows: SlotRows | None = None  # set when observations is slot_rows.array[first_row:first_row + T + 1]
     first_row: int = 0
+    # (T,) int64: during a person's takeover (a coached recording), the action the policy would have taken
+    # where it differs from the person's; -1 elsewhere. None: no step of it was coached.
+    replaced_actions: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(len(self.actions))
@@ -42,8 +45,9 @@ class Episode:
         out = []
         for t, u in true_runs(keep):
             ends = self.terminated and u == len(self) - 1
+            replaced = None if self.replaced_actions is None else self.replaced_actions[t:u + 1]
             out.append(Episode(self.observations[t:u + 2], self.actions[t:u + 1], self.rewards[t:u + 1], ends,
-                               not ends, self.behaviour_probs[t:u + 1], self.source))
+                               not ends, self.behaviour_probs[t:u + 1], self.source, replaced_actions=replaced))
         return out
 
 

@@ -57,7 +57,7 @@ def test_shift_batch_shifts_s_and_next_s_apart_and_keeps_the_rest():
     frames = torch.randint(0, 256, (b, 4, 84, 84), dtype=torch.uint8)
     zeros = torch.zeros(b)
     batch = Batch(frames, torch.zeros(b, dtype=torch.int64), zeros, frames.clone(), zeros, zeros, zeros, zeros,
-                  zeros, frames.clone(), zeros)
+                  torch.full((b,), -1, dtype=torch.int64), zeros, frames.clone(), zeros)
     out = shift_batch(batch, 4, np.random.default_rng(0))
     assert not torch.equal(out.obs, out.next_obs)  # the same frames, shifted by other offsets
     assert torch.equal(out.action, batch.action) and torch.equal(out.reward, batch.reward)

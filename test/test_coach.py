@@ -5,7 +5,9 @@ import math
 import subprocess
 import sys
 import time
+from collections import Counter
 
+import numpy as np
 import pytest
 import torch
 
@@ -158,11 +160,19 @@ def test_coach_in_the_browser_takeovers_are_recorded(browser, tmp_path, forward_
     assert 0 < person_read < data.transitions and coaching_summary(data).startswith(f"coached: the person drove {person_read} of")
     kept = takeover_demonstrations(data, "person")
     assert kept.transitions == person_read and all(len(ep) for ep in kept.episodes)
+    replaced = [(int(r["policy_action"]), r["action"]) for r in person if r.get("policy_action") is not None
+                and r["policy_action"] != r["action"]]
+    read = np.concatenate([ep.replaced_actions for ep in kept.episodes])
+    got, recorded = Counter(read[read >= 0].tolist()), Counter(a for a, _ in replaced)
+    assert got and not got - recorded and got.total() >= recorded.total() - 1  # what they replaced (one step may
+    # lack its next observation at the recording's end)
     train = subprocess.run([sys.executable, "-m", "nac_ros.cli.train", "--bag", str(bag), "--obs", "state", "--takeovers",
-                            "person", "--pretrain-steps", "20", "--online-steps", "0", "--eval-episodes", "1",
-                            "--no-progress", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
+                            "person", "--set", "takeover_replaced=lower", "--set", "log_interval=10", "--pretrain-steps",
+                            "20", "--online-steps", "0", "--eval-episodes", "1", "--no-progress", "--out", str(tmp_path / "run")],
+                           capture_output=True, text=True, timeout=600)
     assert train.returncode == 0, train.stderr[-3000:]
     assert f"the person drove {person_read} of" in train.stdout and "only the person's steps are" in train.stdout
+    assert "takeover_loss" in (tmp_path / "run" / "metrics.csv").read_text()
 
 
 @pytest.mark.slow  # seconds of simulated driving: the full suite

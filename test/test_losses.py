@@ -39,6 +39,7 @@ def batch(obs, action, reward, next_obs, terminated, behaviour_prob=None, is_dem
                  truncated=torch.zeros(n),
                  behaviour_prob=f(behaviour_prob) if behaviour_prob is not None else torch.full((n,), float("nan")),
                  is_demo=f(is_demo) if is_demo is not None else torch.ones(n),
+                 replaced_action=torch.full((n,), -1, dtype=torch.int64),
                  nstep_return=f(nstep_return) if nstep_return is not None else f(reward),
                  nstep_next_obs=i(nstep_next_obs) if nstep_next_obs is not None else i(next_obs),
                  nstep_discount=f(nstep_discount) if nstep_discount is not None else GAMMA * (1 - term))
@@ -251,6 +252,31 @@ def test_nac_from_an_overestimated_table_reaches_the_uniform_fixed_point():
     q = _train_on_demos("nac", updates=600, init=2.0)
     np.testing.assert_allclose(q[1], [1.0, 1.0, 1.0], atol=2e-3)
     np.testing.assert_allclose(q[0], [0.9 + 0.9 * 0.1 * math.log(3)] * 3, atol=2e-3)
+
+
+def test_the_takeover_margin_puts_the_replaced_action_below_the_persons():
+    """takeover_replaced=lower: max(0, Q(s, a_replaced) + margin - Q(s, a_person)) on takeover steps only;
+    trained on it (with NAC), Q(s, a_replaced) ends at least the margin below Q(s, a_person)."""
+    q = torch.tensor([[1.0, 2.0, 0.0], [0.0, 0.0, 0.0]], requires_grad=True)
+    q_sa = q[:, 0]
+    loss = L.takeover_margin_loss(q, q_sa, torch.tensor([1, -1]), 0.8)
+    assert loss.item() == pytest.approx((2.0 + 0.8 - 1.0) / 2)  # the second step replaced nothing
+    assert L.takeover_margin_loss(q, q_sa, torch.tensor([2, -1]), 0.8).item() == 0.0  # already 1.0 below
+    b = batch([0, 1], [0, 0], [0.0, 0.0], [1, 1], [1, 1])
+    b.replaced_action = torch.tensor([1, -1])
+    q_net, target = tables()
+    c = cfg(takeover_replaced="lower", takeover_margin=0.8)
+    opt = torch.optim.SGD(q_net.parameters(), lr=0.5)
+    for _ in range(200):
+        terms = L.nac_loss(b, q_net, target, c)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+    qs = q_net(torch.tensor([0])).detach()[0]
+    assert "takeover_loss" in terms and qs[1] <= qs[0] - 0.8 + 1e-3
+    assert "takeover_loss" not in L.nac_loss(b, q_net, target, cfg())  # the default leaves it alone
+    with pytest.raises(ValueError, match="takeover_replaced"):
+        cfg(takeover_replaced="pvp")
 
 
 def test_method_table_matches_config():

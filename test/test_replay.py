@@ -233,6 +233,29 @@ def test_from_episodes_sizes_a_demo_buffer_exactly():
         ReplayBuffer.from_episodes([], (), np.int64)
 
 
+def test_the_actions_takeovers_replaced_reach_the_batch_and_survive_pieces():
+    """A coached episode's replaced_actions (sim.episode.Episode): on its steps in every batch, -1 on the
+    steps of episodes without them and on online steps; a piece (--takeovers person) keeps its share."""
+    from sim.episode import Episode
+
+    coached = Episode(np.arange(5), np.array([4, 4, 1, 4]), np.ones(4, np.float32), False, True,
+                      np.full(4, np.nan, np.float32), replaced_actions=np.array([-1, 7, 6, -1]))
+    plain = Episode(np.arange(10, 13), np.array([2, 2]), np.ones(2, np.float32), True, False,
+                    np.full(2, np.nan, np.float32))
+    b = ReplayBuffer.from_episodes([coached, plain], (), np.int64).all_transitions()
+    assert b.replaced_action.tolist() == [-1, 7, 6, -1, -1, -1]
+    piece = coached.pieces(np.array([False, True, True, False]))[0]
+    assert piece.replaced_actions.tolist() == [7, 6]
+    assert ReplayBuffer.from_episodes([piece], (), np.int64).all_transitions().replaced_action.tolist() == [7, 6]
+    online = scalar_buffer()
+    add_steps(online, 0, 3)
+    assert online.all_transitions().replaced_action.tolist() == [-1, -1, -1]
+    for bad in (np.array([-2, 0, 0, 0]), np.array([0.5, 0, 0, 0]), np.array([0, 0])):
+        with pytest.raises(ValueError, match="replaced_actions must"):
+            ReplayBuffer.from_episodes([Episode(np.arange(5), coached.actions, coached.rewards, False, True,
+                                                coached.behaviour_probs, replaced_actions=bad)], (), np.int64)
+
+
 def test_sampling_is_seeded_and_uniform():
     buf = scalar_buffer(capacity=1000)
     for e in range(10):

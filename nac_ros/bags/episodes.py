@@ -71,7 +71,7 @@ class ReadContext:
 
 def bag_episode(ctx: ReadContext, obs: list, acts: list, rews: list, mus: list, terminated: bool, truncated: bool,
                 stamps: list[int], steps: list[dict] | None = None) -> BagEpisode:
-    mistakes = record_ids = takeovers = policy_actions = None
+    mistakes = record_ids = takeovers = policy_actions = replaced = None
     if steps is not None:
         record_ids = np.array([(int(r["episode"]), int(r["step"])) for r in steps], dtype=np.int64)
         if any("mistake" in r for r in steps):
@@ -80,9 +80,11 @@ def bag_episode(ctx: ReadContext, obs: list, acts: list, rews: list, mus: list, 
             takeovers = np.array([r.get("actor") == "person" for r in steps], dtype=bool)
             policy_actions = np.array([-1 if r.get("policy_action") is None else int(r["policy_action"])
                                        for r in steps], dtype=np.int64)
+            acted = np.asarray(acts, dtype=np.int64)
+            replaced = np.where(takeovers & (policy_actions >= 0) & (policy_actions != acted), policy_actions, -1)
     # observations: rows in ctx.store until read_bags gathers them (reader.py's docstring, "Memory")
     return BagEpisode(np.empty((0,), dtype=np.uint8), np.asarray(acts, dtype=np.int64),
                       np.asarray(rews, dtype=np.float32), terminated, truncated, np.asarray(mus, dtype=np.float32),
                       str(ctx.path), obs_stamps_ns=np.asarray(stamps, dtype=np.int64), mistakes=mistakes,
                       record_ids=record_ids, store_rows=np.asarray(obs, dtype=np.int64), takeovers=takeovers,
-                      policy_actions=policy_actions)
+                      policy_actions=policy_actions, replaced_actions=replaced)

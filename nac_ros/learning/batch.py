@@ -38,6 +38,7 @@ class Batch(_Tensors):
     truncated: torch.Tensor  # (B,) float32 1.0 = time limit: bootstrap from next_obs
     behaviour_prob: torch.Tensor  # (B,) float32 μ(a|s) if known, NaN otherwise
     is_demo: torch.Tensor  # (B,) float32 1.0 = from the demonstration buffer
+    replaced_action: torch.Tensor  # (B,) int64 the policy's action a person's takeover replaced; -1: none
     # n-step fields (DQfD); filled when sampled with n_step > 1, else equal to the 1-step ones.
     nstep_return: torch.Tensor  # (B,) Σ_{k<m} γ^k r_{t+k}, m = steps until n or episode end
     nstep_next_obs: torch.Tensor  # (B, *obs_shape) observation after those m steps

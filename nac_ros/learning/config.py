@@ -24,6 +24,10 @@ OPTIMIZERS = ("adam", "sgd")
 #   expectation; target_soft: V_Q'(s), that expectation taken exactly through the target network;
 # mix: (1 - w) one_sample + w target_soft, w = nac_v_hat_mix.
 V_HAT_ESTIMATORS = ("one_sample", "target_soft", "mix")
+# What NAC does with the policy's action a person's takeover replaced (coached bags, nac-loop coach): nothing
+# (HG-DAgger: the takeover is a demonstration like any other) or "lower": a margin loss puts its Q value below
+# the person's action's by takeover_margin (PVP's proxy values, Peng et al. 2023, in NAC's own value scale).
+TAKEOVER_REPLACED = ("none", "lower")
 ACTOR_SCALES = ("one", "inv_alpha")  # NAC's actor term as in eq. 9 (1) or in the appendix's derivation (1/alpha)
 
 
@@ -70,6 +74,8 @@ class LearnerConfig:
     nac_n_step: int = 1  # NAC / NAC+IS: Q̂ (and the V̂ built on it) from n-step returns of the stored trajectory
     nac_actor_scale: str = "one"  # one of ACTOR_SCALES
     is_clip: float = 10.0  # c in beta = min(pi_Q/mu, c) (NAC+IS)
+    takeover_replaced: str = "none"  # NAC: one of TAKEOVER_REPLACED
+    takeover_margin: float = 0.8  # "lower": Q(s, replaced) <= Q(s, person's) - this (DQfD's margin)
     dqfd_margin: float = 0.8
     dqfd_n_step: int = 10
     dqfd_nstep_weight: float = 1.0  # lambda_1 (Hester et al.)
@@ -124,6 +130,8 @@ class LearnerConfig:
         need(self.updates_per_step > 0, "updates_per_step", "must be > 0")
         need(0 <= self.epsilon <= 1, "epsilon", "must be in [0, 1]")
         need(self.is_clip > 0, "is_clip", "must be > 0")
+        need(self.takeover_replaced in TAKEOVER_REPLACED, "takeover_replaced", f"must be one of {TAKEOVER_REPLACED}")
+        need(0 <= self.takeover_margin <= 100, "takeover_margin", "must be in [0, 100]")
         need(self.dqfd_margin >= 0 and self.dqfd_l2 >= 0, "dqfd_margin", "and dqfd_l2 must be >= 0")
         need(self.eval_max_steps is None or self.eval_max_steps >= 1, "eval_max_steps", "must be None or >= 1")
 

@@ -48,9 +48,20 @@ def nac_loss(batch: Batch, q_net: nn.Module, target_net: nn.Module, cfg: Learner
     actor_loss, critic_loss = (weight * actor).mean(), (weight * critic).mean()
     terms = {"loss": actor_loss + critic_loss, "actor_loss": actor_loss, "critic_loss": critic_loss,
              "td_error": td.abs().mean(), "entropy": targets.soft_entropy(q.detach(), cfg.alpha).mean()}
+    if cfg.takeover_replaced == "lower":
+        terms["takeover_loss"] = takeover_margin_loss(q, q_sa, batch.replaced_action, cfg.takeover_margin)
+        terms["loss"] = terms["loss"] + terms["takeover_loss"]
     if importance_weighted:
         terms["is_weight"] = weight.mean()
     return terms
+
+
+def takeover_margin_loss(q: torch.Tensor, q_sa: torch.Tensor, replaced: torch.Tensor, margin: float) -> torch.Tensor:
+    """max(0, Q(s, a_replaced) + margin - Q(s, a_person)) on the steps of a takeover that replaced another
+    action (``replaced >= 0``), 0 elsewhere; mean over the batch (DQfD's margin loss on one pair)."""
+    has = replaced >= 0
+    q_replaced = _q_sa(q, replaced.clamp(min=0))
+    return (has.float() * torch.relu(q_replaced + margin - q_sa)).mean()
 
 
 def nac_is_loss(batch: Batch, q_net: nn.Module, target_net: nn.Module, cfg: LearnerConfig) -> Terms:

@@ -113,6 +113,9 @@ class ReplayBuffer:
         self._action = np.zeros(n, dtype=np.int32)
         self._reward = np.zeros(n, dtype=np.float32)
         self._behaviour_prob = np.full(n, np.nan, dtype=np.float32)
+        # the policy's action a person's takeover replaced (-1: none); only demonstrations carry it, so a
+        # saved (online) replay does not hold it
+        self._replaced = np.full(n, -1, dtype=np.int16)
         self._terminated = np.zeros(n, dtype=bool)
         self._truncated = np.zeros(n, dtype=bool)
         self._has_step = np.zeros(n, dtype=bool)  # slot p carries a step to slot p + 1
@@ -149,7 +152,8 @@ class ReplayBuffer:
         for k in range(len(episodes)):
             ep = episodes.pop(0) if release else episodes[k]  # a copied episode is freed once it is in
             buf._add_episode(ep.observations, ep.actions, ep.rewards, bool(ep.terminated), bool(ep.truncated),
-                             getattr(ep, "behaviour_probs", None), obs_in_place=rows is not None)
+                             getattr(ep, "behaviour_probs", None), obs_in_place=rows is not None,
+                             replaced_actions=getattr(ep, "replaced_actions", None))
         return buf
 
     # ------------------------------------------------------------------ writing
@@ -196,6 +200,7 @@ class ReplayBuffer:
         self._action[s] = a
         self._reward[s] = r
         self._behaviour_prob[s] = mu
+        self._replaced[s] = -1
         self._terminated[s] = bool(terminated)
         self._truncated[s] = bool(truncated)
         self._has_step[s] = True
@@ -215,9 +220,11 @@ class ReplayBuffer:
         self._add_episode(observations, actions, rewards, terminated, truncated, behaviour_probs, False)
 
     def _add_episode(self, observations, actions, rewards, terminated: bool, truncated: bool, behaviour_probs,
-                     obs_in_place: bool) -> None:
-        """:meth:`add_episode`; ``obs_in_place``: the observations already are the slots' rows (adopted)."""
+                     obs_in_place: bool, replaced_actions=None) -> None:
+        """:meth:`add_episode`; ``obs_in_place``: the observations already are the slots' rows (adopted);
+        ``replaced_actions`` (T,): the policy's actions takeovers replaced (``sim.episode.Episode``), -1 none."""
         obs, act, rew, mu = self._checked_episode(observations, actions, rewards, behaviour_probs)
+        replaced = self._checked_replaced(replaced_actions, act)
         num_slots = obs.shape[0]
         self._check_demo_room(num_slots - int(self._open_without_step()))
         self.start_episode(obs[0])  # closes an open episode, writes the reset observation
@@ -236,12 +243,14 @@ class ReplayBuffer:
         self._action[step_slots] = act[step_idx]
         self._reward[step_slots] = rew[step_idx]
         self._behaviour_prob[step_slots] = mu[step_idx]
+        self._replaced[step_slots] = replaced[step_idx]
         self._terminated[step_slots] = False
         self._truncated[step_slots] = False
         self._has_step[step_slots] = True
         last = slots[-1]
         self._has_step[last] = False
         self._behaviour_prob[last] = np.nan
+        self._replaced[last] = -1
         self._terminated[last] = self._truncated[last] = False
         self._terminated[step_slots[-1]] = bool(terminated)
         self._truncated[step_slots[-1]] = bool(truncated)
@@ -285,6 +294,18 @@ class ReplayBuffer:
                 raise ValueError("behaviour_probs must be in (0, 1] or NaN")
             mu = np.where(mu > 0, np.maximum(mu, _MIN_PROB), mu)
         return obs, act, rew, mu
+
+    @staticmethod
+    def _checked_replaced(replaced_actions, act: np.ndarray) -> np.ndarray:
+        if replaced_actions is None:
+            return np.full(act.shape, -1, dtype=np.int16)
+        rep = np.asarray(replaced_actions)
+        if rep.shape != act.shape or rep.dtype.kind not in "iu":
+            raise ValueError(f"replaced_actions must be integers of shape {act.shape} like actions, got "
+                             f"{rep.dtype} {rep.shape}")
+        if rep.size and (rep.min() < -1 or rep.max() > np.iinfo(np.int16).max):
+            raise ValueError("replaced_actions must be -1 (none) or an action index")
+        return rep.astype(np.int16)
 
     def _open_without_step(self) -> bool:
         last = self._next_pos - 1
@@ -465,6 +486,7 @@ class ReplayBuffer:
             truncated=torch.from_numpy(self._truncated[s].astype(np.float32)),
             behaviour_prob=torch.from_numpy(self._behaviour_prob[s].copy()),
             is_demo=torch.full((b,), demo, dtype=torch.float32),
+            replaced_action=torch.from_numpy(self._replaced[s].astype(np.int64)),
             nstep_return=nstep_return,
             nstep_next_obs=nstep_next_obs,
             nstep_discount=torch.from_numpy(np.asarray(nstep_discount, dtype=np.float32)),
