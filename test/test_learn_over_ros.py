@@ -249,3 +249,27 @@ def test_a_lost_observation_or_a_late_start_begins_a_new_piece(tmp_path):
     assert online.lost_records == 1
     assert online.env_steps == 4 + MAX_WAITING_RECORDS  # step 11 opened a new piece, the rest stored
     online.close()
+
+
+def test_a_takeover_online_stores_the_action_it_replaced(tmp_path):
+    """Coaching with learn:=true: a step the person drove (the record's actor) keeps what the policy
+    wanted where it differs (takeover_replaced=lower learns from it); the policy's own steps keep none."""
+    from nac_ros.learning.online import open_online_learner
+    from sim.track import Track, TrackConfig
+
+    src = make_run(tmp_path / "run", online_steps=1000, learning_starts=900)
+    online = open_online_learner(src, tmp_path / "ros", log=lambda _: None)
+    online.set_track(Track(TrackConfig(seed=0)))
+    info = {"reward_terms": {}, "damage": 0.0}
+    drivers = [("policy", 1), ("person", 7), ("person", 1), ("policy", 1)]  # (who, the policy's action)
+    pose = (0.0, -2.0, 0.0, 0.5)
+    online.observe(0, pose)
+    for step, (who, wanted) in enumerate(drivers):
+        online.observe((step + 1) * 10, pose)
+        online.record(schema.step_record(episode=0, step=step, obs_stamp_ns=step * 10,
+                                         next_obs_stamp_ns=(step + 1) * 10, action=1, linear_x=0.5, angular_z=0.0,
+                                         reward=1.0, reward_kind="lane", info=info, terminated=False,
+                                         truncated=False, actor={"actor": who, "policy_action": wanted}))
+    assert online.wait_idle(30) and online.env_steps == 4
+    assert online.learner.replay.all_transitions().replaced_action.tolist() == [-1, 7, -1, -1]
+    online.close()

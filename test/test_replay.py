@@ -351,6 +351,27 @@ def test_save_load_round_trip(tmp_path):
     assert torch.equal(buf.sample(16, r1).obs, loaded.sample(16, r2).obs)
 
 
+def test_a_takeovers_replaced_action_is_saved_and_old_files_read_without_it(tmp_path):
+    """Coaching online (policy_node learn:=true under nac-loop coach) stores the replaced action with the
+    step; the replay file keeps it, a file from before has none (-1), and a value below -1 is refused."""
+    buf = scalar_buffer()
+    buf.start_episode(0)
+    buf.add(4, 1.0, 1, False, False, replaced_action=7)
+    buf.add(4, 1.0, 2, False, False)
+    buf.save(tmp_path / "r.npz")
+    assert ReplayBuffer.load(tmp_path / "r.npz").all_transitions().replaced_action.tolist() == [7, -1]
+    with np.load(tmp_path / "r.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    old = {k: v for k, v in arrays.items() if k != "replaced_action"}
+    np.savez(tmp_path / "old.npz", **old)
+    assert ReplayBuffer.load(tmp_path / "old.npz").all_transitions().replaced_action.tolist() == [-1, -1]
+    np.savez(tmp_path / "bad.npz", **dict(arrays, replaced_action=np.full_like(arrays["replaced_action"], -5)))
+    with pytest.raises(ValueError, match="bad.npz: array replaced_action holds values below -1"):
+        ReplayBuffer.load(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="replaced_actions must"):
+        buf.add(4, 1.0, 3, False, False, replaced_action=-3)
+
+
 def test_load_errors_name_the_file(tmp_path):
     with pytest.raises(ValueError, match="missing.npz"):
         ReplayBuffer.load(tmp_path / "missing.npz")

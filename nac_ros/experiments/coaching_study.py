@@ -8,6 +8,8 @@ Arms (one chain of runs per arm and seed; each is a command a user runs)
                (``nac-demos --driver coach``), and ``nac-train`` learns again from every bag so far
                (``--takeovers`` as the chain's setting); the person steps are the first bag's plus every
                step the coach drove
+    coach_lower  the same, learning with ``--set takeover_replaced=lower``: the policy's action a takeover
+               replaced valued below the person's (PVP's proxy values); ``coach`` leaves it alone (HG-DAgger)
     record     the same driver records plain bags of growing size; ``nac-train`` on each
     finetune   the first policy fine-tuned online with nac-train's defaults: no person after the first bag
 
@@ -32,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-ARMS = ("coach", "record", "finetune")
+ARMS = ("coach", "coach_lower", "record", "finetune")
+ARM_TRAIN_ARGS = {"coach_lower": ("--set", "takeover_replaced=lower")}  # nac-train options of an arm's own
 
 
 @dataclass(frozen=True)
@@ -106,12 +109,13 @@ def _records(bag: Path) -> list[dict]:
                 for c, _, raw in reader.messages(connections=connections)]
 
 
-def _train(bags: list[Path], out: Path, seed: int, plan: CoachingPlan, log: Path, online: bool = False) -> dict:
+def _train(bags: list[Path], out: Path, seed: int, plan: CoachingPlan, log: Path, online: bool = False,
+           arm_args: tuple[str, ...] = ()) -> dict:
     """nac-train as a user runs it (quick preset); its final evaluation and, online, the crashes while learning."""
     if not (out / "results.json").exists():
         budget = [] if online else ["--online-steps", "0"]
         _run([*_module("nac_ros.cli.train"), *(x for b in bags for x in ("--bag", b)), "--obs", "state", "--seed", seed, "--takeovers",
-              plan.takeovers, "--eval-episodes", plan.eval_episodes, *budget, *plan.train_args, "--no-progress",
+              plan.takeovers, "--eval-episodes", plan.eval_episodes, *budget, *arm_args, *plan.train_args, "--no-progress",
               "--out", out], log)
     final = json.loads((out / "results.json").read_text())["final_eval"]
     point = {k: final[k] for k in ("mean_return", "ci95_return", "crash_share", "mean_length")}
@@ -151,14 +155,16 @@ def run_chain(arm: str, seed: int, plan: CoachingPlan, root: Path) -> dict:
                            **_train([work / "bag-0"], work / "train-0", s, plan, log, online=True)})
         else:
             bags, person, crashes = [work / "bag-0"], first["person_steps"], first["crashes"]
-            points.append({"person_steps": person, "crashes": crashes, **_train(bags, work / "train-0", s, plan, log)})
+            args = ARM_TRAIN_ARGS.get(arm, ())
+            points.append({"person_steps": person, "crashes": crashes,
+                           **_train(bags, work / "train-0", s, plan, log, arm_args=args)})
             for r in range(1, plan.rounds + 1):
                 bag = _record(work / f"bag-{r}", plan, s * 100 + r, plan.round_steps, log,
                               checkpoint=work / f"train-{r - 1}" / "policy.pt")
                 bags.append(work / f"bag-{r}")
                 person, crashes = person + bag["person_steps"], crashes + bag["crashes"]
                 points.append({"person_steps": person, "crashes": crashes, "round": r,
-                               **_train(bags, work / f"train-{r}", s, plan, log)})
+                               **_train(bags, work / f"train-{r}", s, plan, log, arm_args=args)})
     return {"arm": arm, "seed": seed, "plan": asdict(plan), "points": points, "wall_s": time.perf_counter() - t0,
             **extra}
 

@@ -59,8 +59,8 @@ def nac_loss(batch: Batch, q_net: nn.Module, target_net: nn.Module, cfg: Learner
 def takeover_margin_loss(q: torch.Tensor, q_sa: torch.Tensor, replaced: torch.Tensor, margin: float) -> torch.Tensor:
     """max(0, Q(s, a_replaced) + margin - Q(s, a_person)) on the steps of a takeover that replaced another
     action (``replaced >= 0``), 0 elsewhere; mean over the batch (DQfD's margin loss on one pair)."""
-    has = replaced >= 0
-    q_replaced = _q_sa(q, replaced.clamp(min=0))
+    has = (replaced >= 0) & (replaced < q.shape[1])  # an index past the actions (a hostile replay file): none
+    q_replaced = _q_sa(q, replaced.clamp(0, q.shape[1] - 1))
     return (has.float() * torch.relu(q_replaced + margin - q_sa)).mean()
 
 

@@ -303,13 +303,15 @@ class OnlineLearner:
         action = int(rec["action"])
         mine = self._acted.pop(before, None)
         mu = mine[1] if mine is not None and mine[0] == action else float("nan")  # another driver's: unknown
+        wanted = rec.get("policy_action")  # coaching: what the policy would have done (schema-checked index)
+        replaced = int(wanted) if rec.get("actor") == "person" and wanted is not None and wanted != action else -1
         if self.finished:
             return
         if self._open_stamp == before and not step0:
-            self._put(("add", action, float(rec["reward"]), next_obs, terminated, truncated, mu))
+            self._put(("add", action, float(rec["reward"]), next_obs, terminated, truncated, mu, replaced))
         elif step0:
             self._put(("start", self._observation(before, 0.0)))
-            self._put(("add", action, float(rec["reward"]), next_obs, terminated, truncated, mu))
+            self._put(("add", action, float(rec["reward"]), next_obs, terminated, truncated, mu, replaced))
         elif not (terminated or truncated):
             self._put(("start", next_obs))  # joined mid-episode: a piece starts at this observation
         self._open_stamp = None if terminated or truncated else after
@@ -358,10 +360,10 @@ class OnlineLearner:
                 self._ep_return, self._ep_len = 0.0, 0
             lr.replay.start_episode(item[1])
             return
-        _, action, reward, next_obs, terminated, truncated, mu = item
+        _, action, reward, next_obs, terminated, truncated, mu, replaced = item
         if self._t0 is None:
             self._t0, self._s0 = time.perf_counter(), lr.env_steps
-        lr.replay.add(action, reward, next_obs, terminated, truncated, behaviour_prob=mu)
+        lr.replay.add(action, reward, next_obs, terminated, truncated, behaviour_prob=mu, replaced_action=replaced)
         lr.env_steps += 1
         self._ep_return += reward
         self._ep_len += 1

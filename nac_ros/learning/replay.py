@@ -43,7 +43,8 @@ _FORMAT_VERSION = 1
 MAX_FRAME_STACK = 64  # far beyond the paper's 4; frame stacks are gathered per sample
 MAX_POSITION = 1 << 62  # absolute slot counter: beyond, position arithmetic in int64 overflows
 MAX_OBS_DIMS, MAX_OBS_SIDE = 4, 4096  # an observation's shape: a 4K frame's side, a stack of channels
-_STEP_BYTES = 4 + 4 + 4 + 1 + 1 + 1 + 8  # action, reward, mu, terminated, truncated, has_step, episode_start
+_STEP_BYTES = 4 + 4 + 4 + 1 + 1 + 1 + 8 + 2  # action, reward, mu, terminated, truncated, has_step, episode_start,
+# replaced action
 # Rejection sampling draws uniform slots and keeps sampleable ones; after this many rounds
 # (only reachable when most slots are unusable, e.g. tiny buffers of 1-step episodes) it falls back
 # to enumerating the sampleable positions, which is exact but O(capacity).
@@ -113,8 +114,7 @@ class ReplayBuffer:
         self._action = np.zeros(n, dtype=np.int32)
         self._reward = np.zeros(n, dtype=np.float32)
         self._behaviour_prob = np.full(n, np.nan, dtype=np.float32)
-        # the policy's action a person's takeover replaced (-1: none); only demonstrations carry it, so a
-        # saved (online) replay does not hold it
+        # the policy's action a person's takeover replaced (-1: none): coached bags, and coaching online
         self._replaced = np.full(n, -1, dtype=np.int16)
         self._terminated = np.zeros(n, dtype=bool)
         self._truncated = np.zeros(n, dtype=bool)
@@ -183,8 +183,10 @@ class ReplayBuffer:
         terminated: bool,
         truncated: bool,
         behaviour_prob: float = float("nan"),
+        replaced_action: int = -1,
     ) -> None:
-        """Record one step from the last observation; after an episode end call ``start_episode``."""
+        """Record one step from the last observation; after an episode end call ``start_episode``.
+        ``replaced_action``: the policy's action a person's takeover replaced at this step (-1: none)."""
         if not self._episode_open:
             raise ValueError("add() needs an open episode: call start_episode(obs) first "
                              "(also after a step with terminated or truncated)")
@@ -193,6 +195,7 @@ class ReplayBuffer:
         if not np.isfinite(r):
             raise ValueError(f"reward must be finite, got {reward!r}")
         mu = self._check_prob(behaviour_prob, "behaviour_prob")
+        replaced = self._checked_replaced(np.array([replaced_action]), np.array([a]))[0]
         frame = self._check_obs(next_obs, "next_obs")
         self._check_demo_room(1)
         p = self._next_pos - 1
@@ -200,7 +203,7 @@ class ReplayBuffer:
         self._action[s] = a
         self._reward[s] = r
         self._behaviour_prob[s] = mu
-        self._replaced[s] = -1
+        self._replaced[s] = replaced
         self._terminated[s] = bool(terminated)
         self._truncated[s] = bool(truncated)
         self._has_step[s] = True
@@ -407,7 +410,7 @@ class ReplayBuffer:
         return {"obs": self._obs, "action": self._action, "reward": self._reward,
                 "behaviour_prob": self._behaviour_prob, "terminated": self._terminated,
                 "truncated": self._truncated, "has_step": self._has_step,
-                "episode_start": self._episode_start}
+                "episode_start": self._episode_start, "replaced_action": self._replaced}
 
     def _draw_positions(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
@@ -583,7 +586,10 @@ class ReplayBuffer:
         used = min(next_pos, declared)  # files hold the written slots only (older ones: all of them)
         trailing = {"obs": obs_shape}
         dtypes = {"obs": obs_dtype, "action": np.int32, "reward": np.float32, "behaviour_prob": np.float32,
-                  "terminated": bool, "truncated": bool, "has_step": bool, "episode_start": np.int64}
+                  "terminated": bool, "truncated": bool, "has_step": bool, "episode_start": np.int64,
+                  "replaced_action": np.int16}
+        if "replaced_action" not in arrays:  # a file from before coaching: no step replaced anything
+            arrays["replaced_action"] = np.full(used, -1, dtype=np.int16)
         for name, dtype in dtypes.items():  # before allocating: the arrays are the sizes the metadata says
             got = arrays[name]
             if got.shape[:1] not in ((used,), (declared,)) or got.shape[1:] != trailing.get(name, ()) \
@@ -601,6 +607,8 @@ class ReplayBuffer:
                 arr[:used] = got  # the rest of the lazily allocated zeros stays untouched
         buf._next_pos, buf._episode_open = next_pos, bool(episode_open)
         buf._num_steps = int(buf._has_step.sum())
+        if buf._replaced.size and buf._replaced.min() < -1:
+            raise ValueError(f"replay file {path}: array replaced_action holds values below -1 (none)")
         token = arrays.get("pair_token")
         if token is not None and (token.dtype.kind != "U" or token.shape != () or len(str(token)) > 64):
             raise ValueError(f"replay file {path}: its pair_token is not a short string")
