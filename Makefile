@@ -9,7 +9,7 @@ export ROS_DOMAIN_ID ?= 42
 
 DEMO_BAG := bags/demo_mixed
 
-.PHONY: venv demo test test-fast lint bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge coaching results inspect-results clean
+.PHONY: venv demo test test-fast lint bench bags sim-demo gridworld gridworld-maps gridworld-phase gridworld-results repro repro-pixels estimators driving driving-judge camera coaching results inspect-results clean
 
 # The dev/test environment includes the optional Ray, ONNX and d3rlpy extras (requirements-ray.txt,
 # requirements-onnx.txt, requirements-d3rlpy.txt), so the tests cover nac-repro's parallel path,
@@ -73,6 +73,10 @@ estimators: venv
 # (commit them), so the same command continues on another machine. Then the held-out judgement.
 driving: venv
 	$(BIN)/nac-repro --preset quick --experiments driving --keep docs/results/driving --out runs/driving
+
+# The camera study (docs/LEARNING.md): the pixels preset's encoder, on the driving study's choice bags as frames
+camera: venv
+	$(BIN)/nac-repro --preset quick --experiments camera --keep docs/results/camera --out runs/camera
 
 # The coaching study (nac_ros/experiments/coaching_study.py): chains of recordings and runs, kept in docs/results/coaching
 coaching: venv

@@ -367,3 +367,24 @@ def test_the_driving_rule_keeps_changes_then_asks_for_and_judges_their_combinati
     assert "Choice among default, mix, demos_25, demos_50, combined: **combined**" in driving_verdict(exp, results)
     results |= {c.id: _result(c, 0.95, crash=0.5) for c in combined}  # crashing in half its episodes
     assert "Choice among default, mix, demos_25, demos_50: **mix**" in driving_verdict(exp, results)
+
+
+def test_the_camera_study_reads_the_choice_bags_as_frames_and_its_rule_picks_a_safe_best():
+    """--experiments camera: every CAMERA_VARIANTS x seed on the expert and person choice bags, as pixels;
+    the verdict waits for every cell, then takes the best final score among variants crashing <= 20 %."""
+    from nac_ros.experiments.grid import CAMERA_VARIANTS
+    from nac_ros.experiments.report import camera_verdict
+
+    grid = build_grid(PRESETS["quick"], ("camera",))
+    exp = grid.experiments[0]
+    assert [c.name for c in exp.conditions] == ["expert", "person normal"]
+    assert len(exp.cells) == 2 * len(CAMERA_VARIANTS) * 3 and {c.obs for c in exp.cells} == {"pixels"}
+    assert set(grid.bags) == {"drv_expert_d1_t0", "drv_person_normal_d1_t0"}  # the driving study's bags
+    finals = {"nature": 0.5, "nature_shift": 0.6, "small": 0.55, "small_shift": 0.9}
+    crash = {"small_shift": 0.4}
+    results = {c.id: _result(c, finals[c.variant], crash.get(c.variant, 0.0)) for c in exp.cells[1:]}
+    assert "not yet: 1 cells to run" in camera_verdict(exp, results)
+    results[exp.cells[0].id] = _result(exp.cells[0], finals["nature"])
+    verdict = camera_verdict(exp, results)
+    assert "Choice among nature, nature_shift, small: **nature_shift** (the pixels preset: --set network=cnn " \
+           "--set augment=shift)" in verdict, verdict

@@ -25,7 +25,7 @@ WIDE_COMPARISON = ("nac", "dqfd", "bc", "dqn", "soft_q", "pcl")  # Fig. 4 right 
 PEER_METHODS = ("d3rlpy_cql", "d3rlpy_bc")
 EXPERIMENTS = ("baselines", "imperfect", "amount", "reward", "human", "minecraft", "estimators")
 # Studies of our own, run on request (--experiments driving), not part of the paper's grid: hours of cells.
-STUDIES = ("driving", "driving_judge", "coaching")  # coaching: chains of runs (experiments/coaching_study.py)
+STUDIES = ("driving", "driving_judge", "camera", "coaching")  # coaching: chains of runs (experiments/coaching_study.py)
 
 # The estimator study (docs/LEARNING.md): NAC after the demonstrations with one change each from the paper's
 # literal form (eq. 8-11 as written: one-sample V̂, 1-step Q̂, actor scale 1, hard target copies every T,
@@ -60,6 +60,14 @@ DRIVING_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 DRIVING_CHOICE_SEEDS = (100, 101, 102)  # learner seeds; demonstrations of seed 1 on the default track (0)
 DRIVING_JUDGE_SEEDS = (300, 301, 302, 303, 304)  # learner seeds; demonstrations of seed 7 on track 3
 DRIVING_JUDGE_METHODS = ("default", "paper", "bc")  # + d3rlpy's CQL where installed
+# The camera study (docs/LEARNING.md, "The camera study"): the pixels preset's encoder and augmentation, on the
+# driving study's choice bags read as camera frames. name -> (method, --set items).
+CAMERA_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "nature": ("nac", ("network=cnn",)),  # the paper's Nature CNN: the pixels preset today
+    "nature_shift": ("nac", ("network=cnn", "augment=shift")),  # DrQ's random shift (Kostrikov et al. 2020)
+    "small": ("nac", ("network=cnn_small",)),
+    "small_shift": ("nac", ("network=cnn_small", "augment=shift")),
+}
 PERSON_TIME_LIMIT = 400  # steps per episode of a person-like recording (a person resets after ~80 s)
 PERSON_SHARE = 0.5  # a person-like recording holds half the preset's demonstrations: 1500 steps, ~5 minutes at 5 Hz
 ESTIMATOR_LEVELS = (0.0, 0.3, 0.5)  # demonstrations: expert, 30 % and 50 % imperfect
@@ -356,9 +364,10 @@ class _Builder:
 
 
 def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
-    """The driving study's choice grid (``driving``) or its held-out judgement (``driving_judge``): one
-    condition per bag, its cells every variant x seed (docs/LEARNING.md, "The driving study")."""
-    judge, preset, methods = name == "driving_judge", build.preset, build.methods
+    """The driving study's choice grid (``driving``), its held-out judgement (``driving_judge``) or the camera
+    study (``camera``: the choice bags without the 50 % one, read as camera frames): one condition per bag,
+    its cells every variant x seed (docs/LEARNING.md, "The driving study", "The camera study")."""
+    judge, camera, preset, methods = name == "driving_judge", name == "camera", build.preset, build.methods
     seed, track = (7, 3) if judge else (1, 0)
     n, limit = preset.demo_transitions, preset.time_limit
     specs = {"expert": BagSpec(f"drv_expert_d{seed}_t{track}", 0.0, transitions=n, time_limit=limit, seed=seed,
@@ -369,18 +378,23 @@ def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
         specs[f"person {style}"] = BagSpec(f"drv_person_{style}_d{seed}_t{track}", driver="person", person_style=style,
                                            transitions=round(n * PERSON_SHARE), time_limit=PERSON_TIME_LIMIT, seed=seed,
                                            track_seed=track)
-    variants = {v: DRIVING_VARIANTS[v] if v in DRIVING_VARIANTS else ESTIMATOR_VARIANTS[v]
-                for v in (DRIVING_JUDGE_METHODS if judge else DRIVING_VARIANTS)}
+    if camera:
+        del specs["50%"]  # two bags: a pixel cell costs ~3x a state one
+    variants = CAMERA_VARIANTS if camera else {v: DRIVING_VARIANTS[v] if v in DRIVING_VARIANTS else ESTIMATOR_VARIANTS[v]
+                                               for v in (DRIVING_JUDGE_METHODS if judge else DRIVING_VARIANTS)}
     seeds = DRIVING_JUDGE_SEEDS if judge else DRIVING_CHOICE_SEEDS
     conditions = []
     for label, spec in specs.items():
         base = build.base(build.add_bag(spec))
+        base = replace(base, obs="pixels") if camera else base
         cells = [replace(base, method=m, variant=v, overrides=o, seed=s) for v, (m, o) in variants.items() for s in seeds]
         if judge and peers and preset.obs == "state":
             cells += [replace(base, method="d3rlpy_cql", seed=s, online_steps=0) for s in seeds]
         conditions.append(Condition(label, [c for c in cells if methods is None or c.label in methods
                                             or c.variant in methods]))
     question = ("Judged on bags and seeds nothing was chosen on: does the chosen default drive?" if judge else
+                "Which camera encoder and augmentation should the pixels preset have? (after the demonstrations and "
+                "after fine-tuning on camera frames; chosen by the rule of docs/LEARNING.md)" if camera else
                 "Which whole-run settings make NAC drive what it was shown, after the demonstrations and after "
                 "fine-tuning? (one change at a time from the default; chosen by the rule of docs/LEARNING.md)")
     return Experiment(name, question, conditions)

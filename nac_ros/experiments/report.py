@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nac_ros.experiments.figures import pyplot
-from nac_ros.experiments.grid import DRIVING_VARIANTS, Cell, Experiment, Grid
+from nac_ros.experiments.grid import CAMERA_VARIANTS, DRIVING_VARIANTS, Cell, Experiment, Grid
 from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.learning.evaluate import mean_ci, t95  # noqa: F401  (t95: part of this module's interface)
 from nac_ros.learning.runlog import read_csv
@@ -300,6 +300,18 @@ def driving_scores(exp: Experiment, results: dict[str, CellResult]) -> dict[str,
     return out
 
 
+_SCORE_HEADER = ("| variant | score after the demonstrations | final score | final crash share | final episode "
+                 "length | cells")
+
+
+def _score_row(variant: str, s: dict) -> str:
+    """A variant's row of a verdict table (driving_scores), without its closing bar."""
+    shown = {k: "–" if math.isnan(s[k]) else fmt.format(s[k]) for k, fmt in
+             (("after_demos", "{:.3f}"), ("final", "{:.3f}"), ("crash_share", "{:.0%}"), ("length", "{:.0f}"))}
+    return (f"| {variant} | {shown['after_demos']} | {shown['final']} | {shown['crash_share']} | {shown['length']} "
+            f"| {s['done']}/{s['total']}")
+
+
 COMBINED = "combined"  # the variant of every kept change together (docs/LEARNING.md, "The driving study")
 
 
@@ -319,17 +331,13 @@ def driving_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
     """The rule applied to the finished cells: which single changes are kept, their combination, the choice."""
     scores = driving_scores(exp, results)
     base = scores.get("default")
-    lines = ["| variant | score after the demonstrations | final score | final crash share | final episode length "
-             "| cells | kept |", "|---|---|---|---|---|---|---|"]
+    lines = [_SCORE_HEADER + " | kept |", "|---|---|---|---|---|---|---|"]
     kept = []
     for v, s in scores.items():
         keep = (v not in ("default", "bc", COMBINED) and base is not None and s["complete"] and base["complete"]
                 and s["final"] - base["final"] >= KEEP_GAIN and s["after_demos"] >= base["after_demos"] - KEEP_DEMOS_LOSS)
         kept += [v] if keep else []
-        shown = {k: "–" if math.isnan(s[k]) else fmt.format(s[k]) for k, fmt in
-                 (("after_demos", "{:.3f}"), ("final", "{:.3f}"), ("crash_share", "{:.0%}"), ("length", "{:.0f}"))}
-        lines.append(f"| {v} | {shown['after_demos']} | {shown['final']} | {shown['crash_share']} | {shown['length']} "
-                     f"| {s['done']}/{s['total']} | {'yes' if keep else ''} |")
+        lines.append(_score_row(v, s) + f" | {'yes' if keep else ''} |")
     singles = {v: s for v, s in scores.items() if v != COMBINED}
     if not all(s["complete"] for s in singles.values()):
         missing = sum(s["total"] - s["done"] for s in singles.values())
@@ -345,6 +353,20 @@ def driving_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
     return "\n".join(lines + ["", f"Kept changes: {', '.join(kept) or 'none'}"
                                + (f" (together: {' '.join(combined)})" if combined else "")
                                + f". Choice among {', '.join(safe)}: **{choice}**"])
+
+
+def camera_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
+    """The camera study's rule (docs/LEARNING.md): once every cell is in, the pixels preset takes the variant
+    with the best final score among those whose final episodes crash at most MAX_CRASH_SHARE (all if none)."""
+    scores = driving_scores(exp, results)
+    lines = [_SCORE_HEADER + " |", "|---|---|---|---|---|---|"] + [_score_row(v, s) + " |" for v, s in scores.items()]
+    if not all(s["complete"] for s in scores.values()):
+        return "\n".join(lines + ["", f"Verdict: not yet: {sum(s['total'] - s['done'] for s in scores.values())} "
+                                       "cells to run."])
+    safe = [v for v in scores if scores[v]["crash_share"] <= MAX_CRASH_SHARE] or list(scores)
+    choice = max(safe, key=lambda v: scores[v]["final"])
+    return "\n".join(lines + ["", f"Choice among {', '.join(safe)}: **{choice}** (the pixels preset: "
+                               + " ".join(f"--set {i}" for i in CAMERA_VARIANTS[choice][1]) + ")"])
 
 
 def driving_table(exp: Experiment, results: dict[str, CellResult]) -> str:
@@ -438,10 +460,11 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_
             plot_bars(exp, results, png, f" ({p.name})")
         else:
             plot_experiment(exp, results, p.pretrain_updates, png, f" ({p.name})")
-        if exp.name.startswith("driving"):
+        if exp.name.startswith("driving") or exp.name == "camera":
             md += [f"![{exp.name}]({png.name})", "", driving_table(exp, results), ""]
-            if exp.name == "driving":
-                md += ["### The rule's verdict", "", driving_verdict(exp, results), ""]
+            if exp.name in ("driving", "camera"):
+                verdict = driving_verdict if exp.name == "driving" else camera_verdict
+                md += ["### The rule's verdict", "", verdict(exp, results), ""]
         else:
             md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
         summary["experiments"][exp.name] = {
