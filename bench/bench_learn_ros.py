@@ -186,7 +186,12 @@ def main() -> None:
                 if k == 0:
                     r.update(starts=starts, rows_in=rows_in, rows_ros=rows_ros)
     lease.release()
+    plot_runs(results, kinds, args.seed, args.figure)
+    print_table(results, kinds, args.seed, args.figure)
 
+
+def plot_runs(results: dict, kinds: list[str], seed: int, figure: Path) -> None:
+    """Episodic return against environment step, in-process and over ROS, one panel per observation kind."""
     from nac_ros.experiments.figures import pyplot, save
 
     plt = pyplot()
@@ -199,15 +204,18 @@ def main() -> None:
             ax.plot(x, y, ".", color=colour, alpha=0.35)
             ax.plot(x, rolling(y), "-", color=colour, label=f"{label}, mean of 5")
         ax.axvline(r["starts"], color="grey", lw=0.8, ls=":")
-        ax.set_title(f"NAC fine-tuning, {obs} observations, seed {args.seed}")
+        ax.set_title(f"NAC fine-tuning, {obs} observations, seed {seed}")
         ax.set_xlabel("environment step")
         ax.set_ylabel("episodic return")
         ax.legend(fontsize=8)
-    args.figure.parent.mkdir(parents=True, exist_ok=True)
-    save(fig, args.figure)
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    save(fig, figure)
 
-    print(f"\nNAC fine-tuning from the same pretrained checkpoint, seed {args.seed}, in-process vs over ROS "
-          f"(lock-step sim_node); figure: {args.figure}")
+
+def print_table(results: dict, kinds: list[str], seed: int, figure: Path) -> None:
+    """Steps per second in-process and over ROS (the ratio against the target), returns by half."""
+    print(f"\nNAC fine-tuning from the same pretrained checkpoint, seed {seed}, in-process vs over ROS "
+          f"(lock-step sim_node); figure: {figure}")
     print(f"  {'obs':<7}{'run':<12}{'steps':>7}{'episodes':>9}{'mean ret 1st half':>19}{'2nd half':>10}"
           f"{'steps/s (median, rounds)':>34}{'ratio':>7}  target >= 0.7")
     for obs in kinds:

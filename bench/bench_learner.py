@@ -123,7 +123,7 @@ def project_update(method: str, replay: ReplayBuffer, rng: np.random.Generator) 
 
     cfg = LearnerConfig(method=method, progress=False, tensorboard=False)
     spec = method_spec(method)
-    n_step = cfg.dqfd_n_step if spec.n_step == -1 else spec.n_step
+    n_step = int(getattr(cfg, spec.n_step)) if isinstance(spec.n_step, str) else spec.n_step  # as Learner reads it
     try:
         import gymnasium as gym
 
@@ -237,7 +237,12 @@ def main() -> None:
     b = fixed_batch(rng)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {BATCH}, "
           f"obs ({K}, {SIZE}, {SIZE}) uint8, {N_ACTIONS} actions")
+    variants, pairs = _variants(args, replay, b, rng)
+    _time_and_print(variants, pairs, args)
 
+
+def _variants(args, replay, b, rng) -> tuple[dict[str, Callable[[], None]], list[tuple[str, str]]]:
+    """The update steps to time (ours, bare torch, d3rlpy's where installed) and the ratios to print."""
     variants: dict[str, Callable[[], None]] = {}
     pairs: list[tuple[str, str]] = []  # (ours, reference) ratios to print
     try:
@@ -271,7 +276,11 @@ def main() -> None:
         ref = next(k for k in variants if k.startswith("project"))
         pairs += [(f"d3rlpy {d3rlpy.__version__} DiscreteCQL", "bare torch (cql passes)"),
                   (ref, f"d3rlpy {d3rlpy.__version__} DiscreteCQL")]
+    return variants, pairs
 
+
+def _time_and_print(variants: dict[str, Callable[[], None]], pairs: list[tuple[str, str]], args) -> None:
+    """Interleaved rounds of every variant; medians, and the paired ratios per round."""
     for step in variants.values():  # warm-up (allocator, first-call overheads)
         step()
         step()

@@ -262,8 +262,7 @@ def main() -> None:
                     "torch, cnn_small": Policy.from_checkpoint(small),
                     "onnxruntime, cnn_small": load_onnx_policy(small_onnx, threads=1)[0]}
         bare = bare_forward(runtimes, args.n)
-        # The same after 25 ms asleep (a 40 Hz camera): on these VMs a forward after an idle wait is
-        # slower than back to back, and that is the forward a node answering a camera pays.
+        # after 25 ms asleep (a 40 Hz camera): slower here than back to back, and what a node answering pays
         after_idle = bare_forward(runtimes, args.n, gap_s=IDLE_GAP_S)
         relay = [sys.executable, "-c", RELAY]
         learn = policy_node_command(path, "learn:=true", f"learn_dir:={Path(tmp) / 'learning'}")
@@ -296,7 +295,12 @@ def main() -> None:
                 t.close()
         rows = [(t.name, t.camera, t.latencies) for t in targets]
         learned = [learning_updates(t.log) for t in targets if t.name == LEARNING_ROW]
-    print(f"policy latency, {args.n} images per row, one at a time (policy_node as a user starts it)")
+    print_results(args.n, bare, after_idle, rows, learned)
+
+
+def print_results(n: int, bare: dict, after_idle: dict, rows: list, learned: list[str]) -> None:
+    """The bare forwards (back to back, after sleeping) and the end-to-end rows against their relay."""
+    print(f"policy latency, {n} images per row, one at a time (policy_node as a user starts it)")
     print(f"  {'bare forward in-process (frame stack + network)':<52}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}")
     for name, ms in bare.items():
         print(f"  {name + ', back to back':<52}" + "".join(f"{v:8.2f}" for v in percentiles(ms)))

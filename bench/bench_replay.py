@@ -82,6 +82,12 @@ def main() -> None:
     print(f"{n} transitions in {episodes} episodes of {args.episode_length}, frames {FRAME} uint8, "
           f"frame_stack {K}, capacity {capacity} slots")
 
+    buf, naive = _memory_and_insert(args, pool, episodes, n, capacity)
+    _sampling(args, buf, naive, pool, rng)
+
+
+def _memory_and_insert(args, pool: np.ndarray, episodes: int, n: int, capacity: int):
+    """Fill the buffer (insert rate, bytes and RSS per transition) beside a naive stacked-copies one."""
     rss0 = rss_bytes()
     buf = ReplayBuffer(capacity, FRAME, np.uint8, frame_stack=K)
     t0 = time.perf_counter()
@@ -113,7 +119,11 @@ def main() -> None:
     ep_rew = np.zeros(args.episode_length)
     eps = rate(lambda: small.add_episode(ep_obs, ep_act, ep_rew, True, False), args.seconds)
     print(f"add_episode(): {eps * args.episode_length:,.0f} transitions/s")
+    return buf, naive
 
+
+def _sampling(args, buf: ReplayBuffer, naive: NaiveStackedReplay, pool: np.ndarray, rng: np.random.Generator) -> None:
+    """Batches per second of each sampling kind, ours against the naive buffer, interleaved."""
     print(f"\n== sampling, batch {args.batch_size} (median of {args.repeats} interleaved runs)")
     bs = args.batch_size
     for i in range(naive.obs.shape[0]):  # real data: untouched zero pages would all share one page

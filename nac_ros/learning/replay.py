@@ -584,18 +584,7 @@ class ReplayBuffer:
             raise ValueError(f"replay file {path} declares {declared} slots of {slot_bytes} bytes, more than this "
                              f"machine's {_memory_bytes()} bytes of memory")
         used = min(next_pos, declared)  # files hold the written slots only (older ones: all of them)
-        trailing = {"obs": obs_shape}
-        dtypes = {"obs": obs_dtype, "action": np.int32, "reward": np.float32, "behaviour_prob": np.float32,
-                  "terminated": bool, "truncated": bool, "has_step": bool, "episode_start": np.int64,
-                  "replaced_action": np.int16}
-        if "replaced_action" not in arrays:  # a file from before coaching: no step replaced anything
-            arrays["replaced_action"] = np.full(used, -1, dtype=np.int16)
-        for name, dtype in dtypes.items():  # before allocating: the arrays are the sizes the metadata says
-            got = arrays[name]
-            if got.shape[:1] not in ((used,), (declared,)) or got.shape[1:] != trailing.get(name, ()) \
-                    or got.dtype != np.dtype(dtype):
-                raise ValueError(f"replay file {path}: array {name} has shape {got.shape} dtype {got.dtype}, "
-                                 f"expected ({used} or {declared}, ...) {trailing.get(name, ())} {np.dtype(dtype)}")
+        _check_slot_arrays(path, arrays, used, declared, obs_shape, obs_dtype)
         buf = cls(declared, obs_shape, obs_dtype, frame_stack, is_demo=bool(is_demo))
         for name, arr in buf._arrays().items():
             got = arrays[name]
@@ -633,6 +622,23 @@ def _memory_bytes() -> int:
 
 class ReplayFileError(ValueError):
     """A replay file whose declared sizes are refused before numpy reads it; names the file."""
+
+
+def _check_slot_arrays(path: Path, arrays: dict, used: int, declared: int, obs_shape: tuple, obs_dtype) -> None:
+    """Before allocating: every per-slot array of a replay file is the size its metadata says (``used`` or
+    ``declared`` slots) and of the buffer's dtype. A file from before coaching gets its replaced_action (none)."""
+    trailing = {"obs": obs_shape}
+    dtypes = {"obs": obs_dtype, "action": np.int32, "reward": np.float32, "behaviour_prob": np.float32,
+              "terminated": bool, "truncated": bool, "has_step": bool, "episode_start": np.int64,
+              "replaced_action": np.int16}
+    if "replaced_action" not in arrays:  # no step of it replaced anything
+        arrays["replaced_action"] = np.full(used, -1, dtype=np.int16)
+    for name, dtype in dtypes.items():
+        got = arrays[name]
+        if got.shape[:1] not in ((used,), (declared,)) or got.shape[1:] != trailing.get(name, ()) \
+                or got.dtype != np.dtype(dtype):
+            raise ValueError(f"replay file {path}: array {name} has shape {got.shape} dtype {got.dtype}, "
+                             f"expected ({used} or {declared}, ...) {trailing.get(name, ())} {np.dtype(dtype)}")
 
 
 def _check_members(path: Path) -> None:
