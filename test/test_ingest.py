@@ -76,7 +76,9 @@ def test_streamed_replay_equals_the_copying_path_on_a_nac_demos_bag(demo_bag, ob
 def test_bundled_bag_gives_the_replay_of_the_reader_before_streaming(obs):
     streamed, copied = streamed_and_copied([BUNDLED], obs)
     assert_same_replay(streamed, copied)
-    assert digest(streamed, skip=("obs",) if obs == "state" else ()) == OLD_DIGESTS[obs]
+    # the arrays as they were before streaming; replaced_action came later (coaching), none in this bag
+    assert digest(streamed, skip=("replaced_action", "obs") if obs == "state" else ("replaced_action",)) == OLD_DIGESTS[obs]
+    assert (streamed._replaced == -1).all()
 
 
 @pytest.mark.parametrize("obs", ["pixels", "state"])
