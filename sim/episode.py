@@ -29,7 +29,7 @@ class Episode:
     slot_rows: SlotRows | None = None  # set when observations is slot_rows.array[first_row:first_row + T + 1]
     first_row: int = 0
     # (T,) int64: during a person's takeover (a coached recording), the action the policy would have taken
-    # where it differs from the person's; -1 elsewhere. None: no step of it was coached.
+    # where it differs from the person's (replaced_action); -1 elsewhere. None: no step of it was coached.
     replaced_actions: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -56,3 +56,10 @@ def true_runs(mask) -> list[tuple[int, int]]:
     m = np.asarray(mask, dtype=bool)
     edges = np.flatnonzero(np.diff(np.concatenate(([False], m, [False])).astype(np.int8)))
     return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def replaced_action(record: dict) -> int:
+    """The policy's action a person's takeover replaced at this step (a checked step record of a coached
+    recording: the person acted and the policy wanted another action), -1 where none was."""
+    wanted = record.get("policy_action")
+    return int(wanted) if record.get("actor") == "person" and wanted is not None and wanted != record["action"] else -1

@@ -11,7 +11,7 @@ import numpy as np
 from nac_ros.bags.bagfile import BagError
 from nac_ros.bags.decode import Odom
 from nac_ros.bags.frames import ObservationStore
-from sim.episode import Episode
+from sim.episode import Episode, replaced_action
 from sim.reward import compute_reward
 from sim.track import Track
 
@@ -80,8 +80,7 @@ def bag_episode(ctx: ReadContext, obs: list, acts: list, rews: list, mus: list, 
             takeovers = np.array([r.get("actor") == "person" for r in steps], dtype=bool)
             policy_actions = np.array([-1 if r.get("policy_action") is None else int(r["policy_action"])
                                        for r in steps], dtype=np.int64)
-            acted = np.asarray(acts, dtype=np.int64)
-            replaced = np.where(takeovers & (policy_actions >= 0) & (policy_actions != acted), policy_actions, -1)
+            replaced = np.array([replaced_action(r) for r in steps], dtype=np.int64)
     # observations: rows in ctx.store until read_bags gathers them (reader.py's docstring, "Memory")
     return BagEpisode(np.empty((0,), dtype=np.uint8), np.asarray(acts, dtype=np.int64),
                       np.asarray(rews, dtype=np.float32), terminated, truncated, np.asarray(mus, dtype=np.float32),

@@ -369,6 +369,9 @@ def camera_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
                                + " ".join(f"--set {i}" for i in CAMERA_VARIANTS[choice][1]) + ")"])
 
 
+VERDICTS = {"driving": driving_verdict, "camera": camera_verdict}  # the studies whose report applies a rule
+
+
 def driving_table(exp: Experiment, results: dict[str, CellResult]) -> str:
     """Per bag and variant: return, crash share and episode length after the demonstrations and at the end."""
     lines = ["| bag | variant | after demonstrations: return | crashed | length | final: return | crashed | length "
@@ -462,9 +465,8 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_
             plot_experiment(exp, results, p.pretrain_updates, png, f" ({p.name})")
         if exp.name.startswith("driving") or exp.name == "camera":
             md += [f"![{exp.name}]({png.name})", "", driving_table(exp, results), ""]
-            if exp.name in ("driving", "camera"):
-                verdict = driving_verdict if exp.name == "driving" else camera_verdict
-                md += ["### The rule's verdict", "", verdict(exp, results), ""]
+            if exp.name in VERDICTS:
+                md += ["### The rule's verdict", "", VERDICTS[exp.name](exp, results), ""]
         else:
             md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
         summary["experiments"][exp.name] = {

@@ -63,6 +63,7 @@ from nac_ros.learning.config import FRAME_NETWORKS
 from nac_ros.learning.learner import Learner, replay_file_of
 from nac_ros.learning.policy import FrameStacker
 from sim import actions
+from sim.episode import replaced_action
 from sim.observation import state_observation
 
 MAX_WAITING_OBS = 64  # observations kept for records still to come (lock-step needs two)
@@ -303,8 +304,7 @@ class OnlineLearner:
         action = int(rec["action"])
         mine = self._acted.pop(before, None)
         mu = mine[1] if mine is not None and mine[0] == action else float("nan")  # another driver's: unknown
-        wanted = rec.get("policy_action")  # coaching: what the policy would have done (schema-checked index)
-        replaced = int(wanted) if rec.get("actor") == "person" and wanted is not None and wanted != action else -1
+        replaced = replaced_action(rec)  # coaching: what the policy wanted where the person drove
         if self.finished:
             return
         if self._open_stamp == before and not step0:

@@ -596,8 +596,6 @@ class ReplayBuffer:
                 arr[:used] = got  # the rest of the lazily allocated zeros stays untouched
         buf._next_pos, buf._episode_open = next_pos, bool(episode_open)
         buf._num_steps = int(buf._has_step.sum())
-        if buf._replaced.size and buf._replaced.min() < -1:
-            raise ValueError(f"replay file {path}: array replaced_action holds values below -1 (none)")
         token = arrays.get("pair_token")
         if token is not None and (token.dtype.kind != "U" or token.shape != () or len(str(token)) > 64):
             raise ValueError(f"replay file {path}: its pair_token is not a short string")
@@ -639,6 +637,8 @@ def _check_slot_arrays(path: Path, arrays: dict, used: int, declared: int, obs_s
                 or got.dtype != np.dtype(dtype):
             raise ValueError(f"replay file {path}: array {name} has shape {got.shape} dtype {got.dtype}, "
                              f"expected ({used} or {declared}, ...) {trailing.get(name, ())} {np.dtype(dtype)}")
+    if arrays["replaced_action"].size and arrays["replaced_action"].min() < -1:
+        raise ValueError(f"replay file {path}: array replaced_action holds values below -1 (none)")
 
 
 def _check_members(path: Path) -> None:
