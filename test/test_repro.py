@@ -388,3 +388,18 @@ def test_the_camera_study_reads_the_choice_bags_as_frames_and_its_rule_picks_a_s
     verdict = camera_verdict(exp, results)
     assert "Choice among nature, nature_shift, small: **nature_shift** (the pixels preset: --set network=cnn " \
            "--set augment=shift)" in verdict, verdict
+
+
+def test_the_driving_judgement_is_held_out_and_evaluates_where_the_targets_look():
+    """--experiments driving_judge: seed 7 on track 3 (nothing chosen there), five bags, learner seeds 300-304;
+    greedy evaluations every 5000 steps (after the demonstrations, at 10 000, 15 000 and the end)."""
+    from nac_ros.experiments.grid import DRIVING_JUDGE_SEEDS
+
+    exp = build_grid(PRESETS["quick"], ("driving_judge",)).experiments[0]
+    assert [c.name for c in exp.conditions] == ["expert", "50%", "person normal", "person careful", "person fast"]
+    assert {c.bag for c in exp.cells} == {"drv_expert_d7_t3", "drv_p50_d7_t3", "drv_person_normal_d7_t3",
+                                          "drv_person_careful_d7_t3", "drv_person_fast_d7_t3"}
+    assert {c.seed for c in exp.cells} == set(DRIVING_JUDGE_SEEDS)
+    trained = [c for c in exp.cells if c.online_steps]
+    assert {c.eval_interval for c in trained} == {5000} and {c.pretrain_updates for c in trained} == {5000}
+    assert {c.variant for c in trained} >= {"default", "paper", "bc"}

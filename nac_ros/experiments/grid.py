@@ -60,6 +60,10 @@ DRIVING_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 DRIVING_CHOICE_SEEDS = (100, 101, 102)  # learner seeds; demonstrations of seed 1 on the default track (0)
 DRIVING_JUDGE_SEEDS = (300, 301, 302, 303, 304)  # learner seeds; demonstrations of seed 7 on track 3
 DRIVING_JUDGE_METHODS = ("default", "paper", "bc")  # + d3rlpy's CQL where installed
+# The judgement evaluates at every other of the preset's points (quick: 5000 steps): the targets need the
+# return after the demonstrations, at 10 000, 15 000 and 20 000 steps; evaluating changes no learning
+# (test_vector.py), and it was over half of a cell's time once policies drove whole episodes.
+DRIVING_JUDGE_EVAL_EVERY = 2
 # The camera study (docs/LEARNING.md, "The camera study"): the pixels preset's encoder and augmentation, on the
 # driving study's choice bags read as camera frames. name -> (method, --set items).
 CAMERA_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -387,6 +391,7 @@ def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
     for label, spec in specs.items():
         base = build.base(build.add_bag(spec))
         base = replace(base, obs="pixels") if camera else base
+        base = replace(base, eval_interval=base.eval_interval * DRIVING_JUDGE_EVAL_EVERY) if judge else base
         cells = [replace(base, method=m, variant=v, overrides=o, seed=s) for v, (m, o) in variants.items() for s in seeds]
         if judge and peers and preset.obs == "state":
             cells += [replace(base, method="d3rlpy_cql", seed=s, online_steps=0) for s in seeds]
