@@ -82,6 +82,7 @@ def start_learner(out: Path, cfg: LearnerConfig | None, data: DemoDataset, env: 
 def train(learner: Learner, demos: ReplayBuffer | None, env, eval_env) -> bool:
     """Pretrain on the demonstrations (if any), then fine-tune online (Alg. 1); False if Ctrl-C stopped it
     (the learner is closed then, its last checkpoint kept)."""
+    learner.end_evaluation_follows = True  # final_evaluation gives the curve its last point
     try:
         if demos is not None:
             learner.fit(demos, eval_env=eval_env)
@@ -93,10 +94,14 @@ def train(learner: Learner, demos: ReplayBuffer | None, env, eval_env) -> bool:
 
 
 def final_evaluation(learner: Learner, eval_env) -> EvalResult:
-    """Greedy episodes on seeds apart from those of the evaluations during training; closes the learner."""
+    """Greedy episodes on seeds apart from those of the evaluations during training; closes the learner.
+    Where fine-tuning ended on an evaluation point, this evaluation is that point of the curve (one
+    evaluation of the end policy, not two)."""
     cfg = learner.cfg
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=FINAL_EVAL_SEED + cfg.seed,
-                     frame_stack=learner.frame_stack, device=learner.device)
+                     frame_stack=learner.frame_stack, max_steps=cfg.eval_max_steps, device=learner.device)
+    if learner.end_evaluation_skipped:
+        learner.log_evaluation(final, "online")
     learner.close()
     return final
 

@@ -36,7 +36,7 @@ from nac_ros.learning import targets
 from nac_ros.learning.augment import shift_batch
 from nac_ros.learning.batch import Batch, SequenceBatch
 from nac_ros.learning.config import FRAME_NETWORKS, LearnerConfig, config_from_dict
-from nac_ros.learning.evaluate import evaluate
+from nac_ros.learning.evaluate import EvalResult, evaluate
 from nac_ros.learning.losses import method_spec
 from nac_ros.learning.nets import q_network_from_kwargs
 from nac_ros.learning.policy import CHECKPOINT_FORMAT, FrameStacker, obs_tensor, save_policy
@@ -112,6 +112,10 @@ class Learner:
         self.update_credit = 0.0  # updates owed to environment steps (cfg.updates_per_step)
         self.replay: ReplayBuffer | None = None  # online replay M, created by fit_online
         self.demos: ReplayBuffer | None = None  # demonstrations D, handed over by fit
+        # A caller that evaluates the end policy itself (nac-train's final evaluation) sets this: the
+        # curve's last point is then that evaluation (log_evaluation), not a second one of the same policy.
+        self.end_evaluation_follows = False
+        self.end_evaluation_skipped = False
         self.logger = RunLogger(self.out_dir, cfg.tensorboard)
         if self.out_dir is not None:
             cfg.save_json(self.out_dir / "config.json")
@@ -162,6 +166,11 @@ class Learner:
     def _evaluate(self, env, phase: str) -> float:
         res = evaluate(self.q_net, env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
                        frame_stack=self.frame_stack, max_steps=self.cfg.eval_max_steps, device=self.device)
+        self.log_evaluation(res, phase)
+        return res.mean_return
+
+    def log_evaluation(self, res: EvalResult, phase: str) -> None:
+        """A greedy evaluation's figures in the logs at this update and env step (one line with progress)."""
         self.logger.log(phase, self.updates, self.env_steps, "charts/eval_return", res.mean_return)
         if res.returns and len(res.returns) > 1:
             self.logger.log(phase, self.updates, self.env_steps, "charts/eval_return_ci95", res.ci95_return)
@@ -171,7 +180,6 @@ class Learner:
             tqdm.write(f"evaluation ({phase}, update {self.updates}, env step {self.env_steps}): {res.line()}")
         if res.successes:
             self.logger.log(phase, self.updates, self.env_steps, "charts/eval_success", res.success_rate)
-        return res.mean_return
 
     # ------------------------------------------------------------------ phase 1: demonstrations
 
@@ -330,6 +338,9 @@ class Learner:
             sps = (now - s0) / max(time.perf_counter() - t0, 1e-9)
             self.logger.log("online", self.updates, now, "charts/SPS", sps)
         if eval_env is not None and cfg.eval_interval and now // cfg.eval_interval != before // cfg.eval_interval:
+            if self.end_evaluation_follows and now >= cfg.online_steps:
+                self.end_evaluation_skipped = True  # the final evaluation is this point of the curve
+                return
             bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'online'):.3g}")
 
     # Steps a vector env's running episode gathers before they go into the replay as an open-ended piece
