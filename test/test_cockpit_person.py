@@ -5,6 +5,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -70,3 +71,44 @@ def test_an_unreachable_cockpit_is_one_line(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "cannot open the cockpit at http://127.0.0.1:9/" in r.stderr
+
+
+def test_launch_cockpit_starts_the_nodes_on_the_named_track_and_stops_them(tmp_path):
+    """nac-demos --launch-cockpit: teleop's sim_node (real time, --track-seed, --time-limit) and cockpit_node
+    started by nac-demos itself, driven in Chromium, and gone once the bag is at --out."""
+    try:
+        chromium_path()
+    except CockpitDriveError as exc:
+        if os.environ.get("NAC_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"NAC_REQUIRE_BROWSER=1 but {exc}")
+        pytest.skip(str(exc))
+    out = tmp_path / "person"
+    proc = subprocess.Popen([sys.executable, "-m", "nac_ros.cli.demos", "--driver", "person", "--launch-cockpit",
+                             "--track-seed", "3", "--time-limit", "25", "--transitions", "40", "--seed", "3",
+                             "--out", str(out), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=ros_env())
+    children = set()
+    try:
+        while proc.poll() is None and len(children) < 2:  # the two nodes, while they run
+            ps = subprocess.run(["ps", "-ww", "-eo", "pid,ppid,args"], capture_output=True, text=True).stdout
+            children = {int(line.split()[0]) for line in ps.splitlines()[1:]
+                        if line.split()[1] == str(proc.pid) and "nac_ros.nodes." in line}
+            time.sleep(0.2)
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stdout[-1500:] + stderr[-1500:]
+    assert len(children) == 2 and "recorded" in stdout
+    data = read_bags([out], obs="state")
+    assert data.track_description["config"]["seed"] == 3
+    assert data.track_description["termination"]["time_limit"] == 25 and data.transitions >= 40
+    for pid in children:
+        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+
+
+def test_cockpit_and_launch_cockpit_together_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "nac_ros.cli.demos", "--driver", "person", "--launch-cockpit",
+                        "--cockpit", "http://127.0.0.1:9/", "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "give one of them" in r.stderr
+    assert not (tmp_path / "x").exists()

@@ -3,6 +3,7 @@
     nac-demos --out bags/expert_p30 --corrupt 0.3 --transitions 3000 --style expert --seed 0
     nac-demos --out bags/person --driver person --person-style normal --transitions 1500 --time-limit 400
     nac-demos --out bags/person --driver person --cockpit http://127.0.0.1:8765/ --transitions 1500
+    nac-demos --out bags/person --driver person --launch-cockpit --track-seed 3 --time-limit 400 --transitions 1500
     nac-demos --out bags/coached --driver coach --checkpoint runs/mine/policy.pt --transitions 1500
 
 With ``--driver coach`` a trained state policy drives and the person-like driver coaches it
@@ -11,7 +12,9 @@ still, and hands back once safe); each step record says who acted, as ``nac-loop
 
 With ``--cockpit URL`` the person-like driver records through a running cockpit (``nac-loop teleop``)
 in a real browser instead, as a person would (nac_ros/experiments/cockpit_person.py); the sim's own
-settings (track, time limit, reward) are then the running sim_node's.
+settings (track, time limit, reward) are then the running sim_node's. ``--launch-cockpit`` starts that
+sim_node (real time, on ``--track-seed`` with ``--time-limit`` and ``--reward``) and a cockpit_node on a
+free port itself, and stops them once the bag is written.
 
 The bag has the schema recorder_node writes (nac_ros/bags/demos.py), so nac-train and any rosbag2
 reader treat it like a recording of sim_node driven by a human.
@@ -52,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cockpit", metavar="URL", default=None,
                    help="--driver person only: drive this running cockpit (nac-loop teleop) in Chromium and move "
                         "its recording to --out")
+    p.add_argument("--launch-cockpit", action="store_true",
+                   help="--driver person only: start nac-loop teleop's sim_node (real time, on --track-seed, "
+                        "--time-limit, --reward) and cockpit_node on a free port, drive it in Chromium, stop them")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="--driver coach: the policy.pt (a state policy from nac-train) the person-like driver coaches")
     p.add_argument("--no-progress", action="store_true")
@@ -75,17 +81,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg.validate()
     except ValueError as exc:
         return fail(PROG, str(exc))
-    if args.cockpit is not None:
-        if cfg.driver != "person":
-            return fail(PROG, "--cockpit drives the cockpit with the person-like driver: add --driver person")
-        from nac_ros.experiments.cockpit_person import CockpitDriveError, drive_cockpit
-        try:
-            done = drive_cockpit(args.cockpit, args.out, cfg.transitions, cfg.person_style[0], cfg.seed,
-                                 progress=not args.no_progress)
-        except CockpitDriveError as exc:
-            return fail(PROG, str(exc))
-        print(f"recorded {done['steps']} steps in {done['episodes']} episode(s) through {args.cockpit} "
-              f"in {done['seconds']:.0f} s")
+    if args.cockpit is not None or args.launch_cockpit:
+        failed = _through_cockpit(args, cfg)
+        if failed is not None:
+            return failed
     elif cfg.driver == "coach":
         from nac_ros.experiments.coaching import CoachedDriver
         from nac_ros.learning.checkpoint import CheckpointError
@@ -103,6 +102,32 @@ def main(argv: list[str] | None = None) -> int:
     size = sum(f.stat().st_size for f in args.out.rglob("*") if f.is_file())
     print(f"wrote {args.out} ({size / 1e6:.1f} MB)")
     return 0
+
+
+def _through_cockpit(args: argparse.Namespace, cfg: DemoConfig) -> int | None:
+    """The person-like driver at the cockpit's keys in Chromium (--cockpit URL, or --launch-cockpit: the nodes
+    started here); the exit code of a refusal, None once the bag is at --out."""
+    if cfg.driver != "person":
+        return fail(PROG, "--cockpit / --launch-cockpit drive the cockpit with the person-like driver: add --driver person")
+    if args.cockpit is not None and args.launch_cockpit:
+        return fail(PROG, "--cockpit URL drives a running cockpit, --launch-cockpit starts one: give one of them")
+    from nac_ros.experiments.cockpit_person import CockpitDriveError, chromium_path, drive_cockpit, launched_cockpit
+
+    def drive(url: str) -> dict:
+        return drive_cockpit(url, args.out, cfg.transitions, cfg.person_style[0], cfg.seed, progress=not args.no_progress)
+
+    try:
+        chromium_path()  # before any node starts
+        if args.launch_cockpit:
+            with launched_cockpit(cfg.track_seed, cfg.time_limit, cfg.reward, args.n_obstacles) as url:
+                done = drive(url)
+        else:
+            url = args.cockpit
+            done = drive(url)
+    except CockpitDriveError as exc:
+        return fail(PROG, str(exc))
+    print(f"recorded {done['steps']} steps in {done['episodes']} episode(s) through {url} in {done['seconds']:.0f} s")
+    return None
 
 
 if __name__ == "__main__":
