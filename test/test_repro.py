@@ -392,13 +392,21 @@ def test_the_camera_study_reads_the_choice_bags_as_frames_and_its_rule_picks_a_s
 
 def test_the_driving_judgement_is_held_out_and_evaluates_where_the_targets_look():
     """--experiments driving_judge: seed 7 on track 3 (nothing chosen there), five bags, learner seeds 300-304;
-    greedy evaluations every 5000 steps (after the demonstrations, at 10 000, 15 000 and the end)."""
+    greedy evaluations every 5000 steps (after the demonstrations, at 10 000, 15 000 and the end); one bag
+    recorded through the cockpit in a browser."""
     from nac_ros.experiments.grid import DRIVING_JUDGE_SEEDS
 
-    exp = build_grid(PRESETS["quick"], ("driving_judge",)).experiments[0]
-    assert [c.name for c in exp.conditions] == ["expert", "50%", "person normal", "person careful", "person fast"]
+    grid = build_grid(PRESETS["quick"], ("driving_judge",))
+    exp = grid.experiments[0]
+    assert [c.name for c in exp.conditions] == ["expert", "50%", "person normal", "person careful", "person fast",
+                                                "person cockpit"]
     assert {c.bag for c in exp.cells} == {"drv_expert_d7_t3", "drv_p50_d7_t3", "drv_person_normal_d7_t3",
-                                          "drv_person_careful_d7_t3", "drv_person_fast_d7_t3"}
+                                          "drv_person_careful_d7_t3", "drv_person_fast_d7_t3",
+                                          "drv_person_cockpit_d8_t3"}
+    # the headline's recording: 1500 steps of the normal person-like driver through the browser cockpit
+    cockpit = grid.bags["drv_person_cockpit_d8_t3"].command(Path("b"))
+    assert "--launch-cockpit" in cockpit and cockpit[cockpit.index("--transitions") + 1] == "1500"
+    assert cockpit[cockpit.index("--track-seed") + 1] == "3" and cockpit[cockpit.index("--time-limit") + 1] == "400"
     assert {c.seed for c in exp.cells} == set(DRIVING_JUDGE_SEEDS)
     trained = [c for c in exp.cells if c.online_steps]
     assert {c.eval_interval for c in trained} == {5000} and {c.pretrain_updates for c in trained} == {5000}

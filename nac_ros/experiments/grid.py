@@ -136,10 +136,12 @@ class BagSpec:
     driver: str = "scripted"  # or "person": the keyboard driver (sim/person.py), in its person_style
     person_style: str = "normal"
     track_seed: int = 0
+    cockpit: bool = False  # person: recorded through the browser cockpit (nac-demos --launch-cockpit), in real time
 
     def command(self, out: Path) -> list[str]:
         who = (["--driver", "person", "--person-style", self.person_style] if self.driver == "person" else
                ["--corrupt", str(self.corrupt), "--style", self.style])
+        who += ["--launch-cockpit"] if self.cockpit else []
         track = ["--track-seed", str(self.track_seed)] if self.track_seed else []
         return ["nac-demos", "--out", str(out), *who, *track, "--transitions", str(self.transitions),
                 "--time-limit", str(self.time_limit), "--seed", str(self.seed), "--no-progress"]
@@ -382,6 +384,10 @@ def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
         specs[f"person {style}"] = BagSpec(f"drv_person_{style}_d{seed}_t{track}", driver="person", person_style=style,
                                            transitions=round(n * PERSON_SHARE), time_limit=PERSON_TIME_LIMIT, seed=seed,
                                            track_seed=track)
+    if judge:  # the headline: a person-like recording made through the cockpit, as a user makes one
+        specs["person cockpit"] = BagSpec(f"drv_person_cockpit_d{seed + 1}_t{track}", driver="person", cockpit=True,
+                                          transitions=round(n * PERSON_SHARE), time_limit=PERSON_TIME_LIMIT,
+                                          seed=seed + 1, track_seed=track)
     if camera:
         del specs["50%"]  # two bags: a pixel cell costs ~3x a state one
     variants = CAMERA_VARIANTS if camera else {v: DRIVING_VARIANTS[v] if v in DRIVING_VARIANTS else ESTIMATOR_VARIANTS[v]
