@@ -411,3 +411,40 @@ def test_the_driving_judgement_is_held_out_and_evaluates_where_the_targets_look(
     trained = [c for c in exp.cells if c.online_steps]
     assert {c.eval_interval for c in trained} == {5000} and {c.pretrain_updates for c in trained} == {5000}
     assert {c.variant for c in trained} >= {"default", "paper", "bc"}
+
+
+def test_the_judgement_reads_the_issues_targets_off_the_cells():
+    """judge_verdict: one row per target (person bags: return per step and crashes; after the demonstrations:
+    NAC against BC and CQL; after fine-tuning: the expert's share, crashes, no collapse); a target waits for
+    all its cells, and a collapse after 10 000 steps fails it even when the final return is good."""
+    from nac_ros.experiments.report import CellResult, judge_verdict
+
+    exp = build_grid(PRESETS["quick"], ("driving_judge",), peers=True).experiments[0]
+    after = {"default": 120.0, "paper": 50.0, "bc": 100.0, "d3rlpy_cql": 110.0}
+
+    def result(c, curve=((10_000, 390.0), (15_000, 395.0), (20_000, 400.0))):
+        name = c.variant or c.method
+        person = c.bag.startswith("drv_person")
+        final = {"default": 380.0 if not person else 560.0}.get(name, 200.0)
+        return CellResult(c, [], [], after[name], final if c.online_steps else after[name],
+                          600.0 if person else 400.0, final_crash_share=0.05, final_length=400.0 if person else 200.0,
+                          demo_length=400.0 if person else 190.0, online_evals=list(curve))
+
+    cells = exp.cells
+    results = {c.id: result(c) for c in cells[1:]}
+    verdict = judge_verdict(exp, results)
+    assert "| after the demonstrations | expert | – | | waiting (" in verdict  # cells[0]: expert default s300
+    results[cells[0].id] = result(cells[0])
+    verdict = judge_verdict(exp, results)
+    lines = {(line.split(" | ")[0].strip("| "), line.split(" | ")[1]): line for line in verdict.splitlines()
+             if line.startswith("| ") and " | " in line}
+    # person: 560/400 = 1.40 per step against 600/400 = 1.50: 0.93x, 5 % crashed
+    assert lines[("default's return per step after fine-tuning", "person cockpit")].endswith("| yes |")
+    assert "(0.93×)" in lines[("default's return per step after fine-tuning", "person cockpit")]
+    assert lines[("after the demonstrations", "expert")].endswith("| yes |")  # 120 >= 100 (BC) and 110 (CQL)
+    # 380 of the expert's 400 is 0.95x (>= 0.9 on expert, >= 0.8 on 50 %), and the curve holds within 30 %
+    assert lines[("after 20 000 fine-tuning steps", "expert")].endswith("| yes |")
+    collapsed = {c.id: result(c, ((10_000, 100.0), (15_000, 390.0), (20_000, 400.0))) for c in cells}
+    verdict = judge_verdict(exp, collapsed)
+    assert [line for line in verdict.splitlines() if line.startswith("| after 20 000 fine-tuning steps | 50%")
+            ][0].endswith("| **no** |")

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nac_ros.experiments.figures import pyplot
-from nac_ros.experiments.grid import CAMERA_VARIANTS, DRIVING_VARIANTS, Cell, Experiment, Grid
+from nac_ros.experiments.grid import CAMERA_VARIANTS, DRIVING_VARIANTS, PEER_METHODS, Cell, Experiment, Grid
 from nac_ros.experiments.gridworld import load_results, phase_summary
 from nac_ros.learning.evaluate import mean_ci, t95  # noqa: F401  (t95: part of this module's interface)
 from nac_ros.learning.runlog import read_csv
@@ -44,6 +44,7 @@ class CellResult:
     after_demos_crash_share: float = math.nan
     after_demos_length: float = math.nan
     demo_length: float = math.nan  # the demonstrations' mean episode length
+    online_evals: list[tuple[int, float]] = field(default_factory=list)  # (env step, greedy return) while fine-tuning
 
 
 KEPT_METRICS = "charts/eval_"  # the metrics.csv rows a kept cell summary holds: its evaluations
@@ -111,7 +112,8 @@ def load_cell(cell: Cell, cell_dir: Path, pretrain_offset: int, keep: Path | Non
     return CellResult(cell, xs, ys, pre[-1] if pre else None, float(final["mean_return"]), float(demos["mean_return"]),
                       float(final.get("crash_share", math.nan)), float(final.get("mean_length", math.nan)),
                       at_pretrain_end("charts/eval_crash_share"), at_pretrain_end("charts/eval_length"),
-                      float(demos["transitions"]) / max(1, int(demos["episodes"])))
+                      float(demos["transitions"]) / max(1, int(demos["episodes"])),
+                      [(int(r["env_step"]), float(r["value"])) for r in rows if r["phase"] == "online"])
 
 
 @dataclass
@@ -369,7 +371,93 @@ def camera_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
                                + " ".join(f"--set {i}" for i in CAMERA_VARIANTS[choice][1]) + ")"])
 
 
-VERDICTS = {"driving": driving_verdict, "camera": camera_verdict}  # the studies whose report applies a rule
+# The driving issue's targets, judged on the held-out bags (docs/LEARNING.md, "Judgement")
+PERSON_RETURN_SHARE = 0.8  # of the recording's return per step, with at most MAX_CRASH_SHARE crashed
+EXPERT_SHARE = 0.9  # of the expert demonstrator's return after fine-tuning on expert demonstrations
+IMPERFECT_SHARE = 0.8  # of the same expert's return after fine-tuning on 50 % imperfect ones
+FINETUNED_MAX_CRASH = 0.1
+COLLAPSE_FROM, COLLAPSE_BAND = 10_000, 0.3  # every evaluation from this env step on within 30 % of the final one
+PEER = "d3rlpy_cql"
+
+
+def _offline(r: CellResult) -> float:
+    """A cell's return after the demonstrations (a peer's offline run has only its final one)."""
+    return r.final if r.cell.method in PEER_METHODS or r.after_demos is None else r.after_demos
+
+
+def judge_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
+    """The issue's targets, one row each, for the chosen default on the judgement's bags: measured (mean over
+    seeds ± 95 % interval), what the target asks, and whether it holds; a target waits for all its cells."""
+    by: dict[tuple[str, str], list[CellResult]] = {}
+    planned: dict[tuple[str, str], int] = {}
+    for cond in exp.conditions:
+        for c in cond.cells:
+            key = (cond.name, c.variant or c.method)
+            planned[key] = planned.get(key, 0) + 1
+            if c.id in results:
+                by.setdefault(key, []).append(results[c.id])
+    rows = ["| target | bag | measured | needs | holds |", "|---|---|---|---|---|"]
+
+    def ready(*keys) -> bool:
+        return all(planned.get(k) and len(by.get(k, [])) == planned[k] for k in keys)
+
+    def row(target: str, bag: str, keys: tuple, measure) -> None:
+        keys = tuple(dict.fromkeys(keys))
+        if not all(planned.get(k) for k in keys):
+            return
+        if not ready(*keys):
+            done = sum(len(by.get(k, [])) for k in keys)
+            rows.append(f"| {target} | {bag} | – | | waiting ({done}/{sum(planned[k] for k in keys)} cells) |")
+            return
+        shown, needs, holds = measure(*(by[k] for k in keys))
+        rows.append(f"| {target} | {bag} | {shown} | {needs} | {'yes' if holds else '**no**'} |")
+
+    for bag in [c.name for c in exp.conditions if c.name.startswith("person")]:
+        def person(rs):
+            per_step = [r.final / max(r.final_length, 1.0) for r in rs]
+            demo = rs[0].demo_return / max(rs[0].demo_length, 1.0)
+            crash = float(np.nanmean([r.final_crash_share for r in rs]))
+            m, h = mean_ci(per_step)
+            return (f"{m:.2f} ± {h:.2f} per step ({m / demo:.2f}×), {crash:.0%} crashed",
+                    f"≥ {PERSON_RETURN_SHARE}× {demo:.2f}, ≤ {MAX_CRASH_SHARE:.0%}",
+                    m >= PERSON_RETURN_SHARE * demo and crash <= MAX_CRASH_SHARE)
+        row("default's return per step after fine-tuning", bag, ((bag, "default"),), person)
+
+    def above(strict: bool):
+        def measure(nac, *others):
+            n = float(np.mean([_offline(r) for r in nac]))
+            means = {name: float(np.mean([_offline(r) for r in rs])) for name, rs in zip(("BC", "CQL"), others)}
+            ok = all(n > m if strict else n >= m for m in means.values())
+            names = " and ".join(means)
+            return (f"{fmt_ci([_offline(r) for r in nac])} ({', '.join(f'{k} {v:.1f}' for k, v in means.items())})",
+                    f"above {names}" if strict else " and ".join(f"≥ {k}" for k in means), ok)
+        return measure
+    for bag, strict in (("expert", False), ("50%", True)):
+        peers = ((bag, PEER),) if planned.get((bag, PEER)) else ()  # CQL where d3rlpy is installed
+        row("after the demonstrations", bag, ((bag, "default"), (bag, "bc"), *peers), above(strict))
+
+    def finetuned(share: float):
+        def measure(rs, expert=None):
+            expert = rs if expert is None else expert
+            reference = expert[0].demo_return  # the expert demonstrator's return on this track
+            m = float(np.mean([r.final for r in rs]))
+            crash = float(np.nanmean([r.final_crash_share for r in rs]))
+            swings = [abs(y - r.final) / max(abs(r.final), 1e-9) for r in rs for x, y in r.online_evals
+                      if x >= COLLAPSE_FROM]
+            worst = max(swings, default=0.0)
+            return (f"{fmt_ci([r.final for r in rs])} ({m / reference:.2f}×), {crash:.0%} crashed, evaluations from "
+                    f"{COLLAPSE_FROM} steps within {worst:.0%} of the final",
+                    f"≥ {share}× {reference:.1f}, ≤ {FINETUNED_MAX_CRASH:.0%}, within {COLLAPSE_BAND:.0%}",
+                    m >= share * reference and crash <= FINETUNED_MAX_CRASH and worst <= COLLAPSE_BAND)
+        return measure
+    for bag, share in (("expert", EXPERT_SHARE), ("50%", IMPERFECT_SHARE)):
+        row("after 20 000 fine-tuning steps", bag, ((bag, "default"), ("expert", "default")), finetuned(share))
+    return "\n".join(rows + ["", "The paper's literal NAC (`paper`), BC and CQL run beside on every bag: the table "
+                                  "above. Targets: the driving issue; rule: docs/LEARNING.md, \"Judgement\"."])
+
+
+# the studies whose report applies a rule
+VERDICTS = {"driving": driving_verdict, "camera": camera_verdict, "driving_judge": judge_verdict}
 
 
 def driving_table(exp: Experiment, results: dict[str, CellResult]) -> str:
@@ -466,7 +554,8 @@ def write_report(grid: Grid, root: Path, results: dict[str, CellResult], report_
         if exp.name.startswith("driving") or exp.name == "camera":
             md += [f"![{exp.name}]({png.name})", "", driving_table(exp, results), ""]
             if exp.name in VERDICTS:
-                md += ["### The rule's verdict", "", VERDICTS[exp.name](exp, results), ""]
+                title = "Against the driving issue's targets" if exp.name == "driving_judge" else "The rule's verdict"
+                md += [f"### {title}", "", VERDICTS[exp.name](exp, results), ""]
         else:
             md += [f"![{exp.name}]({png.name})", "", experiment_table(exp, results), ""]
         summary["experiments"][exp.name] = {
