@@ -59,7 +59,15 @@ DRIVING_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 }
 DRIVING_CHOICE_SEEDS = (100, 101, 102)  # learner seeds; demonstrations of seed 1 on the default track (0)
 DRIVING_JUDGE_SEEDS = (300, 301, 302, 303, 304)  # learner seeds; demonstrations of seed 7 on track 3
-DRIVING_JUDGE_METHODS = ("default", "paper", "bc")  # + d3rlpy's CQL where installed
+# The judgement's methods (+ d3rlpy's CQL where installed): the chosen default, the paper's literal NAC
+# whatever the default becomes (the estimator study's `paper` items, no demonstrations in fine-tuning batches
+# and one update per step as in Alg. 1, one state vector) and BC.
+DRIVING_JUDGE_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "default": ("nac", ()),
+    "paper": ("nac", (*ESTIMATOR_VARIANTS["paper"][1], "demo_fraction_online=0", "updates_per_step=1",
+                      "state_history=1")),
+    "bc": ("bc", ()),
+}
 # The judgement evaluates at every other of the preset's points (quick: 5000 steps): the targets need the
 # return after the demonstrations, at 10 000, 15 000 and 20 000 steps; evaluating changes no learning
 # (test_vector.py), and it was over half of a cell's time once policies drove whole episodes.
@@ -390,8 +398,7 @@ def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
                                           seed=seed + 1, track_seed=track)
     if camera:
         del specs["50%"]  # two bags: a pixel cell costs ~3x a state one
-    variants = CAMERA_VARIANTS if camera else {v: DRIVING_VARIANTS[v] if v in DRIVING_VARIANTS else ESTIMATOR_VARIANTS[v]
-                                               for v in (DRIVING_JUDGE_METHODS if judge else DRIVING_VARIANTS)}
+    variants = CAMERA_VARIANTS if camera else DRIVING_JUDGE_VARIANTS if judge else DRIVING_VARIANTS
     seeds = DRIVING_JUDGE_SEEDS if judge else DRIVING_CHOICE_SEEDS
     conditions = []
     for label, spec in specs.items():
