@@ -16,14 +16,19 @@ from rosgraph import log_has, ros_env, start_node, stop, wait_for
 from sim import actions
 
 
-@pytest.fixture
-def cockpit(tmp_path):
+def need_chromium() -> None:
+    """Skip without a Chromium; fail instead under NAC_REQUIRE_BROWSER=1."""
     try:
         chromium_path()
     except CockpitDriveError as exc:
         if os.environ.get("NAC_REQUIRE_BROWSER") == "1":
             pytest.fail(f"NAC_REQUIRE_BROWSER=1 but {exc}")
         pytest.skip(str(exc))
+
+
+@pytest.fixture
+def cockpit(tmp_path):
+    need_chromium()
     env = ros_env()
     logs = {name: tmp_path / f"{name}.log" for name in ("sim", "cockpit")}
     # episodes of 25 steps: a 60-step recording must drive on through episode ends (the car restarts at
@@ -76,12 +81,7 @@ def test_an_unreachable_cockpit_is_one_line(tmp_path):
 def test_launch_cockpit_starts_the_nodes_on_the_named_track_and_stops_them(tmp_path):
     """nac-demos --launch-cockpit: teleop's sim_node (real time, --track-seed, --time-limit) and cockpit_node
     started by nac-demos itself, driven in Chromium, and gone once the bag is at --out."""
-    try:
-        chromium_path()
-    except CockpitDriveError as exc:
-        if os.environ.get("NAC_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"NAC_REQUIRE_BROWSER=1 but {exc}")
-        pytest.skip(str(exc))
+    need_chromium()
     out = tmp_path / "person"
     proc = subprocess.Popen([sys.executable, "-m", "nac_ros.cli.demos", "--driver", "person", "--launch-cockpit",
                              "--track-seed", "3", "--time-limit", "25", "--transitions", "40", "--seed", "3",
