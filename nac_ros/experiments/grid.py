@@ -56,6 +56,9 @@ DRIVING_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "polyak": ("nac", ("target_tau=0.005",)),
     "history_3": ("nac", ("state_history=3",)),  # the last 3 states: joined once the state could carry them
     "bc": ("bc", ()),  # the imitation reference
+    # the kept changes together, as the report's verdict printed them once the single changes were in
+    # (2026-12-22: mix, demos_25, demos_50, utd_2 and polyak kept; demos_25's share, the better final score)
+    "combined": ("nac", ("nac_v_hat=mix", "demo_fraction_online=0.25", "updates_per_step=2", "target_tau=0.005")),
 }
 DRIVING_CHOICE_SEEDS = (100, 101, 102)  # learner seeds; demonstrations of seed 1 on the default track (0)
 DRIVING_JUDGE_SEEDS = (300, 301, 302, 303, 304)  # learner seeds; demonstrations of seed 7 on track 3
