@@ -448,3 +448,22 @@ def test_the_judgement_reads_the_issues_targets_off_the_cells():
     verdict = judge_verdict(exp, collapsed)
     assert [line for line in verdict.splitlines() if line.startswith("| after 20 000 fine-tuning steps | 50%")
             ][0].endswith("| **no** |")
+
+
+def test_the_quick_preset_is_the_driving_choice_and_the_paper_stays_a_few_sets_away():
+    """nac-train --preset quick --obs state gives NAC the driving study's choice (QUICK_STATE_NAC) and no other
+    method; the judgement's `paper` items turn every chosen field back to the paper's Alg. 1."""
+    from dataclasses import replace
+
+    from nac_ros.experiments.grid import DRIVING_JUDGE_VARIANTS
+    from nac_ros.learning.config import QUICK_STATE_NAC, LearnerConfig, parse_overrides, train_preset
+
+    nac = train_preset("quick", "state", "nac")
+    assert {k: getattr(nac, k) for k in QUICK_STATE_NAC} == QUICK_STATE_NAC
+    dqfd, pixels = train_preset("quick", "state", "dqfd"), train_preset("quick", "pixels", "nac")
+    literal = LearnerConfig()
+    for other in (dqfd, pixels):
+        assert all(getattr(other, k) == getattr(literal, k) for k in QUICK_STATE_NAC)
+    paper = replace(nac, **parse_overrides(list(DRIVING_JUDGE_VARIANTS["paper"][1])))
+    assert (paper.nac_v_hat, paper.demo_fraction_online, paper.updates_per_step, paper.target_tau) == \
+        ("one_sample", 0.0, 1.0, 0.0)

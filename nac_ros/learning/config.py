@@ -284,6 +284,10 @@ def gridworld_config(method: str = "nac", demo_steps: int = DEFAULT_MAP_DEMO_STE
 
 
 TRAIN_PRESETS = ("quick", "paper")
+# NAC on state observations as the driving study's rule chose it on 2026-12-22 (docs/LEARNING.md, "The driving
+# study": chosen on its choice bags and seeds, judged on others): V̂ half one-sample, half target-soft. The
+# paper's literal NAC is `--set nac_v_hat=one_sample`.
+QUICK_STATE_NAC = {"nac_v_hat": "mix"}
 QUICK_ONLINE_STEPS = 20_000  # fine-tuning long enough to judge the paper's fine-tuning claims (docs/LEARNING.md)
 
 
@@ -291,7 +295,8 @@ def train_preset(preset: str, obs: str, method: str = "nac") -> LearnerConfig:
     """``nac-train --preset``. ``paper``: the paper's hyperparameters (Nature CNN, 1M replay, T = 10k; for
     a GPU). ``quick``: CPU-sized budgets — state: an MLP, 5000 updates on the demos, then 20 000
     environment steps (100 episodes of the bundled bag's 200 steps) in 2 environment processes, greedy
-    evaluations of 20 episodes every 2500 updates / steps (~6 min on 2 cores); pixels: the Nature CNN on 4
+    evaluations of 20 episodes every 2500 updates / steps (~6 min on 2 cores), NAC as the driving study
+    chose it (``QUICK_STATE_NAC``); pixels: the Nature CNN on 4
     stacked frames, 1500 + 500 (~20 updates/s on 2 cores)."""
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"preset must be one of {TRAIN_PRESETS}, got {preset!r}")
@@ -300,8 +305,9 @@ def train_preset(preset: str, obs: str, method: str = "nac") -> LearnerConfig:
     if preset == "paper":
         return paper_config(method) if obs == "pixels" else paper_config(method, network="mlp", frame_stack=1)
     if obs == "state":
+        chosen = QUICK_STATE_NAC if method == "nac" else {}
         return track_state_config(method, pretrain_updates=5000, online_steps=QUICK_ONLINE_STEPS, learning_starts=200,
-                                  eval_interval=2500, eval_episodes=20, checkpoint_interval=2500, num_envs=2)
+                                  eval_interval=2500, eval_episodes=20, checkpoint_interval=2500, num_envs=2, **chosen)
     return paper_config(method, replay_capacity=50_000, target_update_interval=500, pretrain_updates=1500,
                         online_steps=500, learning_starts=200, eval_interval=500, eval_episodes=2,
                         checkpoint_interval=500, lr_start=2.5e-4, lr_end=1e-4)
