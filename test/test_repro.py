@@ -354,6 +354,8 @@ def test_the_driving_rule_keeps_changes_then_asks_for_and_judges_their_combinati
     from nac_ros.experiments.report import driving_verdict
 
     exp = build_grid(PRESETS["quick"], ("driving",)).experiments[0]
+    # the single changes only, as before the verdict named their combination
+    exp.conditions = [replace(cond, cells=[c for c in cond.cells if c.variant != "combined"]) for cond in exp.conditions]
     finals = {"mix": 0.9, "demos_25": 0.8, "demos_50": 0.85, "polyak": 0.32}
     results = {c.id: _result(c, finals.get(c.variant, 0.3)) for c in exp.cells}
     verdict = driving_verdict(exp, results)
