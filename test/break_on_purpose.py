@@ -344,6 +344,18 @@ BREAKS = [
     ("the bag table says nothing of episodes ended by a reset or by stopping the recording", "nac_ros/bags/summary.py",
      '            reasons["reset" if episode != max(by_episode) else "recording stopped"] += 1', "            pass",
      "test/test_cockpit.py::test_episode_stats_and_bag_summary_of_records"),
+    ("nac-train evaluates the end policy twice (the loop's point beside the final evaluation)",
+     "nac_ros/experiments/training.py", "    learner.end_evaluation_follows = True", "    learner.end_evaluation_follows = False",
+     "test/test_train_cli.py::test_the_end_policy_is_evaluated_once"),
+    ("nac-demos --launch-cockpit leaves its nodes running", "nac_ros/experiments/cockpit_person.py",
+     "            launcher.stop_all()\n", "            pass\n",
+     "test/test_cockpit_person.py::test_launch_cockpit_starts_the_nodes_on_the_named_track_and_stops_them"),
+    ("the judgement lets a collapse after 10 000 steps pass", "nac_ros/experiments/report.py",
+     "and worst <= COLLAPSE_BAND)", ")",
+     "test/test_repro.py::test_the_judgement_reads_the_issues_targets_off_the_cells"),
+    ("the quick preset's NAC is not the driving study's choice", "nac_ros/learning/config.py",
+     '        chosen = QUICK_STATE_NAC if method == "nac" else {}', "        chosen = {}",
+     "test/test_repro.py::test_the_quick_preset_is_the_driving_choice_and_the_paper_stays_a_few_sets_away"),
 ]
 
 
