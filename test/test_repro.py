@@ -381,6 +381,7 @@ def test_the_camera_study_reads_the_choice_bags_as_frames_and_its_rule_picks_a_s
     exp = grid.experiments[0]
     assert [c.name for c in exp.conditions] == ["expert", "person normal"]
     assert len(exp.cells) == 2 * len(CAMERA_VARIANTS) * 3 and {c.obs for c in exp.cells} == {"pixels"}
+    assert {c.eval_interval for c in exp.cells} == {5000}  # every other of the preset's points, as the judgement
     assert set(grid.bags) == {"drv_expert_d1_t0", "drv_person_normal_d1_t0"}  # the driving study's bags
     finals = {"nature": 0.5, "nature_shift": 0.6, "small": 0.55, "small_shift": 0.9}
     crash = {"small_shift": 0.4}

@@ -145,20 +145,25 @@ def test_train_then_policy_node_drives_the_sim(tmp_path, small_bag):
     assert distance > 1.0 and moving >= 5, (distance, moving)
 
 
-def test_the_end_policy_is_evaluated_once(tmp_path, small_bag):
-    """Fine-tuning that ends on an evaluation point: the final evaluation (its own seeds) is that point of the
-    curve, not a second evaluation of the same policy beside it."""
+@pytest.mark.parametrize("online", [20, 0])
+def test_the_end_policy_is_evaluated_once(tmp_path, small_bag, online):
+    """A run that ends on an evaluation point (fine-tuning's last, or with --online-steps 0 the end of the
+    demonstrations): the final evaluation (its own seeds) is that point of the curve, not a second
+    evaluation of the same policy beside it."""
     run = tmp_path / "run"
-    out = nac_train("--bag", small_bag, "--obs", "state", "--pretrain-steps", "300", "--online-steps", "20",
+    out = nac_train("--bag", small_bag, "--obs", "state", "--pretrain-steps", "300", "--online-steps", online,
                     "--eval-interval", "10", "--eval-episodes", "3", "--out", run, "--no-progress")
     assert out.returncode == 0, out.stderr[-3000:]
     from nac_ros.learning.runlog import read_csv
 
-    evals = [(r["phase"], int(r["env_step"]), float(r["value"])) for r in read_csv(run / "metrics.csv")
-             if r["name"] == "charts/eval_return"]
-    assert [(p, e) for p, e, _ in evals][-3:] == [("pretrain", 0), ("online", 10), ("online", 20)]
+    evals = [(r["phase"], int(r["update"]), int(r["env_step"]), float(r["value"]))
+             for r in read_csv(run / "metrics.csv") if r["name"] == "charts/eval_return"]
+    end = [("pretrain", 300, 0), ("online", 300, 10), ("online", 300, 20)] if online else [("pretrain", 290, 0),
+                                                                                          ("pretrain", 300, 0)]
+    assert [e[:3] for e in evals][-len(end):] == end
+    assert len({e[:3] for e in evals}) == len(evals)  # no point twice
     final = json.loads((run / "results.json").read_text())["final_eval"]
-    assert evals[-1][2] == pytest.approx(final["mean_return"])
+    assert evals[-1][3] == pytest.approx(final["mean_return"])
 
 
 def torch_load(path):

@@ -71,10 +71,10 @@ DRIVING_JUDGE_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
                       "state_history=1")),
     "bc": ("bc", ()),
 }
-# The judgement evaluates at every other of the preset's points (quick: 5000 steps): the targets need the
-# return after the demonstrations, at 10 000, 15 000 and 20 000 steps; evaluating changes no learning
-# (test_vector.py), and it was over half of a cell's time once policies drove whole episodes.
-DRIVING_JUDGE_EVAL_EVERY = 2
+# The judgement and the camera study evaluate at every other of the preset's points (quick: 5000 steps): the
+# targets need the return after the demonstrations, at 10 000, 15 000 and 20 000 steps; evaluating changes no
+# learning (test_vector.py), and it was over half of a cell's time once policies drove whole episodes.
+STUDY_EVAL_EVERY = 2
 # The camera study (docs/LEARNING.md, "The camera study"): the pixels preset's encoder and augmentation, on the
 # driving study's choice bags read as camera frames. name -> (method, --set items).
 CAMERA_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -407,7 +407,7 @@ def _driving(name: str, build: _Builder, peers: bool) -> Experiment:
     for label, spec in specs.items():
         base = build.base(build.add_bag(spec))
         base = replace(base, obs="pixels") if camera else base
-        base = replace(base, eval_interval=base.eval_interval * DRIVING_JUDGE_EVAL_EVERY) if judge else base
+        base = replace(base, eval_interval=base.eval_interval * STUDY_EVAL_EVERY) if judge or camera else base
         cells = [replace(base, method=m, variant=v, overrides=o, seed=s) for v, (m, o) in variants.items() for s in seeds]
         if judge and peers and preset.obs == "state":
             cells += [replace(base, method="d3rlpy_cql", seed=s, online_steps=0) for s in seeds]

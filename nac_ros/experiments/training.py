@@ -100,8 +100,8 @@ def final_evaluation(learner: Learner, eval_env) -> EvalResult:
     cfg = learner.cfg
     final = evaluate(learner.q_net, eval_env, cfg.eval_episodes, seed=FINAL_EVAL_SEED + cfg.seed,
                      frame_stack=learner.frame_stack, max_steps=cfg.eval_max_steps, device=learner.device)
-    if learner.end_evaluation_skipped:
-        learner.log_evaluation(final, "online")
+    if learner.end_evaluation_skipped is not None:
+        learner.log_evaluation(final, learner.end_evaluation_skipped)
     learner.close()
     return final
 

@@ -115,7 +115,7 @@ class Learner:
         # A caller that evaluates the end policy itself (nac-train's final evaluation) sets this: the
         # curve's last point is then that evaluation (log_evaluation), not a second one of the same policy.
         self.end_evaluation_follows = False
-        self.end_evaluation_skipped = False
+        self.end_evaluation_skipped: str | None = None  # the phase whose last point the final evaluation is
         self.logger = RunLogger(self.out_dir, cfg.tensorboard)
         if self.out_dir is not None:
             cfg.save_json(self.out_dir / "config.json")
@@ -202,14 +202,24 @@ class Learner:
                 sps = (self.updates - u0) / max(time.perf_counter() - t0, 1e-9)
                 self.logger.log("pretrain", self.updates, self.env_steps, "charts/updates_per_second", sps)
                 bar.set_postfix(loss=f"{terms['loss']:.4g}")
-            if eval_env is not None and cfg.eval_interval and self.updates % cfg.eval_interval == 0:
+            if eval_env is not None and cfg.eval_interval and self.updates % cfg.eval_interval == 0 \
+                    and not self._final_is_this_point():
                 bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'pretrain'):.3g}")
             if cfg.checkpoint_interval and self.updates % cfg.checkpoint_interval == 0:
                 self.save_checkpoint()
-        if eval_env is not None and cfg.eval_interval and self.updates % cfg.eval_interval != 0:
+        if eval_env is not None and cfg.eval_interval and self.updates % cfg.eval_interval != 0 \
+                and not self._final_is_this_point():
             self._evaluate(eval_env, "pretrain")  # the curve always has the point where fine-tuning starts
         bar.close()
         self.save_checkpoint()
+
+    def _final_is_this_point(self) -> bool:
+        """At the end of pretraining with no fine-tuning to follow, the caller's final evaluation is the curve's
+        point after the demonstrations (end_evaluation_follows): the same policy is not evaluated twice."""
+        if self.end_evaluation_follows and self.cfg.online_steps == 0 and self.updates >= self.cfg.pretrain_updates:
+            self.end_evaluation_skipped = "pretrain"
+            return True
+        return False
 
     # ------------------------------------------------------------------ phase 2: environment
 
@@ -339,7 +349,7 @@ class Learner:
             self.logger.log("online", self.updates, now, "charts/SPS", sps)
         if eval_env is not None and cfg.eval_interval and now // cfg.eval_interval != before // cfg.eval_interval:
             if self.end_evaluation_follows and now >= cfg.online_steps:
-                self.end_evaluation_skipped = True  # the final evaluation is this point of the curve
+                self.end_evaluation_skipped = "online"  # the final evaluation is this point of the curve
                 return
             bar.set_postfix(eval_return=f"{self._evaluate(eval_env, 'online'):.3g}")
 
