@@ -82,6 +82,8 @@ camera: venv
 coaching: venv
 	$(BIN)/nac-repro --experiments coaching --keep docs/results/coaching --out runs/coaching
 
+# The driving study's judgement (docs/LEARNING.md, "Judgement"): 120 cells on held-out bags and seeds, one of
+# them recorded through the browser cockpit (needs chromium); ~6 h of the 2 cores, kept in docs/results/driving-judge
 driving-judge: venv
 	$(BIN)/nac-repro --preset quick --experiments driving_judge --keep docs/results/driving-judge --out runs/driving-judge
 
