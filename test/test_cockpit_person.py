@@ -112,3 +112,4 @@ def test_cockpit_and_launch_cockpit_together_is_one_line(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "give one of them" in r.stderr
     assert not (tmp_path / "x").exists()
+

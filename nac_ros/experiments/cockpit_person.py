@@ -39,6 +39,10 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 STEER_KEYS = {0: "ArrowLeft", 2: "ArrowRight"}
 THROTTLE_KEYS = {0: "ArrowUp", 2: "ArrowDown"}
 POLL_S = 0.02  # how often the page's state is read (the sim steps every 0.2 s)
+# sim_node publishes a step's record before the odometry after it: a decision taken on the record's arrival
+# saw the car one step back and steered late (the driver oscillated and crashed in 12 of 13 episodes). It
+# waits this long at most for the odometry to move past the one it last decided on.
+ODOM_WAIT_S = 0.08
 PERIOD_S = 0.2  # the real-time sim's control period (5 Hz)
 READY = "window.cockpit && cockpit.connected && cockpit.track !== null && cockpit.state && cockpit.state.odom"
 STEP = "cockpit.state && [cockpit.state.episode.episode, cockpit.state.episode.steps, cockpit.state.odom, " \
@@ -144,6 +148,7 @@ def _record(page, driver: PersonDriver, track: Track, out: Path, transitions: in
     bar = tqdm(total=transitions, desc="cockpit person", unit="step", disable=not progress, dynamic_ncols=True)
     seen, setpoint, episodes, steps, t0, recording = None, 0.0, set(), 0, time.monotonic(), None
     last_step_at = decided_at = time.monotonic()
+    decided_on, arrived = None, None  # the odometry of the last decision; (step, when) a new record came
     driver.reset(None)
     ended = None  # episodes the page has seen end (a crash, the time limit, a reset)
     try:
@@ -164,6 +169,11 @@ def _record(page, driver: PersonDriver, track: Track, out: Path, transitions: in
                     time.sleep(POLL_S)
                     continue
             else:
+                if arrived is None or arrived[0] != (episode, n):
+                    arrived = ((episode, n), now)
+                if odom == decided_on and now - arrived[1] < ODOM_WAIT_S:  # the step's odometry is on its way
+                    time.sleep(POLL_S)
+                    continue
                 episodes.add(episode)
                 seen, last_step_at = (episode, n), now
                 steps = recording["steps"] if recording else steps
@@ -172,7 +182,7 @@ def _record(page, driver: PersonDriver, track: Track, out: Path, transitions: in
             steer, throttle = actions.decompose(action)
             keys.hold({k for k in (STEER_KEYS.get(steer), THROTTLE_KEYS.get(throttle)) if k})
             setpoint = actions.next_speed_setpoint(action, setpoint)
-            decided_at = now
+            decided_at, decided_on = now, odom
     finally:
         bar.close()
         keys.hold(set())
