@@ -347,7 +347,7 @@ BREAKS = [
     ("nac-train evaluates the end policy twice (the loop's point beside the final evaluation)",
      "nac_ros/experiments/training.py", "    learner.end_evaluation_follows = True", "    learner.end_evaluation_follows = False",
      "test/test_train_cli.py::test_the_end_policy_is_evaluated_once"),
-    ("nac-demos --launch-cockpit drives track 0 whatever --track-seed says", "nac_ros/experiments/cockpit_person.py",
+    ("nac-demos --launch-cockpit drives track 0 whatever --track-seed says", "nac_ros/cli/demos.py",
      '    sim = {"mode": "realtime", "seed": int(track_seed),', '    sim = {"mode": "realtime", "seed": 0,',
      "test/test_cockpit_person.py::test_launch_cockpit_starts_the_nodes_on_the_named_track_and_stops_them"),
     ("the judgement lets a collapse after 10 000 steps pass", "nac_ros/experiments/report.py",

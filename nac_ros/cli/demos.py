@@ -22,6 +22,11 @@ reader treat it like a recording of sim_node driven by a human.
 from __future__ import annotations
 
 import argparse
+import io
+import re
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from nac_ros.bags.demos import DRIVERS, PERSON_STYLES, STYLES, DemoConfig, record_demonstrations
@@ -104,6 +109,39 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+NODES_START_S = 120.0  # a cold start imports PyBullet on a busy machine (nac-loop's START_TIMEOUT_S)
+
+
+@contextmanager
+def launched_cockpit(track_seed: int = 0, time_limit: int = 0, reward: str = "lane",
+                     n_obstacles: int | None = None) -> Iterator[str]:
+    """``nac-loop teleop``'s nodes for one recording: sim_node in real time on track ``track_seed`` (episodes
+    of ``time_limit`` steps, 0: the env's own) and cockpit_node on a free port of 127.0.0.1 writing into a
+    folder of its own; yields the page's URL, stops both after. Their output is kept and shown only when they
+    fail to start (CockpitDriveError with its last lines)."""
+    from nac_ros.experiments.cockpit_person import CockpitDriveError
+    from nac_ros.nodes.launch import Launcher, NodeSpec
+
+    sim = {"mode": "realtime", "seed": int(track_seed), "reward": reward, "time_limit": int(time_limit)}
+    if n_obstacles is not None:
+        sim["n_obstacles"] = int(n_obstacles)
+    log = io.StringIO()
+    launcher = Launcher(out=log)
+    with tempfile.TemporaryDirectory(prefix="nac-cockpit-") as bag_dir:
+        try:
+            for spec, ready in ((NodeSpec("sim_node", sim), "sim_node ready"),
+                                (NodeSpec("cockpit_node", {"host": "127.0.0.1", "port": 0, "bag_dir": bag_dir}),
+                                 "cockpit at")):
+                launcher.start(spec)
+                if not launcher.wait_for_line(spec.name, ready, NODES_START_S):
+                    last = " | ".join(log.getvalue().strip().splitlines()[-3:])
+                    raise CockpitDriveError(f"{spec.name} did not start within {NODES_START_S:.0f} s: {last}")
+            found = next(m for line in launcher.lines["cockpit_node"] if (m := re.search(r"cockpit at (http://\S+)", line)))
+            yield found.group(1)
+        finally:
+            launcher.stop_all()
+
+
 def _through_cockpit(args: argparse.Namespace, cfg: DemoConfig) -> int | None:
     """The person-like driver at the cockpit's keys in Chromium (--cockpit URL, or --launch-cockpit: the nodes
     started here); the exit code of a refusal, None once the bag is at --out."""
@@ -111,7 +149,7 @@ def _through_cockpit(args: argparse.Namespace, cfg: DemoConfig) -> int | None:
         return fail(PROG, "--cockpit / --launch-cockpit drive the cockpit with the person-like driver: add --driver person")
     if args.cockpit is not None and args.launch_cockpit:
         return fail(PROG, "--cockpit URL drives a running cockpit, --launch-cockpit starts one: give one of them")
-    from nac_ros.experiments.cockpit_person import CockpitDriveError, chromium_path, drive_cockpit, launched_cockpit
+    from nac_ros.experiments.cockpit_person import CockpitDriveError, chromium_path, drive_cockpit
 
     def drive(url: str) -> dict:
         return drive_cockpit(url, args.out, cfg.transitions, cfg.person_style[0], cfg.seed, progress=not args.no_progress)

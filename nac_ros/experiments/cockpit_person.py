@@ -12,19 +12,14 @@ for one step per press. Its set-point is what it believes it set (0 at each epis
 press), as a person's is. It presses ● record, then reset (a recording that starts from rest), drives
 until the recording holds ``transitions`` steps, releases every key, presses ■ stop and moves the bag
 from the cockpit's ``bag_dir`` to ``out``. With ``--launch-cockpit`` nac-demos starts teleop's two nodes
-itself (:func:`launched_cockpit`: the track, time limit and reward its own options name) and stops them
+itself (``nac_ros.cli.demos.launched_cockpit``: the track, time limit and reward its own options name) and stops them
 after: a recording made the way a person makes one, in one command (nac-repro's cockpit bags). Slips are the driver's own; the cockpit records no
 ``mistake`` flags (a person's recording has none).
 """
 from __future__ import annotations
 
-import io
-import re
 import shutil
-import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 from tqdm import tqdm
@@ -51,38 +46,6 @@ STEP = "cockpit.state && [cockpit.state.episode.episode, cockpit.state.episode.s
 
 class CockpitDriveError(RuntimeError):
     """The cockpit cannot be driven (no browser, no page, watch-only, a recording that did not start)."""
-
-
-NODES_START_S = 120.0  # a cold start imports PyBullet on a busy machine (nac-loop's START_TIMEOUT_S)
-
-
-@contextmanager
-def launched_cockpit(track_seed: int = 0, time_limit: int = 0, reward: str = "lane",
-                     n_obstacles: int | None = None) -> Iterator[str]:
-    """``nac-loop teleop``'s nodes for one recording: sim_node in real time on track ``track_seed`` (episodes
-    of ``time_limit`` steps, 0: the env's own) and cockpit_node on a free port of 127.0.0.1 writing into a
-    folder of its own; yields the page's URL, stops both after. Their output is kept and shown only when they
-    fail to start (CockpitDriveError with its last lines)."""
-    from nac_ros.nodes.launch import Launcher, NodeSpec
-
-    sim = {"mode": "realtime", "seed": int(track_seed), "reward": reward, "time_limit": int(time_limit)}
-    if n_obstacles is not None:
-        sim["n_obstacles"] = int(n_obstacles)
-    log = io.StringIO()
-    launcher = Launcher(out=log)
-    with tempfile.TemporaryDirectory(prefix="nac-cockpit-") as bag_dir:
-        try:
-            for spec, ready in ((NodeSpec("sim_node", sim), "sim_node ready"),
-                                (NodeSpec("cockpit_node", {"host": "127.0.0.1", "port": 0, "bag_dir": bag_dir}),
-                                 "cockpit at")):
-                launcher.start(spec)
-                if not launcher.wait_for_line(spec.name, ready, NODES_START_S):
-                    last = " | ".join(log.getvalue().strip().splitlines()[-3:])
-                    raise CockpitDriveError(f"{spec.name} did not start within {NODES_START_S:.0f} s: {last}")
-            found = next(m for line in launcher.lines["cockpit_node"] if (m := re.search(r"cockpit at (http://\S+)", line)))
-            yield found.group(1)
-        finally:
-            launcher.stop_all()
 
 
 def chromium_path() -> str:
