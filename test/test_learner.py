@@ -1,5 +1,7 @@
-"""The learner: lr schedule, target sync, clip, exploration, demo mixing, logs, determinism, resume."""
+"""The learner: lr schedule, target sync, clip, exploration, demo mixing, logs, determinism, resume, and
+evaluations that leave the learning alone."""
 import json
+from functools import partial
 
 import gymnasium as gym
 import numpy as np
@@ -12,6 +14,7 @@ from nac_ros.learning.losses import method_spec
 from nac_ros.learning.policy import load_policy
 from nac_ros.learning.replay import ReplayBuffer
 from nac_ros.learning.runlog import read_csv
+from nac_ros.learning.vector import make_vector_env
 from sim import gridworld as G
 
 
@@ -232,3 +235,27 @@ def test_the_same_losses_run_on_mlp_and_cnn(network, space):
         terms = lrn.update(batch, online=False)
         assert np.isfinite(terms["loss"]), method
     assert any(not torch.equal(a, b) for a, b in zip(before, lrn.q_net.parameters()))
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_evaluating_more_or_less_often_leaves_the_learning_alone(num_envs):
+    """A study may evaluate less often than nac-train's default (the judgement every 5000 steps): its final
+    policy is then the one a user's run ends with, because an evaluation draws on nothing training uses."""
+    def run(eval_interval):
+        env = make_vector_env(partial(G.GridWorldEnv), num_envs) if num_envs > 1 else G.GridWorldEnv()
+        eval_env = make_vector_env(partial(G.GridWorldEnv), num_envs) if num_envs > 1 else G.GridWorldEnv()
+        try:
+            lrn = Learner(small_cfg(num_envs=num_envs, pretrain_updates=40, eval_interval=eval_interval,
+                                    eval_episodes=2, progress=False, tensorboard=False),
+                          G.GridWorldEnv().observation_space, 4)
+            lrn.fit(demo_buffer(G.GridWorldEnv()), eval_env=eval_env)
+            lrn.fit_online(env, eval_env=eval_env)
+        finally:
+            for e in (env, eval_env):
+                e.close()
+        evals = sum(r["name"] == "charts/eval_return" for r in lrn.logger.rows)
+        return lrn.q_net.table.detach().clone(), lrn.updates, evals
+
+    often, rarely = run(20), run(0)
+    assert often[2] > 4 and rarely[2] == 0
+    assert often[1] == rarely[1] and torch.equal(often[0], rarely[0])

@@ -11,7 +11,6 @@ from nac_ros.learning import config as C
 from nac_ros.learning.evaluate import evaluate
 from nac_ros.learning.learner import Learner
 from nac_ros.learning.nets import q_network_from_kwargs
-from nac_ros.learning.replay import ReplayBuffer
 from nac_ros.learning.vector import make_vector_env
 from sim import gridworld as G
 from sim.env import TrackEnv
@@ -89,32 +88,3 @@ def test_train_freq_of_old_runs_reads_as_updates_per_step():
     assert cfg.updates_per_step == 0.25
     with pytest.raises(ValueError, match="updates_per_step"):
         C.LearnerConfig(updates_per_step=0)
-
-
-@pytest.mark.parametrize("num_envs", [1, 2])
-def test_evaluating_more_or_less_often_leaves_the_learning_alone(num_envs):
-    """A study may evaluate less often than nac-train's default (the judgement every 5000 steps): its final
-    policy is then the one a user's run ends with, because an evaluation draws on nothing training uses."""
-    def run(eval_interval):
-        env = make_vector_env(partial(G.GridWorldEnv), num_envs) if num_envs > 1 else G.GridWorldEnv()
-        eval_env = make_vector_env(partial(G.GridWorldEnv), num_envs) if num_envs > 1 else G.GridWorldEnv()
-        try:
-            lrn = Learner(grid_config(num_envs=num_envs, pretrain_updates=40, online_steps=120,
-                                      eval_interval=eval_interval, eval_episodes=2, progress=False,
-                                      tensorboard=False), G.GridWorldEnv().observation_space, 4)
-            demos = ReplayBuffer(1000, (), np.int64, 1, is_demo=True)
-            world = G.GridWorldEnv()
-            for ep in G.record_demonstrations(world, G.PathDemonstrator(world.grid), 3):
-                demos.add_episode(ep.observations, ep.actions, ep.rewards, ep.terminated, ep.truncated,
-                                  ep.behaviour_probs)
-            lrn.fit(demos, eval_env=eval_env)
-            lrn.fit_online(env, eval_env=eval_env)
-        finally:
-            for e in (env, eval_env):
-                e.close()
-        evals = sum(r["name"] == "charts/eval_return" for r in lrn.logger.rows)
-        return lrn.q_net.table.detach().clone(), lrn.updates, evals
-
-    often, rarely = run(20), run(0)
-    assert often[2] > 4 and rarely[2] == 0
-    assert often[1] == rarely[1] and torch.equal(often[0], rarely[0])

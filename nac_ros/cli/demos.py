@@ -109,9 +109,6 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-NODES_START_S = 120.0  # a cold start imports PyBullet on a busy machine (nac-loop's START_TIMEOUT_S)
-
-
 @contextmanager
 def launched_cockpit(track_seed: int = 0, time_limit: int = 0, reward: str = "lane",
                      n_obstacles: int | None = None) -> Iterator[str]:
@@ -119,6 +116,7 @@ def launched_cockpit(track_seed: int = 0, time_limit: int = 0, reward: str = "la
     of ``time_limit`` steps, 0: the env's own) and cockpit_node on a free port of 127.0.0.1 writing into a
     folder of its own; yields the page's URL, stops both after. Their output is kept and shown only when they
     fail to start (CockpitDriveError with its last lines)."""
+    from nac_ros.cli.loop import READY, START_TIMEOUT_S  # what nac-loop teleop waits for, and how long
     from nac_ros.experiments.cockpit_person import CockpitDriveError
     from nac_ros.nodes.launch import Launcher, NodeSpec
 
@@ -129,13 +127,12 @@ def launched_cockpit(track_seed: int = 0, time_limit: int = 0, reward: str = "la
     launcher = Launcher(out=log)
     with tempfile.TemporaryDirectory(prefix="nac-cockpit-") as bag_dir:
         try:
-            for spec, ready in ((NodeSpec("sim_node", sim), "sim_node ready"),
-                                (NodeSpec("cockpit_node", {"host": "127.0.0.1", "port": 0, "bag_dir": bag_dir}),
-                                 "cockpit at")):
+            for spec in (NodeSpec("sim_node", sim),
+                         NodeSpec("cockpit_node", {"host": "127.0.0.1", "port": 0, "bag_dir": bag_dir})):
                 launcher.start(spec)
-                if not launcher.wait_for_line(spec.name, ready, NODES_START_S):
+                if not launcher.wait_for_line(spec.name, READY[spec.name], START_TIMEOUT_S):
                     last = " | ".join(log.getvalue().strip().splitlines()[-3:])
-                    raise CockpitDriveError(f"{spec.name} did not start within {NODES_START_S:.0f} s: {last}")
+                    raise CockpitDriveError(f"{spec.name} did not start within {START_TIMEOUT_S:.0f} s: {last}")
             found = next(m for line in launcher.lines["cockpit_node"] if (m := re.search(r"cockpit at (http://\S+)", line)))
             yield found.group(1)
         finally:

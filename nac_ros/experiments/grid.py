@@ -73,7 +73,7 @@ DRIVING_JUDGE_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 }
 # The judgement and the camera study evaluate at every other of the preset's points (quick: 5000 steps): the
 # targets need the return after the demonstrations, at 10 000, 15 000 and 20 000 steps; evaluating changes no
-# learning (test_vector.py), and it was over half of a cell's time once policies drove whole episodes.
+# learning (test_learner.py), and it was over half of a cell's time once policies drove whole episodes.
 STUDY_EVAL_EVERY = 2
 # The camera study (docs/LEARNING.md, "The camera study"): the pixels preset's encoder and augmentation, on the
 # driving study's choice bags read as camera frames. name -> (method, --set items).

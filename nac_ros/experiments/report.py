@@ -436,10 +436,9 @@ def judge_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
         peers = ((bag, PEER),) if planned.get((bag, PEER)) else ()  # CQL where d3rlpy is installed
         row("after the demonstrations", bag, ((bag, "default"), (bag, "bc"), *peers), above(strict))
 
-    def finetuned(share: float):
-        def measure(rs, expert=None):
-            expert = rs if expert is None else expert
-            reference = expert[0].demo_return  # the expert demonstrator's return on this track
+    def finetuned(bag: str, share: float):
+        def measure(rs, *_):
+            reference = _reference(bag, exp, results)  # the expert demonstrator's return on this track
             m = float(np.mean([r.final for r in rs]))
             crash = float(np.nanmean([r.final_crash_share for r in rs]))
             swings = [abs(y - r.final) / max(abs(r.final), 1e-9) for r in rs for x, y in r.online_evals
@@ -451,7 +450,7 @@ def judge_verdict(exp: Experiment, results: dict[str, CellResult]) -> str:
                     m >= share * reference and crash <= FINETUNED_MAX_CRASH and worst <= COLLAPSE_BAND)
         return measure
     for bag, share in (("expert", EXPERT_SHARE), ("50%", IMPERFECT_SHARE)):
-        row("after 20 000 fine-tuning steps", bag, ((bag, "default"), ("expert", "default")), finetuned(share))
+        row("after 20 000 fine-tuning steps", bag, ((bag, "default"), ("expert", "default")), finetuned(bag, share))
     return "\n".join(rows + ["", "The paper's literal NAC (`paper`), BC and CQL run beside on every bag: the table "
                                   "above. Targets: the driving issue; rule: docs/LEARNING.md, \"Judgement\"."])
 
